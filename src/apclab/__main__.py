@@ -1,0 +1,5 @@
+import sys
+
+from apclab.cli import main
+
+sys.exit(main())

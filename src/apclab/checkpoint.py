@@ -1,0 +1,149 @@
+"""Self-describing checkpoints: safetensors for tensors, JSON for everything else; never pickle.
+
+A checkpoint is a directory `checkpoints/step-00000120/` holding `model.safetensors` (weights),
+`optimizer.safetensors` (Adam moments and step counts, torch RNG state) and `state.json` (step, episodes,
+resolved config, apclab version, dataset hash, optimizer hyperparameters). It is written under a temporary
+name and renamed into place, so a directory with the final name is always complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+import apclab
+from apclab.errors import ApclabError
+
+STEP_DIR = re.compile(r"^step-(\d{8})$")
+KEEP = 2
+
+
+class CheckpointError(ApclabError):
+    """A checkpoint that is missing, truncated, or does not match the model or this version."""
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer, names: list[str]) -> tuple[dict, dict]:
+    sd = opt.state_dict()
+    tensors = {}
+    for idx, st in sd["state"].items():
+        for key, value in st.items():
+            tensors[f"{names[idx]}/{key}"] = value.detach().clone().contiguous()
+    groups = [{k: v for k, v in g.items() if k != "params"} for g in sd["param_groups"]]
+    return tensors, {"param_groups": groups}
+
+
+def save_checkpoint(
+    run_dir: Path, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer, state: dict[str, Any]
+) -> Path:
+    ckpt_root = run_dir / "checkpoints"
+    ckpt_root.mkdir(parents=True, exist_ok=True)
+    final = ckpt_root / f"step-{step:08d}"
+    names = [n for n, _ in model.named_parameters()]
+    opt_tensors, opt_meta = _optimizer_tensors(opt, names)
+    opt_tensors["rng/torch"] = torch.get_rng_state()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=ckpt_root))
+    try:
+        save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
+                  str(tmp / "model.safetensors"))
+        save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
+        meta = {"step": step, "apclab_version": apclab.__version__, "optimizer": opt_meta, **state}
+        (tmp / "state.json").write_text(json.dumps(meta, indent=1))
+        for f in tmp.iterdir():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+        if final.exists():
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    for old in list_checkpoints(run_dir)[:-KEEP]:
+        shutil.rmtree(old)
+    return final
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and STEP_DIR.match(p.name))
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    found = list_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def read_state(ckpt: Path) -> dict[str, Any]:
+    path = ckpt / "state.json"
+    try:
+        state = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing (incomplete checkpoint)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+    version = str(state.get("apclab_version", "?"))
+    if _version_tuple(version) > _version_tuple(apclab.__version__):
+        raise CheckpointError(f"{path}: written by apclab {version}, newer than this apclab "
+                              f"{apclab.__version__}; upgrade apclab to read it")
+    return state
+
+
+def _version_tuple(v: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in v.split(".")[:3])
+    except ValueError:
+        return (0,)
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
+
+
+def load_weights(ckpt: Path, model: torch.nn.Module) -> None:
+    """Load weights, refusing missing, extra or mis-shaped tensors by name."""
+    path = ckpt / "model.safetensors"
+    tensors = _load_tensors(path)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise CheckpointError(f"{path}: does not match the model (missing {missing}, unexpected {extra})")
+    for k, v in expected.items():
+        if tensors[k].shape != v.shape:
+            raise CheckpointError(f"{path}: tensor {k} has shape {tuple(tensors[k].shape)}, "
+                                  f"model expects {tuple(v.shape)}")
+    model.load_state_dict(tensors)
+
+
+def load_optimizer(ckpt: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, meta: dict) -> None:
+    path = ckpt / "optimizer.safetensors"
+    tensors = _load_tensors(path)
+    names = [n for n, _ in model.named_parameters()]
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("rng/"):
+            continue
+        name, _, field = key.rpartition("/")
+        if name not in names:
+            raise CheckpointError(f"{path}: optimizer state for unknown parameter {name!r}")
+        state.setdefault(names.index(name), {})[field] = value
+    groups = meta["optimizer"]["param_groups"]
+    groups[0]["params"] = list(range(len(names)))
+    opt.load_state_dict({"state": state, "param_groups": groups})
+    if "rng/torch" in tensors:
+        torch.set_rng_state(tensors["rng/torch"])

@@ -1,0 +1,221 @@
+"""The `apclab` command. Thin: parses arguments, calls library functions, prints.
+
+Every bad input ends with one line `apclab: error: ...` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from apclab.errors import ApclabError
+
+EPILOG_TRAIN = "Config keys (--set section.key=value):\n"
+
+
+def _config(args: argparse.Namespace):
+    from apclab.config import load_toml, parse_set, preset
+
+    if args.config and args.preset:
+        raise ApclabError("--preset and --config: give one, not both")
+    cfg = load_toml(args.config, preset("paper")) if args.config else preset(args.preset or "paper")
+    cfg = parse_set(args.set or [], cfg)
+    if args.seed is not None:
+        from dataclasses import replace
+
+        from apclab.config import ConfigError
+
+        if args.seed < 0:
+            raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+        cfg = replace(cfg, train=replace(cfg.train, seed=args.seed))
+    return cfg
+
+
+def _writable_target(path: str) -> Path:
+    p = Path(path)
+    if p.exists() and p.is_dir():
+        raise ApclabError(f"--out {p}: is a directory, expected a file path")
+    if not p.parent.exists():
+        raise ApclabError(f"--out {p}: directory {p.parent} does not exist")
+    return p
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from apclab import data
+    from apclab.envs.layouts import load_rooms, load_world, select_rooms
+
+    out = _writable_target(args.out)
+    sources = [bool(args.world), bool(args.gym_env)]
+    if sum(sources) > 1:
+        raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env")
+    t0 = time.perf_counter()
+    if args.gym_env:
+        from apclab.envs.gym_adapter import collect_gym
+
+        ds = collect_gym(args.gym_env, args.episodes, args.length, args.seed, progress=_bar("episodes"))
+    elif args.world:
+        rooms = load_rooms(args.rooms)
+        ds = data.collect_world(load_world(args.world, rooms), args.episodes, args.length, args.seed,
+                                args.obs, args.patch)
+    else:
+        rooms = select_rooms(load_rooms(args.rooms), args.room, args.rooms or "<builtin rooms>")
+        if not args.room and not args.rooms:
+            from apclab.envs.layouts import INFERENCE_ROOMS
+
+            rooms = select_rooms(load_rooms(None), list(INFERENCE_ROOMS), "<builtin rooms>")
+        ds = data.collect_rooms(rooms, args.episodes, args.length, args.seed, args.obs, args.patch)
+    data.save(ds, out)
+    dt = time.perf_counter() - t0
+    print(f"wrote {out}: {ds.n_episodes} episodes x {ds.tau} steps, {len(ds.label_names)} contexts "
+          f"({', '.join(ds.label_names)}), obs {ds.obs_dim} values, {dt:.1f}s")
+    return 0
+
+
+def _bar(unit: str):
+    from tqdm import tqdm
+
+    state: dict = {}
+
+    def update(done: int, total: int, values: dict | None = None) -> None:
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, unit=unit, initial=done - 1 if done else 0, dynamic_ncols=True,
+                                file=sys.stderr)
+        bar = state["bar"]
+        bar.update(done - bar.n)
+        if values:
+            bar.set_postfix({k: f"{v:.4g}" for k, v in values.items()}, refresh=False)
+        if done >= total:
+            bar.close()
+
+    return update
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from apclab import data
+    from apclab.training import train
+
+    cfg = _config(args)
+    if args.nproc and args.nproc > 1:
+        raise ApclabError("--nproc > 1: multi-process training is not built yet (issue: torch.distributed)")
+    ds = data.load(args.data)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ApclabError(f"--out {out}: exists and is not a directory")
+    if not out.parent.exists():
+        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
+    bar = _bar("upd")
+    b = cfg.train.batch_size
+
+    def progress(step: int, total: int, values: dict) -> None:
+        bar(step, total, values)
+
+    result = train(ds, cfg, out, data_hash=data.dataset_hash(args.data), data_path=str(Path(args.data).resolve()),
+                   resume=args.resume, progress=progress)
+    print(f"trained {result.step} updates ({result.step * b} episodes) into {out} in {result.seconds:.1f}s; "
+          f"loss per transition {result.first_loss:.4f} -> {result.final_loss:.4f}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from apclab import data
+    from apclab.evaluation import evaluate
+    from apclab.training import load_run
+
+    model, cfg, state = load_run(args.run)
+    ds = data.load(args.data)
+    train_path = Path(state.get("dataset_path", ""))
+    if not train_path.is_file():
+        raise ApclabError(f"{args.run}: its training dataset {train_path} is gone; room_accuracy needs it")
+    metrics = evaluate(model, cfg, data.load(train_path), ds)
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        for k, v in metrics.items():
+            print(f"{k:28s} {v:.4f}" if isinstance(v, float) else f"{k:28s} {v}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from apclab.demo import run_demo
+
+    bar = _bar("upd")
+    metrics = run_demo(Path(args.out), progress=bar, log=print)
+    print(json.dumps(metrics, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from apclab.config import PRESETS, describe
+
+    p = argparse.ArgumentParser(prog="apclab", description="Active Predictive Coding: learn hierarchical world "
+                                "models whose abstract state s2 generates the lower-level transition function.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="small end-to-end run: collect, train (small preset), evaluate, figures",
+                       description="Collect random walks in the five built-in rooms, train the `small` preset, "
+                       "evaluate on fresh held-out episodes; writes metrics.json and a PCA figure of s2.")
+    d.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
+    d.set_defaults(func=cmd_demo)
+
+    c = sub.add_parser("collect", help="random-policy trajectories into a dataset (.npz)",
+                       description="Random-policy walks of --length steps (plus a continuation of the same "
+                       "length, for future_next_state_accuracy), from rooms, a world, or Gymnasium env ids.")
+    c.add_argument("--rooms", help="rooms file (default: the built-in rooms)")
+    c.add_argument("--room", action="append", help="a room of the rooms file (repeat; default: all; with no "
+                   "--rooms, the five built-in inference rooms)")
+    c.add_argument("--world", help="world file (rooms from --rooms)")
+    c.add_argument("--gym-env", action="append", help="a Gymnasium env id, one context each (repeat)")
+    c.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    c.add_argument("--length", type=int, required=True, help="tau, transitions per episode")
+    c.add_argument("--obs", default="position", choices=["position", "patch", "position+patch"],
+                   help="gridworld observation: one-hot position, egocentric k x k wall patch, or both")
+    c.add_argument("--patch", type=int, default=3, help="patch size k (odd; default 3)")
+    c.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    c.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    c.set_defaults(func=cmd_collect)
+
+    keys = "\n".join(f"  {k} (default {v!r}): {h}" for k, v, h in describe())
+    t = sub.add_parser("train", help="learn an APC model (eq. 1-4) on a dataset",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Alternate inference of s2 over each episode (eq. 1-2) and learning with s2 "
+                       "frozen (eq. 3-4). Writes config.toml, metrics.jsonl and checkpoints/ into --out.",
+                       epilog=EPILOG_TRAIN + keys)
+    t.add_argument("--data", required=True, help="dataset (.npz) from `apclab collect`")
+    t.add_argument("--preset", choices=sorted(PRESETS), help="named config (default: paper)")
+    t.add_argument("--config", help="TOML config file (over the paper preset)")
+    t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one config key")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--seed", type=int, help="shortcut for --set train.seed=S")
+    t.add_argument("--nproc", type=int, default=1, help="processes (torch.distributed; not built yet: 1)")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",
+                       description="Infers s2 for every episode and reports room_accuracy (5-NN on the training "
+                       "episodes' s2), ari, silhouette, next_state_accuracy, future_next_state_accuracy, "
+                       "prediction_mse, n_episodes and, for gridworld rooms data, bayes_room_accuracy.")
+    e.add_argument("--run", required=True, help="run directory of `apclab train`")
+    e.add_argument("--data", required=True, help="dataset (.npz) to evaluate on (held-out episodes)")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ApclabError as e:
+        print(f"apclab: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("apclab: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

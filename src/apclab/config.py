@@ -1,0 +1,265 @@
+"""Configuration: frozen, typed dataclasses whose defaults are the paper's values; presets; TOML in and out.
+
+Every field's docstring (the string under it) is its `--help` text and its line in docs/config.md.
+Validation happens once, at construction, with messages that name the field (`inference.eta`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from apclab.errors import ApclabError
+
+
+class ConfigError(ApclabError):
+    """An unknown key, a value of the wrong type, or a value out of range."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    variant: str = "basis"
+    """lower-level transition: `basis` (eq. 8-10, mixture of K basis transition matrices) or `rnn` (eq. 11-13)"""
+    d: int = 32
+    """dimension of the abstract state s2 (paper: 32; swept over 4, 8, 16, 32, 64)"""
+    hyper_hidden: int = 256
+    """width of each hidden layer of the hypernetwork H(s2) (paper: 256)"""
+    hyper_layers: int = 4
+    """number of hidden ReLU layers of the hypernetwork (paper: 4)"""
+    n_basis: int = 16
+    """K, the number of basis transition matrices M_k mixed by the hypernet's weights (basis variant)"""
+    embed_dim: int = 64
+    """size of the top-down embedding e = H(s2) (rnn variant)"""
+    rnn_hidden: int = 128
+    """size of the RNN state h_t (rnn variant)"""
+
+    def __post_init__(self) -> None:
+        _choice("model.variant", self.variant, ("basis", "rnn"))
+        for name in ("d", "hyper_hidden", "hyper_layers", "n_basis", "embed_dim", "rnn_hidden"):
+            _positive(f"model.{name}", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    eta: float = 0.1
+    """inference learning rate of Adam on s2 (eq. 2; paper Sec. VII: 0.1, Sec. II: 0.05)"""
+    lam: float = 0.001
+    """lambda, weight of the L2 prior ||s2||^2 in the inference loss (eq. 1)"""
+    steps_per_transition: int = 1
+    """Adam steps on s2 after each observed transition (paper: 1)"""
+    window: str = "current"
+    """which prediction errors each step descends: `current` (the newest transition, eq. 1) or `seen` (all so far)"""
+    adam_beta1: float = 0.9
+    """Adam beta1 for s2"""
+    adam_beta2: float = 0.999
+    """Adam beta2 for s2"""
+    adam_eps: float = 1e-8
+    """Adam epsilon for s2"""
+
+    def __post_init__(self) -> None:
+        _positive("inference.eta", self.eta)
+        _nonnegative("inference.lam", self.lam)
+        _positive("inference.steps_per_transition", self.steps_per_transition)
+        _choice("inference.window", self.window, ("current", "seen"))
+        for name in ("adam_beta1", "adam_beta2"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1.0:
+                raise ConfigError(f"inference.{name}: must be in [0, 1), got {v}")
+        _positive("inference.adam_eps", self.adam_eps)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 1e-3
+    """learning rate of Adam on the hypernet and transition weights, s2 frozen (eq. 3-4; paper: 1e-3)"""
+    batch_size: int = 64
+    """episodes per learning update (inference runs on all of them at once)"""
+    episodes: int = 100_000
+    """training episodes in all (updates = episodes / batch_size)"""
+    log_every: int = 20
+    """updates between two lines of the metrics log"""
+    checkpoint_every: int = 200
+    """updates between two checkpoints (one is also written at the end)"""
+    seed: int = 0
+    """seed of weight initialisation and minibatch order"""
+    tensorboard: bool = False
+    """also write TensorBoard event files (metrics.jsonl is always written)"""
+    threads: int = 0
+    """torch intra-op threads (0: torch's default)"""
+
+    def __post_init__(self) -> None:
+        _positive("train.lr", self.lr)
+        _positive("train.batch_size", self.batch_size)
+        _positive("train.episodes", self.episodes)
+        _positive("train.log_every", self.log_every)
+        _positive("train.checkpoint_every", self.checkpoint_every)
+        _nonnegative("train.seed", self.seed)
+        _nonnegative("train.threads", self.threads)
+
+    @property
+    def updates(self) -> int:
+        return -(-self.episodes // self.batch_size)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    knn_k: int = 5
+    """neighbours of the kNN room classifier fit on the training episodes' final s2"""
+    reference_episodes: int = 5000
+    """at most this many training episodes form the kNN reference set"""
+
+    def __post_init__(self) -> None:
+        _positive("eval.knn_k", self.knn_k)
+        _positive("eval.reference_episodes", self.reference_episodes)
+
+
+@dataclass(frozen=True)
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainConfig, "eval": EvalConfig}
+
+
+def _positive(name: str, v: float) -> None:
+    if not v > 0:
+        raise ConfigError(f"{name}: must be > 0, got {v}")
+
+
+def _nonnegative(name: str, v: float) -> None:
+    if not v >= 0:
+        raise ConfigError(f"{name}: must be >= 0, got {v}")
+
+
+def _choice(name: str, v: str, options: tuple[str, ...]) -> None:
+    if v not in options:
+        raise ConfigError(f"{name}: must be one of {', '.join(options)}, got {v!r}")
+
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # The paper's values (Sec. II, VII): one Adam step on s2 per transition at eta = 0.1.
+    "paper": {},
+    # Reaches the quality targets of DESIGN.md in minutes on 2 CPU cores (docs/core.md).
+    "small": {
+        "inference": {"steps_per_transition": 2, "window": "seen"},
+        "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
+    },
+    # Runs the whole pipeline in seconds: for tests.
+    "debug": {
+        "model": {"d": 8, "hyper_hidden": 32, "hyper_layers": 2, "n_basis": 8, "embed_dim": 16, "rnn_hidden": 32},
+        "train": {"batch_size": 32, "episodes": 640, "log_every": 5, "checkpoint_every": 10},
+        "eval": {"reference_episodes": 500},
+    },
+}
+
+
+def _coerce(key: str, value: Any, typ: type) -> Any:
+    """Check a TOML value against the field type; ints are accepted for floats."""
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if typ is bool and isinstance(value, bool):
+        return value
+    if typ in (int, str) and isinstance(value, typ) and not isinstance(value, bool):
+        return value
+    if typ is float and isinstance(value, float):
+        return value
+    raise ConfigError(f"{key}: expected {typ.__name__}, got {type(value).__name__} {value!r}")
+
+
+def _field_types(cls: type) -> dict[str, type]:
+    return {f.name: {"int": int, "float": float, "str": str, "bool": bool}[f.type] for f in fields(cls)}
+
+
+def from_dict(data: dict[str, Any], base: Config | None = None, source: str = "config") -> Config:
+    """Overlay `{section: {key: value}}` on `base`, refusing unknown sections and keys by name."""
+    cfg = base or Config()
+    for section, values in data.items():
+        if section not in SECTIONS:
+            raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table")
+        types = _field_types(SECTIONS[section])
+        changes = {}
+        for key, value in values.items():
+            if key not in types:
+                raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(types)})")
+            changes[key] = _coerce(f"{source}: {section}.{key}", value, types[key])
+        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
+    return cfg
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+    return from_dict(PRESETS[name], source=f"preset {name}")
+
+
+def load_toml(path: str | Path, base: Config | None = None) -> Config:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    return from_dict(data, base, source=str(p))
+
+
+def parse_set(items: list[str], base: Config) -> Config:
+    """Apply `--set section.key=value` overrides; the value is read as TOML, or as a bare string."""
+    data: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        data.setdefault(section, {})[name] = value
+    return from_dict(data, base, source="--set")
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    return dataclasses.asdict(cfg)
+
+
+def to_toml(cfg: Config) -> str:
+    lines = []
+    for section, values in to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            if isinstance(value, bool):
+                text = "true" if value else "false"
+            elif isinstance(value, str):
+                text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            else:
+                text = repr(value)
+            lines.append(f"{key} = {text}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def describe() -> list[tuple[str, Any, str]]:
+    """(section.key, default, help) for every field: the source of `--help` and docs/config.md."""
+    import ast
+    import inspect
+
+    rows = []
+    for section, cls in SECTIONS.items():
+        tree = ast.parse(inspect.getsource(cls))
+        body = tree.body[0].body  # type: ignore[attr-defined]
+        helps = {}
+        for a, b in zip(body, body[1:], strict=False):
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                helps[a.target.id] = b.value.value  # type: ignore[union-attr]
+        for f in fields(cls):
+            rows.append((f"{section}.{f.name}", f.default, helps.get(f.name, "")))
+    return rows

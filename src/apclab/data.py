@@ -1,0 +1,234 @@
+"""Random-trajectory datasets: collection from rooms, worlds and Gymnasium envs; the `*.npz` file format.
+
+File format (DESIGN.md): `obs` (N, T+1, D), `actions` (N, T) int64, `labels` (N,) int64, `label_names` (n,),
+`meta` (JSON string). apclab adds `future_obs` (N, T, D) and `future_actions` (N, T): the same walk continued
+for T more steps (for `future_next_state_accuracy`), and for gridworlds `positions` (N, T+1, 2) and
+`slots` (N, T+1).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import apclab
+from apclab.envs.gridworld import Layout, obs_spec, observe, random_walks
+from apclab.envs.layouts import Room, World, rooms_to_text
+from apclab.errors import ApclabError
+
+
+class DatasetError(ApclabError):
+    """A dataset file that is missing, unreadable or of the wrong shape."""
+
+
+@dataclass
+class Dataset:
+    obs: np.ndarray  # (N, T+1, D)
+    actions: np.ndarray  # (N, T) int64
+    labels: np.ndarray  # (N,) int64
+    label_names: list[str]
+    meta: dict[str, Any]
+    future_obs: np.ndarray | None = None  # (N, T, D): observations after s_T
+    future_actions: np.ndarray | None = None  # (N, T)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # positions, slots
+
+    @property
+    def n_episodes(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def tau(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.obs.shape[2]
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.meta["n_actions"])
+
+    @property
+    def spec(self) -> list[dict]:
+        return self.meta["obs_spec"]
+
+    def subset(self, idx: np.ndarray) -> Dataset:
+        opt = {k: (None if v is None else v[idx]) for k, v in (("future_obs", self.future_obs),
+                                                             ("future_actions", self.future_actions))}
+        return Dataset(self.obs[idx], self.actions[idx], self.labels[idx], self.label_names, self.meta,
+                       extra={k: v[idx] for k, v in self.extra.items()}, **opt)
+
+
+def _balanced_labels(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    return rng.permutation(np.arange(n) % k)
+
+
+def _walks(layout: Layout, rng: np.random.Generator, slot: np.ndarray, length: int, obs: str, patch: int):
+    pos = layout.random_starts(rng, slot)
+    actions = rng.integers(0, 4, size=(len(slot), 2 * length))  # the walk and its continuation
+    slots, positions = random_walks(layout, slot, pos, actions)
+    o = np.stack([observe(layout, slots[:, t], positions[:, t], obs, patch) for t in range(2 * length + 1)], 1)
+    return o, actions, slots, positions
+
+
+def collect_rooms(
+    rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3
+) -> Dataset:
+    """`episodes` random walks of `length` steps, an equal share in each room (labels = room index)."""
+    _check_counts(episodes, length)
+    layout = Layout.from_rooms(rooms)
+    rng = np.random.default_rng(seed)
+    labels = _balanced_labels(rng, episodes, len(rooms))
+    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch)
+    meta = {
+        "generator": "rooms", "rooms": rooms_to_text({r.name: r for r in rooms}), "obs_mode": obs,
+        "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
+        "apclab_version": apclab.__version__,
+    }
+    return Dataset(o[:, : length + 1], actions[:, :length], labels.astype(np.int64), [r.name for r in rooms],
+                   meta, o[:, length + 1 :], actions[:, length:],
+                   {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
+
+
+def collect_world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "position",
+                  patch: int = 3) -> Dataset:
+    """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room."""
+    _check_counts(episodes, length)
+    layout = Layout.from_world(world)
+    rng = np.random.default_rng(seed)
+    slot0 = _balanced_labels(rng, episodes, layout.n_slots)
+    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch)
+    meta = {
+        "generator": "world", "rooms": rooms_to_text(world.rooms), "world": world.to_text(), "obs_mode": obs,
+        "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
+        "apclab_version": apclab.__version__,
+    }
+    return Dataset(o[:, : length + 1], actions[:, :length], layout.slot_room[slot0], list(layout.room_names),
+                   meta, o[:, length + 1 :], actions[:, length:],
+                   {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
+
+
+def _check_counts(episodes: int, length: int) -> None:
+    if episodes < 1:
+        raise ApclabError(f"--episodes: must be >= 1, got {episodes}")
+    if length < 1:
+        raise ApclabError(f"--length: must be >= 1, got {length}")
+
+
+def dataset_hash(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def atomic_write(path: str | Path, write) -> None:
+    """Call `write(tmp_path)`, fsync, then rename over `path`: a crash leaves the old file or none."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise ApclabError(f"{path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def save(ds: Dataset, path: str | Path) -> None:
+    arrays = {"obs": ds.obs, "actions": ds.actions.astype(np.int64), "labels": ds.labels.astype(np.int64),
+              "label_names": np.array(ds.label_names, dtype=str), "meta": np.array(json.dumps(ds.meta))}
+    if ds.future_obs is not None:
+        arrays["future_obs"] = ds.future_obs
+        arrays["future_actions"] = ds.future_actions.astype(np.int64)
+    arrays.update(ds.extra)
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    atomic_write(path, write)
+
+
+REQUIRED = ("obs", "actions", "labels", "label_names", "meta")
+
+
+def load(path: str | Path) -> Dataset:
+    """Read and validate a dataset; every fault names the file and the array."""
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"{p}: no such file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise DatasetError(f"{p}: not a readable .npz dataset ({e})") from None
+    except ValueError as e:  # object arrays need pickle, which is refused
+        raise DatasetError(f"{p}: refused: {e}") from None
+    for k in REQUIRED:
+        if k not in arrays:
+            raise DatasetError(f"{p}: missing array {k!r} (a dataset has {', '.join(REQUIRED)})")
+    obs, actions, labels = arrays["obs"], arrays["actions"], arrays["labels"]
+    if obs.ndim < 3:
+        raise DatasetError(f"{p}: obs has shape {obs.shape}, expected (N, T+1, D)")
+    if obs.ndim > 3:
+        obs = obs.reshape(obs.shape[0], obs.shape[1], -1)
+    if not (np.issubdtype(obs.dtype, np.number) or obs.dtype == bool):
+        raise DatasetError(f"{p}: obs has dtype {obs.dtype}, expected a numeric type")
+    n, t1 = obs.shape[:2]
+    if t1 < 2:
+        raise DatasetError(f"{p}: obs has {t1} steps per episode, need at least 2 (T >= 1)")
+    if actions.shape != (n, t1 - 1):
+        raise DatasetError(f"{p}: actions has shape {actions.shape}, expected {(n, t1 - 1)} for obs {obs.shape}")
+    if not np.issubdtype(actions.dtype, np.integer):
+        raise DatasetError(f"{p}: actions has dtype {actions.dtype}, expected int64")
+    if labels.shape != (n,):
+        raise DatasetError(f"{p}: labels has shape {labels.shape}, expected ({n},)")
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise DatasetError(f"{p}: labels has dtype {labels.dtype}, expected int64")
+    names = [str(x) for x in arrays["label_names"].reshape(-1)]
+    if labels.size and (labels.min() < 0 or labels.max() >= len(names)):
+        raise DatasetError(f"{p}: labels must lie in [0, {len(names)}) (label_names has {len(names)}), "
+                           f"got range [{labels.min()}, {labels.max()}]")
+    try:
+        meta = json.loads(str(arrays["meta"]))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{p}: meta is not a JSON string ({e})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{p}: meta must be a JSON object")
+    n_actions = int(meta.get("n_actions", int(actions.max()) + 1 if actions.size else 1))
+    if actions.size and (actions.min() < 0 or actions.max() >= n_actions):
+        raise DatasetError(f"{p}: actions must lie in [0, {n_actions}), got [{actions.min()}, {actions.max()}]")
+    meta.setdefault("n_actions", n_actions)
+    meta.setdefault("obs_spec", [{"name": "obs", "kind": "real", "size": int(obs.shape[2])}])
+    if sum(s["size"] for s in meta["obs_spec"]) != obs.shape[2]:
+        raise DatasetError(f"{p}: meta.obs_spec sizes add up to {sum(s['size'] for s in meta['obs_spec'])}, "
+                           f"obs has {obs.shape[2]} values per step")
+    future_obs = arrays.get("future_obs")
+    future_actions = arrays.get("future_actions")
+    if (future_obs is None) != (future_actions is None):
+        raise DatasetError(f"{p}: future_obs and future_actions come together; only one is present")
+    if future_obs is not None:
+        future_obs = future_obs.reshape(future_obs.shape[0], future_obs.shape[1], -1) if future_obs.ndim > 3 \
+            else future_obs
+        if future_obs.shape[0] != n or future_obs.shape[2:] != obs.shape[2:] or future_obs.ndim != 3:
+            raise DatasetError(f"{p}: future_obs has shape {future_obs.shape}, expected ({n}, T', {obs.shape[2]})")
+        if future_actions.shape != future_obs.shape[:2]:
+            raise DatasetError(f"{p}: future_actions has shape {future_actions.shape}, "
+                               f"expected {future_obs.shape[:2]}")
+    extra = {k: arrays[k] for k in ("positions", "slots") if k in arrays}
+    return Dataset(obs, actions.astype(np.int64), labels.astype(np.int64), names, meta, future_obs,
+                   None if future_actions is None else future_actions.astype(np.int64), extra)

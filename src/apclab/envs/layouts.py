@@ -1,0 +1,216 @@
+"""Rooms and worlds: the `*.rooms` and `*.world` text formats (DESIGN.md), parsed with one error per fault.
+
+A room is a boolean grid `free[r, c]` (`.` free, `#` wall). A world places rooms of one size on a grid of
+slots; adjacent rooms are joined by a door in the middle of their shared edge.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from apclab.errors import ApclabError, where
+
+BUILTIN_ROOMS = "builtin.rooms"
+BUILTIN_WORLD = "builtin.world"
+INFERENCE_ROOMS = ("kitchen", "bedroom", "bathroom", "study", "hall")  # five 5x5 rooms (Fig. 2A, 9)
+HALLWAYS = ("hall-v", "hall-h")  # Fig. 5, zero-shot transfer
+SMALL_ROOMS = ("ring", "cross")  # two 3x3 types composed into worlds (Fig. 11)
+
+
+class LayoutError(ApclabError):
+    """A malformed rooms or world file."""
+
+
+@dataclass(frozen=True)
+class Room:
+    """One room: `free` is (H, W) bool, True where the agent may stand."""
+
+    name: str
+    free: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape  # type: ignore[return-value]
+
+    def to_text(self) -> str:
+        rows = ("".join("." if f else "#" for f in row) for row in self.free)
+        return f"[{self.name}]\n" + "\n".join(rows) + "\n"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Room) and self.name == other.name and np.array_equal(self.free, other.free)
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.free.tobytes(), self.free.shape))
+
+
+def _connected(free: np.ndarray) -> bool:
+    """True when the free cells are one 4-connected component."""
+    cells = list(zip(*np.nonzero(free), strict=True))
+    seen = {cells[0]}
+    todo = deque([cells[0]])
+    while todo:
+        r, c = todo.popleft()
+        for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+            if 0 <= nr < free.shape[0] and 0 <= nc < free.shape[1] and free[nr, nc] and (nr, nc) not in seen:
+                seen.add((nr, nc))
+                todo.append((nr, nc))
+    return len(seen) == len(cells)
+
+
+def parse_rooms(text: str, source: str = "<rooms>") -> dict[str, Room]:
+    """Parse a rooms file. Returns rooms in file order; raises LayoutError naming `source:line`."""
+    rooms: dict[str, Room] = {}
+    name: str | None = None
+    name_line = 0
+    rows: list[str] = []
+
+    def finish() -> None:
+        if name is None:
+            return
+        if not rows:
+            raise LayoutError(f"{where(source, name_line)}: room [{name}] has no rows")
+        free = np.array([[ch == "." for ch in row] for row in rows], dtype=bool)
+        if not free.any():
+            raise LayoutError(f"{where(source, name_line)}: room [{name}] has no free cell")
+        if not _connected(free):
+            raise LayoutError(f"{where(source, name_line)}: room [{name}] has free cells that are not 4-connected")
+        rooms[name] = Room(name, free)
+
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith(";"):
+            continue
+        if line.startswith("["):
+            finish()
+            if not line.endswith("]") or len(line) < 3:
+                raise LayoutError(f"{where(source, lineno)}: bad room header {line!r}, expected [name]")
+            name = line[1:-1].strip()
+            if not name or any(ch.isspace() for ch in name) or name == "-":
+                raise LayoutError(f"{where(source, lineno)}: bad room name {name!r} (no spaces, not '-')")
+            if name in rooms:
+                raise LayoutError(f"{where(source, lineno)}: duplicate room name [{name}]")
+            name_line, rows = lineno, []
+            continue
+        if name is None:
+            raise LayoutError(f"{where(source, lineno)}: row before any [name] header")
+        bad = sorted(set(line) - {".", "#"})
+        if bad:
+            raise LayoutError(
+                f"{where(source, lineno)}: unknown character {bad[0]!r} in room [{name}] (use '.' free, '#' wall)"
+            )
+        if rows and len(line) != len(rows[0]):
+            raise LayoutError(f"{where(source, lineno)}: row has {len(line)} cells, expected {len(rows[0])}")
+        rows.append(line)
+    finish()
+    if not rooms:
+        raise LayoutError(f"{source}: no rooms in file")
+    return rooms
+
+
+def rooms_to_text(rooms: dict[str, Room]) -> str:
+    return "\n".join(room.to_text() for room in rooms.values())
+
+
+@dataclass(frozen=True)
+class World:
+    """Rooms placed on a grid of slots; `slots[i][j]` is a room name or None."""
+
+    slots: tuple[tuple[str | None, ...], ...]
+    rooms: dict[str, Room]
+
+    @property
+    def room_shape(self) -> tuple[int, int]:
+        return next(iter(self.rooms.values())).shape
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        return len(self.slots), len(self.slots[0])
+
+    def to_text(self) -> str:
+        return "\n".join(" ".join(s or "-" for s in row) for row in self.slots) + "\n"
+
+
+def parse_world(text: str, rooms: dict[str, Room], source: str = "<world>") -> World:
+    """Parse a world file against `rooms`; checks sizes and that every pair of neighbours has a door."""
+    rows: list[tuple[str | None, ...]] = []
+    lines: list[int] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith(";"):
+            continue
+        names = line.split()
+        for n in names:
+            if n != "-" and n not in rooms:
+                known = ", ".join(rooms)
+                raise LayoutError(f"{where(source, lineno)}: unknown room {n!r} (rooms file has: {known})")
+        if rows and len(names) != len(rows[0]):
+            raise LayoutError(f"{where(source, lineno)}: row has {len(names)} slots, expected {len(rows[0])}")
+        rows.append(tuple(None if n == "-" else n for n in names))
+        lines.append(lineno)
+    if not rows:
+        raise LayoutError(f"{source}: no rows in world file")
+    used = [(r, c, n) for r, row in enumerate(rows) for c, n in enumerate(row) if n is not None]
+    if not used:
+        raise LayoutError(f"{source}: world has no room, only empty slots")
+    shape = rooms[used[0][2]].shape
+    for r, _c, n in used:
+        if rooms[n].shape != shape:
+            raise LayoutError(
+                f"{where(source, lines[r])}: room {n!r} is {rooms[n].shape[0]}x{rooms[n].shape[1]}, "
+                f"other rooms in this world are {shape[0]}x{shape[1]}"
+            )
+    h, w = shape
+    for r, c, n in used:
+        right = rows[r][c + 1] if c + 1 < len(rows[r]) else None
+        if right is not None and not (rooms[n].free[h // 2, w - 1] and rooms[right].free[h // 2, 0]):
+            raise LayoutError(
+                f"{where(source, lines[r])}: no door possible between {n!r} and {right!r}: "
+                f"the middle cells of their shared edge (row {h // 2}) must both be free"
+            )
+        below = rows[r + 1][c] if r + 1 < len(rows) else None
+        if below is not None and not (rooms[n].free[h - 1, w // 2] and rooms[below].free[0, w // 2]):
+            raise LayoutError(
+                f"{where(source, lines[r + 1])}: no door possible between {n!r} and {below!r}: "
+                f"the middle cells of their shared edge (column {w // 2}) must both be free"
+            )
+    return World(tuple(rows), {n: rooms[n] for n in dict.fromkeys(n for _, _, n in used)})
+
+
+def _read(path: str | Path) -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise ApclabError(f"{p}: no such file")
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise LayoutError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
+def load_rooms(path: str | Path | None = None) -> dict[str, Room]:
+    """Rooms from a file, or the built-in rooms when `path` is None."""
+    if path is None:
+        text = resources.files("apclab.assets").joinpath(BUILTIN_ROOMS).read_text(encoding="utf-8")
+        return parse_rooms(text, f"<builtin>/{BUILTIN_ROOMS}")
+    return parse_rooms(_read(path), str(path))
+
+
+def load_world(path: str | Path | None, rooms: dict[str, Room]) -> World:
+    if path is None:
+        text = resources.files("apclab.assets").joinpath(BUILTIN_WORLD).read_text(encoding="utf-8")
+        return parse_world(text, rooms, f"<builtin>/{BUILTIN_WORLD}")
+    return parse_world(_read(path), rooms, str(path))
+
+
+def select_rooms(rooms: dict[str, Room], names: list[str] | tuple[str, ...] | None, source: str) -> list[Room]:
+    """The named rooms (all when `names` is empty), in the order given."""
+    if not names:
+        return list(rooms.values())
+    for n in names:
+        if n not in rooms:
+            raise ApclabError(f"{source}: no room named {n!r} (has: {', '.join(rooms)})")
+    return [rooms[n] for n in names]

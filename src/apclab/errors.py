@@ -1,0 +1,10 @@
+"""The one error type users see: a message naming the file, line or field that is wrong."""
+
+
+class ApclabError(Exception):
+    """A bad input or a refused operation. The CLI prints `apclab: error: <message>` and exits 2."""
+
+
+def where(path: object, line: int | None = None) -> str:
+    """`file:line` prefix for messages about a file."""
+    return f"{path}:{line}" if line is not None else f"{path}"

@@ -1,0 +1,197 @@
+"""Learning (eq. 3-4): infer s2 for a minibatch of episodes, freeze it, and train the hypernet and the
+transition weights on the episodes' prediction errors with Adam.
+
+    L_theta = sum_t ||s_hat_{t+1} - s_{t+1}||^2                                         (eq. 3)
+
+The minibatch of update `k` is drawn by `np.random.default_rng([seed, k])`, so a run resumed from the
+checkpoint of update k draws exactly what the uninterrupted run would have drawn: resuming loses nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import apclab
+from apclab.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_optimizer,
+    load_weights,
+    read_state,
+    save_checkpoint,
+)
+from apclab.config import Config, from_dict, to_dict, to_toml
+from apclab.data import Dataset
+from apclab.errors import ApclabError
+from apclab.inference import infer
+from apclab.models.apc import APC
+
+
+def to_tensors(ds: Dataset, idx: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    obs = ds.obs if idx is None else ds.obs[idx]
+    act = ds.actions if idx is None else ds.actions[idx]
+    return torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(act, dtype=torch.int64)
+
+
+def batch_indices(seed: int, step: int, n: int, batch: int) -> np.ndarray:
+    """Episodes of update `step`: a pure function of (seed, step)."""
+    return np.random.default_rng([seed, step]).choice(n, size=batch, replace=batch > n)
+
+
+def learning_loss(model: APC, s2: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Eq. 3 with s2 frozen, averaged over the episodes of the batch."""
+    pred, _ = model.predict(s2.detach(), obs[:, :-1], actions)
+    return ((pred - obs[:, 1:]) ** 2).sum(-1).sum(-1).mean()
+
+
+def train_step(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor):
+    """One update: inference over the tau transitions (eq. 1-2), then learning (eq. 3-4). Returns the loss."""
+    s2 = infer(model, obs, actions, cfg.inference)
+    loss = learning_loss(model, s2, obs, actions)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss.detach(), s2
+
+
+def build(cfg: Config, obs_dim: int, n_actions: int) -> tuple[APC, torch.optim.Optimizer]:
+    torch.manual_seed(cfg.train.seed)
+    model = APC(cfg.model, obs_dim, n_actions)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    return model, opt
+
+
+class MetricsLog:
+    """JSON lines on disk (the source of truth), TensorBoard optional; keys namespaced (`train/loss`)."""
+
+    def __init__(self, path: Path, tensorboard: bool, resume_step: int):
+        self.path = path
+        if path.exists():  # drop lines past the checkpoint we resume from: no step logged twice
+            keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= resume_step]
+            path.write_text("".join(ln + "\n" for ln in keep))
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(path.parent / "tensorboard"), purge_step=resume_step + 1)
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step, **values}) + "\n")
+        if self._tb is not None:
+            for k, v in values.items():
+                self._tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+@dataclass
+class TrainResult:
+    model: APC
+    step: int
+    final_loss: float
+    first_loss: float
+    seconds: float
+
+
+def _run_state(cfg: Config, ds: Dataset, data_hash: str, data_path: str) -> dict:
+    return {"config": to_dict(cfg), "dataset_hash": data_hash, "dataset_path": data_path,
+            "obs_dim": ds.obs_dim, "n_actions": ds.n_actions, "tau": ds.tau, "label_names": ds.label_names}
+
+
+def train(
+    ds: Dataset,
+    cfg: Config,
+    run_dir: str | Path,
+    *,
+    data_hash: str = "",
+    data_path: str = "",
+    resume: bool = False,
+    progress: Callable[[int, int, dict], None] | None = None,
+    stop_after: int | None = None,
+) -> TrainResult:
+    """Train on `ds` into `run_dir`; `progress(step, total, values)` is called after every update."""
+    run_dir = Path(run_dir)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is not None and not resume:
+        raise ApclabError(f"{run_dir}: already holds a run (checkpoint {ckpt.name}); pass --resume to continue "
+                          f"it or choose another --out")
+    model, opt = build(cfg, ds.obs_dim, ds.n_actions)
+    start = 0
+    if ckpt is not None:
+        state = read_state(ckpt)
+        saved = from_dict(state["config"], source=str(ckpt / "state.json"))
+        if saved != cfg:
+            raise CheckpointError(f"{ckpt / 'state.json'}: the run was made with another config; resume with the "
+                                  f"same config (see {run_dir / 'config.toml'})")
+        if state.get("dataset_hash") and data_hash and state["dataset_hash"] != data_hash:
+            raise CheckpointError(f"{ckpt / 'state.json'}: the run was trained on another dataset "
+                                  f"(hash {state['dataset_hash'][:12]}, given {data_hash[:12]})")
+        load_weights(ckpt, model)
+        load_optimizer(ckpt, model, opt, state)
+        start = int(state["step"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(to_toml(cfg))
+    run_state = _run_state(cfg, ds, data_hash, data_path)
+    (run_dir / "run.json").write_text(json.dumps({**run_state, "apclab_version": apclab.__version__}, indent=1))
+    log = MetricsLog(run_dir / "metrics.jsonl", cfg.train.tensorboard, start)
+    total = cfg.train.updates
+    end = total if stop_after is None else min(total, start + stop_after)
+    b = cfg.train.batch_size
+    t0 = time.perf_counter()
+    tick, first_loss, loss_sum, n_sum = t0, float("nan"), 0.0, 0
+    loss = torch.tensor(float("nan"))
+    try:
+        for step in range(start, end):
+            obs, actions = to_tensors(ds, batch_indices(cfg.train.seed, step, ds.n_episodes, b))
+            loss, _ = train_step(model, opt, cfg, obs, actions)
+            value = float(loss) / ds.tau  # per transition
+            if not np.isfinite(value):
+                raise ApclabError(f"train: loss became {value} at update {step + 1}; stopped, last good "
+                                  f"checkpoint kept in {run_dir / 'checkpoints'}")
+            if step == start:
+                first_loss = value
+            loss_sum, n_sum = loss_sum + value, n_sum + 1
+            done = step + 1
+            if done % cfg.train.log_every == 0 or done == end:
+                now = time.perf_counter()
+                eps = n_sum * b / max(now - tick, 1e-9)
+                log.log(done, {"episodes": done * b, "train/loss": loss_sum / n_sum, "train/episodes_per_s": eps})
+                tick, loss_sum, n_sum = now, 0.0, 0
+            if done % cfg.train.checkpoint_every == 0 or done == end:
+                save_checkpoint(run_dir, done, model, opt, {**run_state, "episodes": done * b})
+            if progress is not None:
+                progress(done, total, {"loss": value})
+    finally:
+        log.close()
+    return TrainResult(model, end, float(loss) / ds.tau, first_loss, time.perf_counter() - t0)
+
+
+def load_run(run_dir: str | Path) -> tuple[APC, Config, dict]:
+    """The model of a run's latest checkpoint, its config and its recorded state."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ApclabError(f"{run_dir}: no such run directory")
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise CheckpointError(f"{run_dir}: no checkpoint (checkpoints/step-*/) in this run directory")
+    state = read_state(ckpt)
+    try:
+        cfg = from_dict(state["config"], source=str(ckpt / "state.json"))
+        model = APC(cfg.model, int(state["obs_dim"]), int(state["n_actions"]))
+    except KeyError as e:
+        raise CheckpointError(f"{ckpt / 'state.json'}: missing field {e}") from None
+    load_weights(ckpt, model)
+    model.eval()
+    return model, cfg, state
