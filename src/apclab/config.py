@@ -153,7 +153,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # Runs the whole pipeline in seconds: for tests.
     "debug": {
         "model": {"d": 8, "hyper_hidden": 32, "hyper_layers": 2, "n_basis": 8, "embed_dim": 16, "rnn_hidden": 32},
-        "train": {"batch_size": 32, "episodes": 640, "log_every": 5, "checkpoint_every": 10},
+        "train": {"batch_size": 32, "episodes": 3200, "lr": 0.003, "log_every": 10, "checkpoint_every": 25},
         "eval": {"reference_episodes": 500},
     },
 }

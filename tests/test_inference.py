@@ -1,0 +1,80 @@
+"""Inference of s2 (eq. 1-2): batched equals one episode at a time, the online API equals both,
+the model stays frozen, and Adam's first step has its closed form."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from apclab.config import preset
+from apclab.data import collect_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.inference import OnlineInference, infer
+from apclab.models.apc import APC
+from apclab.training import to_tensors
+
+
+def _setup(variant: str, window: str = "current", steps: int = 1, episodes: int = 12, tau: int = 6):
+    cfg = preset("debug")
+    cfg = replace(cfg, model=replace(cfg.model, variant=variant),
+                  inference=replace(cfg.inference, window=window, steps_per_transition=steps))
+    ds = collect_rooms(select_rooms(load_rooms(), INFERENCE_ROOMS, "t"), episodes, tau, seed=3)
+    torch.manual_seed(0)
+    model = APC(cfg.model, ds.obs_dim, 4)
+    return cfg, ds, model
+
+
+@pytest.mark.parametrize("variant", ["basis", "rnn"])
+@pytest.mark.parametrize("window,steps", [("current", 1), ("seen", 2)])
+def test_batched_equals_one_episode_at_a_time(variant, window, steps):
+    cfg, ds, model = _setup(variant, window, steps)
+    obs, act = to_tensors(ds)
+    batched = infer(model, obs, act, cfg.inference, trajectory=True)
+    for i in range(ds.n_episodes):
+        alone = infer(model, obs[i : i + 1], act[i : i + 1], cfg.inference, trajectory=True)
+        assert torch.allclose(batched[i : i + 1], alone, atol=1e-6, rtol=0), i
+    assert batched[:, -1].abs().max() > 0.05  # s2 moved away from its prior
+
+
+@pytest.mark.parametrize("variant", ["basis", "rnn"])
+def test_online_api_equals_batched(variant):
+    cfg, ds, model = _setup(variant)
+    obs, act = to_tensors(ds)
+    batched = infer(model, obs, act, cfg.inference)
+    online = OnlineInference(model, cfg.inference)
+    for t in range(ds.tau):
+        s2 = online.observe(ds.obs[0, t], int(ds.actions[0, t]), ds.obs[0, t + 1])
+    np.testing.assert_allclose(s2, batched[0].numpy(), atol=1e-6)
+    online.reset()
+    assert np.all(online.s2 == 0)
+
+
+def test_inference_leaves_model_untouched():
+    cfg, ds, model = _setup("basis")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    infer(model, *to_tensors(ds), cfg.inference)
+    for k, v in model.state_dict().items():
+        assert torch.equal(before[k], v), k
+    assert all(p.grad is None for p in model.parameters())
+
+
+def test_first_adam_step_moves_each_coordinate_by_eta():
+    # Adam's first step is -eta * g / (|g| + eps'): every coordinate with a non-zero gradient moves by eta.
+    cfg, ds, model = _setup("basis")
+    obs, act = to_tensors(ds)
+    path = infer(model, obs[:, :2], act[:, :1], cfg.inference, trajectory=True)
+    moved = path[:, 1].abs()
+    big = moved > 1e-3
+    assert big.float().mean() > 0.9
+    torch.testing.assert_close(moved[big], torch.full_like(moved[big], cfg.inference.eta), atol=1e-5, rtol=0)
+
+
+def test_prior_pulls_s2_to_zero_without_prediction_error():
+    # A zero transition matrix predicts 0 whatever s2 is, so the error term has no gradient in s2 and
+    # only lam ||s2||^2 acts: s2 stays exactly at its prior 0.
+    cfg, ds, model = _setup("basis")
+    with torch.no_grad():
+        model.transition.M.zero_()
+    s2 = infer(model, *to_tensors(ds), cfg.inference)
+    assert torch.equal(s2, torch.zeros_like(s2))
