@@ -134,11 +134,6 @@ def test_collect_rooms_of_different_sizes(capsys, tmp_path):
     assert listing(tmp_path) == ["mixed.rooms"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="src gap: Layout.from_rooms's size error ('rooms collected together must have one size, got "
-    "[(1, 2), (1, 3)]') names neither the rooms file nor the rooms (DESIGN: errors name the file, line or field)",
-)
 def test_collect_rooms_of_different_sizes_names_file(capsys, tmp_path):
     rooms = tmp_path / "mixed.rooms"
     rooms.write_text("[a]\n..\n[b]\n...\n", encoding="utf-8")
@@ -185,12 +180,6 @@ def test_train_dataset_not_npz(capsys, tmp_path):
     assert listing(tmp_path) == ["bad.npz"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="src bug: data.load on a .npy file raises TypeError (np.load returns an ndarray, not a context manager): "
-    "the CLI prints a traceback",
-)
 def test_train_dataset_is_npy(capsys, tmp_path):
     import numpy as np
 

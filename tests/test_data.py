@@ -202,11 +202,6 @@ def test_load_corrupt_zip(tmp_path):
     assert "not a readable .npz dataset" in _refused(p)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="src bug: data.load reports a non-zip text file as 'refused: This file contains pickled (object) data' "
-    "(numpy's ValueError for a non-npy/npz file is taken for an object array)",
-)
 def test_load_text_file_is_not_a_zip(tmp_path):
     p = tmp_path / "notes.npz"
     p.write_text("hello, I am not a dataset\n")
@@ -215,11 +210,6 @@ def test_load_text_file_is_not_a_zip(tmp_path):
     assert "pickled" not in msg
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="src bug: data.load on a .npy file (np.load returns an ndarray) raises TypeError from `with np.load(...)`",
-)
 def test_load_npy_file_refused(tmp_path):
     p = tmp_path / "array.npy"
     np.save(p, np.zeros((2, 3)))
@@ -296,12 +286,6 @@ def test_load_meta_not_an_object(tmp_path, base):
     assert _refused(p) == f"{p}: meta must be a JSON object"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="src bug: data.load does int(meta['n_actions']) unguarded (data.py:212); a non-integer value escapes "
-    "as ValueError instead of a DatasetError naming the file and meta.n_actions",
-)
 def test_load_meta_n_actions_not_an_integer(tmp_path, base):
     meta = json.loads(str(base["meta"]))
     meta["n_actions"] = "four"

@@ -61,11 +61,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
         ds = data.collect_world(load_world(args.world, rooms), args.episodes, args.length, args.seed,
                                 args.obs, args.patch)
     else:
-        rooms = select_rooms(load_rooms(args.rooms), args.room, args.rooms or "<builtin rooms>")
-        if not args.room and not args.rooms:
-            from apclab.envs.layouts import INFERENCE_ROOMS
+        from apclab.envs.layouts import INFERENCE_ROOMS
 
-            rooms = select_rooms(load_rooms(None), list(INFERENCE_ROOMS), "<builtin rooms>")
+        source = args.rooms or "<builtin rooms>"
+        names = args.room or (None if args.rooms else list(INFERENCE_ROOMS))
+        rooms = select_rooms(load_rooms(args.rooms), names, source)
+        sizes = {r.shape for r in rooms}
+        if len(sizes) > 1:
+            listing = ", ".join(f"[{r.name}] {r.shape[0]}x{r.shape[1]}" for r in rooms)
+            raise ApclabError(f"{source}: rooms collected together must have one size, got {listing}; "
+                              f"choose rooms of one size with --room")
         ds = data.collect_rooms(rooms, args.episodes, args.length, args.seed, args.obs, args.patch)
     data.save(ds, out)
     dt = time.perf_counter() - t0

@@ -171,6 +171,9 @@ def load(path: str | Path) -> Dataset:
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"{p}: no such file")
+    with open(p, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":
+            raise DatasetError(f"{p}: not a readable .npz dataset (not a zip archive)")
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -209,7 +212,9 @@ def load(path: str | Path) -> Dataset:
         raise DatasetError(f"{p}: meta is not a JSON string ({e})") from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{p}: meta must be a JSON object")
-    n_actions = int(meta.get("n_actions", int(actions.max()) + 1 if actions.size else 1))
+    n_actions = meta.get("n_actions", int(actions.max()) + 1 if actions.size else 1)
+    if not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1:
+        raise DatasetError(f"{p}: meta.n_actions must be a positive integer, got {n_actions!r}")
     if actions.size and (actions.min() < 0 or actions.max() >= n_actions):
         raise DatasetError(f"{p}: actions must lie in [0, {n_actions}), got [{actions.min()}, {actions.max()}]")
     meta.setdefault("n_actions", n_actions)
