@@ -5,6 +5,12 @@ a higher-level abstract state `s2` generates, through a hypernetwork, the lower-
 function, and is itself inferred from the prediction errors of that function.
 """
 
+import os
+
+# Before torch loads libgomp: idle OpenMP threads sleep instead of spinning. With spinning, two torch processes
+# on a 2-core machine (a test runner beside a training run) were measured 40x slower (docs/performance.md).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"
 
 from apclab.errors import ApclabError  # noqa: E402

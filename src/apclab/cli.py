@@ -143,6 +143,38 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from apclab import experiments
+    from apclab.config import parse_set, preset
+
+    if args.list or not args.name:
+        for name, (_, what) in experiments.EXPERIMENTS.items():
+            print(f"{name:24s} {what}")
+        return 0
+    if not args.out:
+        raise ApclabError("experiment: --out DIR is required")
+    sets = args.set or []
+    exp = [s for s in sets if s.startswith("exp.")]
+    cfg = parse_set([s for s in sets if not s.startswith("exp.")], preset(args.preset))
+    overrides = {}
+    for item in exp:
+        key, sep, raw = item[4:].partition("=")
+        if not sep:
+            raise ApclabError(f"--set {item!r}: expected exp.key=value")
+        import tomllib
+
+        try:
+            overrides[key.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            overrides[key.strip()] = raw.strip()
+    t0 = time.perf_counter()
+    metrics = experiments.run_experiment(args.name, Path(args.out), cfg, args.preset, overrides,
+                                         progress=_bar("upd"), log=lambda s: print(s, file=sys.stderr))
+    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, list)}, indent=1))
+    print(f"wrote {args.out}/metrics.json, summary.md and figures in {time.perf_counter() - t0:.0f}s")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from apclab.demo import run_demo
 
@@ -197,6 +229,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, help="shortcut for --set train.seed=S")
     t.add_argument("--nproc", type=int, default=1, help="processes (torch.distributed; not built yet: 1)")
     t.set_defaults(func=cmd_train)
+
+    x = sub.add_parser("experiment", help="run one paper experiment (--list names them)",
+                       description="Run one paper result: writes DIR/metrics.json, its PNG figures and "
+                       "DIR/summary.md. --set section.key=value changes the model config; --set exp.key=value "
+                       "an experiment parameter (tau, episodes...).")
+    x.add_argument("name", nargs="?", help="experiment name")
+    x.add_argument("--list", action="store_true", help="list the experiments")
+    x.add_argument("--out", help="output directory")
+    x.add_argument("--preset", default="small", choices=sorted(PRESETS),
+                   help="model preset (default: small; paper = one inference step per transition)")
+    x.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key or exp.PARAM")
+    x.set_defaults(func=cmd_experiment)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",
                        description="Infers s2 for every episode and reports room_accuracy (5-NN on the training "

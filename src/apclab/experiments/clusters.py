@@ -1,0 +1,41 @@
+"""`clusters` (paper Fig. 9A): tau = 10, final s2 of 100 held-out episodes per room, 2-D PCA by room."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from apclab.data import collect_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.evaluation import evaluate, infer_dataset
+from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.plots import scatter_by_label
+
+NAME = "clusters"
+CLAIM = ("Paper Fig. 9A: after tau = 10 steps of inference, the final s2 of episodes from five rooms form "
+         "separate clusters, one per room, learnt without labels.")
+
+
+@dataclass(frozen=True)
+class Params:
+    tau: int = 10
+    train_episodes: int = 192_000
+    per_room: int = 100
+
+
+def params_for(preset: str) -> Params:
+    return Params(train_episodes=2000, per_room=40) if preset == "debug" else Params()
+
+
+def run(ctx: Context) -> dict:
+    p = ctx.params
+    rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
+    model, train_ds, _ = train_rooms(ctx, "tau10", rooms, p.tau, p.train_episodes)
+    ev = collect_rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
+    metrics = evaluate(model, ctx.cfg, train_ds, ev)
+    s2 = infer_dataset(model, ev, ctx.cfg)
+    scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",
+                     title=f"Final s2 after tau = {p.tau} steps, {p.per_room} episodes per room (PCA)")
+    metrics["s2_norm_mean"] = float(np.linalg.norm(s2, axis=1).mean())
+    return write_results(ctx, NAME, CLAIM, metrics, ["clusters_pca.png"])

@@ -1,0 +1,111 @@
+"""`inference-trajectories` (paper Fig. 2D): successive estimates of s2 during tau = 15 steps of inference.
+
+Room accuracy after each step t (a 5-NN classifier fit on the training episodes' s2 after the same number
+of steps) beside the Bayes ceiling after t steps: accurate estimates as evidence accumulates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import matplotlib.pyplot as plt
+import numpy as np
+from sklearn.manifold import TSNE
+
+from apclab import plots  # noqa: F401  (selects the Agg backend)
+from apclab.analysis import knn_accuracy, pca_2d
+from apclab.data import collect_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.evaluation import bayes_ceiling, infer_dataset
+from apclab.experiments.common import Context, train_rooms, write_results
+
+NAME = "inference-trajectories"
+CLAIM = ("Paper Fig. 2D: as the agent explores a room for tau = 15 steps, inference moves s2 to the part of the "
+         "latent space of that room; accuracy rises with the evidence.")
+
+
+@dataclass(frozen=True)
+class Params:
+    tau: int = 15
+    train_episodes: int = 192_000
+    eval_episodes: int = 2000
+    reference_episodes: int = 4000
+    paths_per_room: int = 6
+
+
+def params_for(preset: str) -> Params:
+    if preset == "debug":
+        return Params(train_episodes=2000, eval_episodes=200, reference_episodes=400, paths_per_room=3)
+    return Params()
+
+
+def run(ctx: Context) -> dict:
+    p = ctx.params
+    rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
+    model, train_ds, _ = train_rooms(ctx, "tau15", rooms, p.tau, p.train_episodes)
+    ev = collect_rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    ref = train_ds.subset(np.arange(min(p.reference_episodes, train_ds.n_episodes)))
+    paths = infer_dataset(model, ev, ctx.cfg, trajectory=True)  # (N, T+1, d)
+    ref_paths = infer_dataset(model, ref, ctx.cfg, trajectory=True)
+    acc = [knn_accuracy(ref_paths[:, t], ref.labels, paths[:, t], ev.labels, ctx.cfg.eval.knn_k)
+           for t in range(1, p.tau + 1)]
+    ceiling = bayes_ceiling(ev)[1:]
+    names = ev.label_names
+    figures = [_plot_curve(ctx, acc, ceiling), *_plot_paths(ctx, paths, ev.labels, names, p.paths_per_room)]
+    metrics = {
+        "room_accuracy_by_t": acc, "bayes_room_accuracy_by_t": ceiling.tolist(),
+        "room_accuracy": acc[-1], "bayes_room_accuracy": float(ceiling[-1]),
+        "room_accuracy_ratio": acc[-1] / float(ceiling[-1]),
+        "rises": bool(np.all(np.diff(np.maximum.accumulate(acc)) >= 0) and acc[-1] > acc[0]),
+        "n_episodes": ev.n_episodes,
+    }
+    return write_results(ctx, NAME, CLAIM, metrics, figures)
+
+
+def _plot_curve(ctx: Context, acc: list[float], ceiling: np.ndarray) -> str:
+    t = np.arange(1, len(acc) + 1)
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.plot(t, acc, "o-", label="APC: 5-NN on s2 after t steps")
+    ax.plot(t, ceiling, "k--", label="Bayes ceiling after t steps")
+    ax.set_xlabel("inference step t (transitions observed)")
+    ax.set_ylabel("room accuracy")
+    ax.set_ylim(0, 1.02)
+    ax.set_title("Room inferred from prediction errors, 5 rooms", fontsize=10)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(ctx.out / "accuracy_by_step.png", dpi=120)
+    plt.close(fig)
+    return "accuracy_by_step.png"
+
+
+def _plot_paths(ctx: Context, paths: np.ndarray, labels: np.ndarray, names: list[str], k: int) -> list[str]:
+    chosen = np.concatenate([np.nonzero(labels == i)[0][:k] for i in range(len(names))])
+    sub = paths[chosen]  # (M, T+1, d)
+    n, t1, d = sub.shape
+    flat = sub.reshape(-1, d)
+    emb = {
+        "t-SNE": TSNE(n_components=2, perplexity=min(30, max(5, len(flat) // 10)), random_state=0,
+                      init="pca").fit_transform(flat),
+        "PCA": pca_2d(flat, fit_on=paths[:, -1])[0],
+    }
+    files = []
+    for method, xy in emb.items():
+        xy = xy.reshape(n, t1, 2)
+        fig, ax = plt.subplots(figsize=(6, 5))
+        colors = plt.cm.tab10(np.arange(len(names)))
+        for j, ep in enumerate(chosen):
+            c = colors[labels[ep]]
+            ax.plot(xy[j, :, 0], xy[j, :, 1], "-", color=c, alpha=0.5, lw=1)
+            ax.scatter(xy[j, 1:, 0], xy[j, 1:, 1], color=c, s=np.linspace(4, 30, t1 - 1), alpha=0.8,
+                       label=names[labels[ep]] if j == 0 or labels[chosen[j - 1]] != labels[ep] else None)
+        ax.scatter(xy[0, 0, 0], xy[0, 0, 1], marker="*", s=150, color="k", label="prior s2 = 0")
+        ax.set_xlabel(f"{method} 1")
+        ax.set_ylabel(f"{method} 2")
+        ax.set_title(f"s2 during inference, d = {d} ({method}); marker size grows with t", fontsize=10)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        name = f"paths_{method.lower().replace('-', '')}.png"
+        fig.savefig(ctx.out / name, dpi=120)
+        plt.close(fig)
+        files.append(name)
+    return files

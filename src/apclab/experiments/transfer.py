@@ -1,0 +1,120 @@
+"""`zero-shot-transfer` (paper Fig. 5): a model trained on the vertical and horizontal hallways only; points
+on the line through the two clusters' centres (and beyond them) generate transition functions, and each is
+drawn as the room it implies.
+
+Reconstruction: under a fixed s2, the generated function predicts the next cell for every (cell, move) pair
+(the limit of a long random policy). A cell is free when the function lets the agent enter it from a free
+neighbour; starting from "all free", this is iterated to its fixed point, so that predictions made from wall
+cells (never visited in training) do not count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from apclab.data import collect_rooms
+from apclab.envs.gridworld import MOVES
+from apclab.envs.layouts import HALLWAYS, _connected, load_rooms, select_rooms
+from apclab.evaluation import infer_dataset
+from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.models.apc import APC
+
+NAME = "zero-shot-transfer"
+CLAIM = ("Paper Fig. 5: trained on two hallways only, s2 interpolated between their clusters generates "
+         "transition functions of rooms never seen, changing smoothly along the line.")
+
+
+@dataclass(frozen=True)
+class Params:
+    tau: int = 15
+    train_episodes: int = 128_000
+    per_room: int = 200
+    points: int = 21
+    low: float = -0.5  # line parameter alpha: 0 = hall-v centre, 1 = hall-h centre
+    high: float = 1.5
+
+
+def params_for(preset: str) -> Params:
+    return Params(train_episodes=2000, per_room=50, points=9) if preset == "debug" else Params()
+
+
+@torch.no_grad()
+def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(P, H, W) bool free maps implied by the transition functions that each s2 (P, d) generates."""
+    h, w = shape
+    n = h * w
+    p = len(s2)
+    cells = torch.eye(n).repeat(p * 4, 1)  # every (point, action, cell)
+    actions = torch.arange(4).repeat_interleave(n).repeat(p)
+    z = torch.as_tensor(s2, dtype=torch.float32).repeat_interleave(4 * n, 0)
+    pred, _ = model.predict(z, cells[:, None], actions[:, None])
+    dest = pred[:, 0].argmax(-1).view(p, 4, h, w).numpy()  # predicted next cell index
+    rr, cc = np.divmod(np.arange(n), w)
+    free = np.ones((p, h, w), dtype=bool)
+    for _ in range(n):  # fixed point: enter j from a free neighbour i by the move i -> j
+        new = np.zeros_like(free)
+        for a, (dr, dc) in enumerate(MOVES):
+            tr, tc = rr + dr, cc + dc
+            ok = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+            src = np.nonzero(ok)[0]
+            target = tr[src] * w + tc[src]
+            entered = dest[:, a].reshape(p, n)[:, src] == target  # (P, |src|)
+            entered &= free.reshape(p, n)[:, src]
+            flat = new.reshape(p, n)
+            for k, t in enumerate(target):
+                flat[:, t] |= entered[:, k]
+        if np.array_equal(new, free):
+            break
+        free = new
+    return free
+
+
+def run(ctx: Context) -> dict:
+    prm = ctx.params
+    rooms = select_rooms(load_rooms(), HALLWAYS, "<builtin>")
+    model, _, _ = train_rooms(ctx, "hallways", rooms, prm.tau, prm.train_episodes)
+    ev = collect_rooms(rooms, prm.per_room * 2, prm.tau, seed=2)
+    s2 = infer_dataset(model, ev, ctx.cfg)
+    centres = np.stack([s2[ev.labels == i].mean(0) for i in range(2)])
+    alphas = np.linspace(prm.low, prm.high, prm.points)
+    line = centres[0] + alphas[:, None] * (centres[1] - centres[0])
+    grids = reconstruct(model, np.concatenate([centres, line]), rooms[0].shape)
+    at_centres, along = grids[:2], grids[2:]
+    acc = [float((at_centres[i] == rooms[i].free).mean()) for i in range(2)]
+    valid = [bool(g.any() and _connected(g)) for g in along]
+    keys = [g.tobytes() for g, v in zip(along, valid, strict=True) if v]
+    train_keys = {r.free.tobytes() for r in rooms}
+    distinct = len(set(keys))
+    novel = len(set(keys) - train_keys)
+    steps = [int((a != b).sum()) for a, b in zip(along, along[1:], strict=False)]
+    figure = _plot(ctx, along, alphas, valid, rooms)
+    metrics = {
+        "reconstruction_accuracy_hall_v": acc[0], "reconstruction_accuracy_hall_h": acc[1],
+        "distinct_valid_rooms": distinct, "novel_valid_rooms": novel, "points": prm.points,
+        "mean_cells_changed_between_neighbours": float(np.mean(steps)),
+        "max_cells_changed_between_neighbours": int(max(steps)),
+        "alphas": alphas.tolist(),
+        "rooms": ["/".join("".join("." if f else "#" for f in row) for row in g) for g in along],
+    }
+    return write_results(ctx, NAME, CLAIM, metrics, [figure])
+
+
+def _plot(ctx: Context, grids: np.ndarray, alphas: np.ndarray, valid: list[bool], rooms) -> str:
+    n = len(grids)
+    fig, axes = plt.subplots(1, n, figsize=(1.0 * n, 1.6))
+    for ax, g, a, v in zip(np.atleast_1d(axes), grids, alphas, valid, strict=True):
+        ax.imshow(~g, cmap="Greys", vmin=0, vmax=1.4)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        label = {0.0: rooms[0].name, 1.0: rooms[1].name}.get(round(float(a), 6), f"{a:.2f}")
+        ax.set_title(label, fontsize=7, color="k" if v else "r")
+    fig.suptitle("Rooms generated along s2 = c_v + alpha (c_h - c_v); grey = wall (red title: not a valid room)",
+                 fontsize=8)
+    fig.tight_layout()
+    fig.savefig(ctx.out / "interpolated_rooms.png", dpi=130)
+    plt.close(fig)
+    return "interpolated_rooms.png"
