@@ -1,0 +1,111 @@
+"""Every experiment runs on the debug preset: metrics keys, sane ranges, and one number per experiment."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from apclab.cli import main
+from apclab.config import preset
+from apclab.envs.gridworld import Layout
+from apclab.envs.layouts import load_rooms
+from apclab.experiments import names, run_experiment
+from apclab.experiments.transfer import reconstruct
+from apclab.models.apc import APC
+
+pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
+
+
+def _run(name, tmp_path):
+    out = tmp_path / name
+    metrics = run_experiment(name, out, preset("debug"), "debug", {})
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert (out / "summary.md").is_file()
+    assert list(out.glob("*.png"))
+    for key in metrics:
+        assert key in on_disk
+    return metrics
+
+
+def test_inference_trajectories(tmp_path):
+    m = _run("inference-trajectories", tmp_path)
+    ceiling = np.array(m["bayes_room_accuracy_by_t"])
+    assert len(ceiling) == len(m["room_accuracy_by_t"]) == 15
+    assert np.all(np.diff(ceiling) >= -1e-12) and ceiling[-1] >= 0.9  # the built-in rooms' ceiling at tau = 15
+    assert all(0.0 <= a <= 1.0 for a in m["room_accuracy_by_t"])
+
+
+def test_clusters(tmp_path):
+    m = _run("clusters", tmp_path)
+    assert m["n_episodes"] == 200
+    assert -1.0 <= m["ari"] <= 1.0 and -1.0 <= m["silhouette"] <= 1.0
+    assert 0.9 <= m["bayes_room_accuracy"] <= 1.0  # tau = 10 in the built-in rooms
+    assert m["room_accuracy"] > 0.3  # above chance (0.2) even for the debug model
+
+
+def test_one_shot(tmp_path):
+    m = _run("one-shot", tmp_path)
+    assert m["n_trials"] == 40
+    assert 0.5 < m["bayes_room_accuracy"] < 0.95  # tau = 5 walks often leave two rooms possible
+    assert 0.0 <= m["one_shot_accuracy"] <= 1.0
+
+
+def test_zero_shot_transfer(tmp_path):
+    m = _run("zero-shot-transfer", tmp_path)
+    assert m["points"] == 9 and len(m["rooms"]) == 9
+    assert 0.0 <= m["reconstruction_accuracy_hall_v"] <= 1.0
+    assert m["distinct_valid_rooms"] >= 1
+
+
+def test_reconstruct_recovers_a_room_from_its_true_transition_table():
+    room = load_rooms()["study"]
+    layout = Layout.from_rooms([room])
+    n = room.free.size
+    cfg = preset("debug").model
+    model = APC(cfg, n, 4)
+    with torch.no_grad():
+        model.transition.M.zero_()
+        for a in range(4):
+            for i in range(n):
+                r, c = divmod(i, room.shape[1])
+                if not room.free[r, c]:
+                    continue  # rows of wall cells stay 0: predictions from walls carry nothing
+                _, pos = layout.step(np.array([0]), np.array([[r, c]]), np.array([a]))
+                model.transition.M[0, a, i, pos[0, 0] * room.shape[1] + pos[0, 1]] = 1.0
+        last = model.hypernet.net[-1]
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[0] = 1.0  # w = (1, 0, ..., 0) whatever s2 is
+    free = reconstruct(model, np.zeros((2, cfg.d), dtype=np.float32), room.shape)
+    assert np.array_equal(free[0], room.free) and np.array_equal(free[1], room.free)
+
+
+def test_sweep_dim(tmp_path):
+    m = _run("sweep-dim", tmp_path)
+    assert [r["d"] for r in m["by_d"]] == [2, 8]
+    for r in m["by_d"]:
+        assert r["state_action_dependence"] > 0.01  # the tabular form cannot ignore s_t
+        assert 0.0 <= r["next_state_accuracy"] <= 1.0
+
+
+def test_sweep_length(tmp_path):
+    m = _run("sweep-length", tmp_path)
+    rows = m["by_tau"]
+    assert [r["tau"] for r in rows] == [2, 5]
+    assert rows[1]["bayes_room_accuracy"] > rows[0]["bayes_room_accuracy"]  # more evidence, higher ceiling
+
+
+def test_variants(tmp_path):
+    m = _run("variants", tmp_path)
+    assert m["basis_bayes_room_accuracy"] == m["rnn_bayes_room_accuracy"]  # the same held-out data
+    assert m["basis_params"] > 0 and m["rnn_params"] > 0
+
+
+def test_experiment_list_and_unknown(capsys):
+    assert main(["experiment", "--list"]) == 0
+    listed = capsys.readouterr().out
+    for name in names():
+        assert name in listed
+    assert main(["experiment", "nope", "--out", "x"]) == 2
+    assert "unknown experiment" in capsys.readouterr().err
