@@ -29,7 +29,7 @@ class ModelConfig:
     """width of each hidden layer of the hypernetwork H(s2) (paper: 256)"""
     hyper_layers: int = 4
     """number of hidden ReLU layers of the hypernetwork (paper: 4)"""
-    n_basis: int = 16
+    n_basis: int = 32
     """K, the number of basis transition matrices M_k mixed by the hypernet's weights (basis variant)"""
     embed_dim: int = 64
     """size of the top-down embedding e = H(s2) (rnn variant)"""
@@ -147,7 +147,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     # Reaches the quality targets of DESIGN.md in minutes on 2 CPU cores (docs/core.md).
     "small": {
-        "inference": {"steps_per_transition": 2, "window": "seen"},
+        "inference": {"eta": 0.2, "steps_per_transition": 3, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
     },
     # Runs the whole pipeline in seconds: for tests.
@@ -263,3 +263,15 @@ def describe() -> list[tuple[str, Any, str]]:
         for f in fields(cls):
             rows.append((f"{section}.{f.name}", f.default, helps.get(f.name, "")))
     return rows
+
+
+def markdown_table() -> str:
+    """docs/config.md's table, generated from the dataclasses (tests/test_config.py keeps the file in sync)."""
+    rows = "".join(f"| `{key}` | `{default!r}` | {help_} |\n" for key, default, help_ in describe())
+    presets = "".join(f"| `{name}` | `{values}` |\n" for name, values in PRESETS.items())
+    return ("# Configuration\n\nEvery key, its default (the paper's value where the paper gives one) and its meaning. "
+            "Set them in a TOML file (`--config FILE`, sections as below) or with `--set section.key=value`.\n\n"
+            "| key | default | meaning |\n|---|---|---|\n" + rows
+            + "\n## Presets\n\nEach preset is the defaults above with these changes.\n\n"
+            + "| preset | changes |\n|---|---|\n" + presets)
+

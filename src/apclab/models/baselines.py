@@ -49,7 +49,11 @@ def sq_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 class GRUWorldModel(nn.Module):
-    """h_t = GRU([s_t, onehot(a_t)], h_{t-1});  s_hat_{t+1} = ReLU(h_t W + b) (the readout of eq. 7)."""
+    """h_t = GRU([s_t, onehot(a_t)], h_{t-1});  s_hat_{t+1} = h_t W + b.
+
+    The readout is linear, not eq. 7's ReLU: with a ReLU readout trained on eq. 3, output units die (5 of 25 at
+    the small preset) and the cells they stand for can never be predicted (docs/experiments/baselines.md).
+    """
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: int):
         super().__init__()
@@ -64,7 +68,7 @@ class GRUWorldModel(nn.Module):
     def predict(self, s: torch.Tensor, a: torch.Tensor, h: torch.Tensor | None = None):
         """Teacher-forced s_hat_{t+1} for every t: (B, T, n), (B, T) -> (B, T, n), h_T (1, B, H)."""
         out, h = self.gru(self.inputs(s, a), h)  # (B, T, H)
-        return torch.relu(self.readout(out)), h
+        return self.readout(out), h
 
     def loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         pred, _ = self.predict(obs[:, :-1], actions)
@@ -75,6 +79,10 @@ class GRUWorldModel(nn.Module):
         continuation s (B, T, n), a (B, T): -> (B, T, n). The context's last state s_k is the first of `s`."""
         _, h = self.gru(self.inputs(ctx_obs[:, :-1], ctx_actions))
         return self.predict(s, a, h)[0]
+
+    def predict_online(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """s_hat_{t+1} from all of s_0, a_0, ..., s_t, a_t, for every t: (B, T+1, n), (B, T) -> (B, T, n)."""
+        return self.predict(obs[:, :-1], actions)[0]
 
 
 class ContextEncoderModel(nn.Module):
@@ -107,3 +115,14 @@ class ContextEncoderModel(nn.Module):
 
     def predict_after(self, ctx_obs: torch.Tensor, ctx_actions: torch.Tensor, s: torch.Tensor, a: torch.Tensor):
         return self.predict(self.encode(ctx_obs, ctx_actions), s, a)
+
+    def predict_online(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """s_hat_{t+1} under the context of transitions 0..t-1, for every t: (B, T+1, n), (B, T) -> (B, T, n).
+        At t = 0 no transition has been observed and c = 0 (the encoder never saw that case in training)."""
+        onehot = nn.functional.one_hot(actions, self.n_actions).to(obs.dtype)
+        codes = self.phi(torch.cat([obs[:, :-1], onehot, obs[:, 1:]], dim=-1))  # (B, T, d)
+        b, t, d = codes.shape
+        seen = torch.arange(1, t, device=obs.device, dtype=obs.dtype)[None, :, None]
+        c = torch.cat([codes.new_zeros(b, 1, d), codes.cumsum(1)[:, :-1] / seen], dim=1)  # (B, T, d)
+        return self.predict(c.reshape(b * t, d), obs[:, :-1].reshape(b * t, 1, -1),
+                            actions.reshape(b * t, 1)).view(b, t, -1)
