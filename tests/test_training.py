@@ -139,3 +139,13 @@ def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
     assert steps == full_steps
     assert np.isfinite([json.loads(x)["train/loss"] for x in
                         (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]).all()
+
+
+def test_tensorboard_event_files_beside_the_jsonl_log(five_rooms, tmp_path):
+    ds, _ = five_rooms
+    cfg = parse_set(["train.episodes=320", "train.tensorboard=true"], preset("debug"))
+    train(ds, cfg, tmp_path / "run")
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == [10]
+    assert set(json.loads(lines[0])) == {"step", "episodes", "train/loss", "train/episodes_per_s"}

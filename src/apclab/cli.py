@@ -79,15 +79,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bar(unit: str):
+def _bar(unit: str, scale: int = 1):
+    """A tqdm progress callback; with `scale` (episodes per update) it counts and rates episodes."""
     from tqdm import tqdm
 
     state: dict = {}
 
     def update(done: int, total: int, values: dict | None = None) -> None:
-        if "bar" not in state:
+        if "bar" not in state or state["bar"].total != total:
             state["bar"] = tqdm(total=total, unit=unit, initial=done - 1 if done else 0, dynamic_ncols=True,
-                                file=sys.stderr)
+                                file=sys.stderr, unit_scale=scale if scale > 1 else False)
         bar = state["bar"]
         bar.update(done - bar.n)
         if values:
@@ -111,8 +112,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ApclabError(f"--out {out}: exists and is not a directory")
     if not out.parent.exists():
         raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
-    bar = _bar("upd")
     b = cfg.train.batch_size
+    bar = _bar("episodes", scale=b)
 
     def progress(step: int, total: int, values: dict) -> None:
         bar(step, total, values)
