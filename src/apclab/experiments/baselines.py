@@ -332,7 +332,7 @@ def _table(ctx: Context, p: Params, metrics: dict, curves: dict[str, list[float]
 
 
 def _plot(ctx: Context, ks: tuple[int, ...], curves: dict[str, list[float]], metrics: dict) -> str:
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    fig, ax = plt.subplots(figsize=(9, 4.5))
     for m in MODELS:
         ax.plot(ks, curves[f"{m}_seen"], "o-", color=COLORS[m], label=f"{LABELS[m]}, seen rooms")
         ax.plot(ks, curves[f"{m}_unseen"], "s--", color=COLORS[m], label=f"{LABELS[m]}, unseen rooms")
@@ -345,7 +345,7 @@ def _plot(ctx: Context, ks: tuple[int, ...], curves: dict[str, list[float]], met
     ax.set_ylim(max(0.0, np.floor(low * 10) / 10), 1.01)  # chance is 1/25; the curves live far above it
     ax.set_title("Future next-state accuracy vs context length (solid: training rooms, dashed: unseen)",
                  fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(ctx.out / "future_accuracy_by_k.png", dpi=120)
     plt.close(fig)
@@ -354,7 +354,7 @@ def _plot(ctx: Context, ks: tuple[int, ...], curves: dict[str, list[float]], met
 
 def _plot_online(ctx: Context, tau: int, curves: dict[str, list[float]], metrics: dict) -> str:
     t = np.arange(1, 2 * tau)
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    fig, ax = plt.subplots(figsize=(9, 4.5))
     for m in MODELS:
         ax.plot(t, curves[f"{m}_online_seen"], "-", color=COLORS[m], label=f"{LABELS[m]}, seen rooms")
         ax.plot(t, curves[f"{m}_online_unseen"], "--", color=COLORS[m], label=f"{LABELS[m]}, unseen rooms")
@@ -363,11 +363,12 @@ def _plot_online(ctx: Context, tau: int, curves: dict[str, list[float]], metrics
     ax.axvline(tau - 0.5, color="k", lw=0.5, ls=":")
     low = min(min(curves[f"{m}_online_{s}"]) for m in MODELS for s in ("seen", "unseen")) - 0.05
     ax.set_ylim(max(0.0, np.floor(low * 10) / 10), 1.01)
-    ax.set_xlabel("t, transitions observed before predicting transition t (right of the dotted line: continuation)")
+    ax.set_xlabel("t, transitions observed before predicting transition t")
+    ax.text(tau - 0.2, 1.0, "continuation ->", fontsize=7, va="top")
     ax.set_ylabel("next-state accuracy of transition t")
     ax.set_title("Online: every model uses all transitions so far (solid: training rooms, dashed: unseen)",
                  fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(ctx.out / "online_accuracy_by_t.png", dpi=120)
     plt.close(fig)
