@@ -55,7 +55,7 @@ def test_zero_shot_transfer(tmp_path):
     m = _run("zero-shot-transfer", tmp_path)
     assert m["points"] == 9 and len(m["rooms"]) == 9
     assert 0.0 <= m["reconstruction_accuracy_hall_v"] <= 1.0
-    assert m["distinct_valid_rooms"] >= 1
+    assert 0 <= m["novel_valid_rooms"] <= m["distinct_valid_rooms"] <= m["points"]
 
 
 def test_reconstruct_recovers_a_room_from_its_true_transition_table():

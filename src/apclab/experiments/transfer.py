@@ -3,9 +3,7 @@ on the line through the two clusters' centres (and beyond them) generate transit
 drawn as the room it implies.
 
 Reconstruction: under a fixed s2, the generated function predicts the next cell for every (cell, move) pair
-(the limit of a long random policy). A cell is free when the function lets the agent enter it from a free
-neighbour; starting from "all free", this is iterated to its fixed point, so that predictions made from wall
-cells (never visited in training) do not count.
+(the limit of a long random policy); see `reconstruct` for how the free cells are read off.
 """
 
 from __future__ import annotations
@@ -43,8 +41,15 @@ def params_for(preset: str) -> Params:
 
 
 @torch.no_grad()
-def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(P, H, W) bool free maps implied by the transition functions that each s2 (P, d) generates."""
+def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int], confidence: float = 0.3) -> np.ndarray:
+    """(P, H, W) bool free maps implied by the transition functions that each s2 (P, d) generates.
+
+    From a cell, a move's prediction is confident when its largest output is >= `confidence`, and possible
+    when it stays or steps to the neighbour in that direction. A cell is free when at least two of its moves
+    are predicted confidently and every confident prediction is possible: rows of cells never visited in
+    training (walls) keep their random initial values and give impossible predictions. Then, to a fixed
+    point, a cell stops being free when one of its predicted moves enters a cell that is not free.
+    """
     h, w = shape
     n = h * w
     p = len(s2)
@@ -52,25 +57,25 @@ def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     actions = torch.arange(4).repeat_interleave(n).repeat(p)
     z = torch.as_tensor(s2, dtype=torch.float32).repeat_interleave(4 * n, 0)
     pred, _ = model.predict(z, cells[:, None], actions[:, None])
-    dest = pred[:, 0].argmax(-1).view(p, 4, h, w).numpy()  # predicted next cell index
+    pred = pred[:, 0].view(p, 4, n, n)  # (point, action, from cell, to cell)
+    dest = pred.argmax(-1).numpy()  # (P, 4, n): predicted next cell index
+    sure = (pred.max(-1).values >= confidence).numpy()
     rr, cc = np.divmod(np.arange(n), w)
-    free = np.ones((p, h, w), dtype=bool)
-    for _ in range(n):  # fixed point: enter j from a free neighbour i by the move i -> j
-        new = np.zeros_like(free)
-        for a, (dr, dc) in enumerate(MOVES):
-            tr, tc = rr + dr, cc + dc
-            ok = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
-            src = np.nonzero(ok)[0]
-            target = tr[src] * w + tc[src]
-            entered = dest[:, a].reshape(p, n)[:, src] == target  # (P, |src|)
-            entered &= free.reshape(p, n)[:, src]
-            flat = new.reshape(p, n)
-            for k, t in enumerate(target):
-                flat[:, t] |= entered[:, k]
+    possible = np.ones((p, n), dtype=bool)
+    for a, (dr, dc) in enumerate(MOVES):
+        tr, tc = rr + dr, cc + dc
+        inside = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+        step = np.where(inside, tr * w + tc, -1)
+        possible &= ~sure[:, a] | (dest[:, a] == np.arange(n)) | (dest[:, a] == step)
+    free = possible & (sure.sum(axis=1) >= 2)
+    dest = np.where(sure, dest, np.arange(n))  # an unsure move counts as staying
+    for _ in range(n):
+        enters_free = np.take_along_axis(free, dest.reshape(p, -1), axis=1).reshape(p, 4, n).all(axis=1)
+        new = free & enters_free
         if np.array_equal(new, free):
             break
         free = new
-    return free
+    return free.reshape(p, h, w)
 
 
 def run(ctx: Context) -> dict:
