@@ -146,7 +146,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from apclab import experiments
-    from apclab.config import parse_set, preset
+    from apclab.config import parse_set, parse_value, preset
 
     if args.list or not args.name:
         for name, (_, what) in experiments.EXPERIMENTS.items():
@@ -162,12 +162,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         key, sep, raw = item[4:].partition("=")
         if not sep:
             raise ApclabError(f"--set {item!r}: expected exp.key=value")
-        import tomllib
-
-        try:
-            overrides[key.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            overrides[key.strip()] = raw.strip()
+        overrides[key.strip()] = parse_value(raw)
     t0 = time.perf_counter()
     metrics = experiments.run_experiment(args.name, Path(args.out), cfg, args.preset, overrides,
                                          progress=_bar("upd"), log=lambda s: print(s, file=sys.stderr))

@@ -211,6 +211,14 @@ def load_toml(path: str | Path, base: Config | None = None) -> Config:
     return from_dict(data, base, source=str(p))
 
 
+def parse_value(raw: str) -> Any:
+    """A `--set` value: read as TOML (`3`, `0.1`, `true`, `"x"`), else taken as a bare string."""
+    try:
+        return tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw.strip()
+
+
 def parse_set(items: list[str], base: Config) -> Config:
     """Apply `--set section.key=value` overrides; the value is read as TOML, or as a bare string."""
     data: dict[str, dict[str, Any]] = {}
@@ -219,11 +227,7 @@ def parse_set(items: list[str], base: Config) -> Config:
         section, dot, name = key.strip().partition(".")
         if not sep or not dot or not name:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
-        try:
-            value = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw.strip()
-        data.setdefault(section, {})[name] = value
+        data.setdefault(section, {})[name] = parse_value(raw)
     return from_dict(data, base, source="--set")
 
 
