@@ -31,7 +31,7 @@ class Params:
     tau: int = 15
     train_episodes: int = 128_000
     per_room: int = 200
-    points: int = 21
+    points: int = 201  # the generated room changes within narrow bands of alpha: sample finely
     low: float = -0.5  # line parameter alpha: 0 = hall-v centre, 1 = hall-h centre
     high: float = 1.5
 
@@ -47,8 +47,9 @@ def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int], confidence: 
     From a cell, a move's prediction is confident when its largest output is >= `confidence`, and possible
     when it stays or steps to the neighbour in that direction. A cell is free when at least two of its moves
     are predicted confidently and every confident prediction is possible: rows of cells never visited in
-    training (walls) keep their random initial values and give impossible predictions. Then, to a fixed
-    point, a cell stops being free when one of its predicted moves enters a cell that is not free.
+    training (walls) keep their random initial values and give impossible predictions. The room is then what
+    the predicted moves reach from the largest set of such cells connected both ways: a wall cell that is
+    free in another training room has plausible rows, but no move of this room's function enters it.
     """
     h, w = shape
     n = h * w
@@ -69,12 +70,19 @@ def reconstruct(model: APC, s2: np.ndarray, shape: tuple[int, int], confidence: 
         possible &= ~sure[:, a] | (dest[:, a] == np.arange(n)) | (dest[:, a] == step)
     free = possible & (sure.sum(axis=1) >= 2)
     dest = np.where(sure, dest, np.arange(n))  # an unsure move counts as staying
-    for _ in range(n):
-        enters_free = np.take_along_axis(free, dest.reshape(p, -1), axis=1).reshape(p, 4, n).all(axis=1)
-        new = free & enters_free
-        if np.array_equal(new, free):
-            break
-        free = new
+    # Directed graph of predicted successful moves between candidate cells. Its largest strongly connected set
+    # (cells the agent can walk between both ways) is the core of the room; the room is what an agent starting
+    # there reaches, as a random policy run under the generated function would.
+    edges = np.zeros((p, n, n), dtype=bool)
+    for a in range(4):
+        edges[np.arange(p)[:, None], np.arange(n)[None], dest[:, a]] = True
+    edges &= free[:, :, None] & free[:, None, :]
+    reach = edges | np.eye(n, dtype=bool)
+    for _ in range(int(np.ceil(np.log2(n))) + 1):  # transitive closure by repeated squaring
+        reach = reach | (reach.astype(np.float32) @ reach.astype(np.float32) > 0)
+    scc = reach & reach.transpose(0, 2, 1) & free[:, :, None] & free[:, None, :]  # scc[p, i]: i's component
+    biggest = scc.sum(axis=2).argmax(axis=1)
+    free = reach[np.arange(p), biggest] & free
     return free.reshape(p, h, w)
 
 
@@ -109,15 +117,20 @@ def run(ctx: Context) -> dict:
 
 
 def _plot(ctx: Context, grids: np.ndarray, alphas: np.ndarray, valid: list[bool], rooms) -> str:
+    """The rooms in order of alpha: the ends, the two centres, and every point where the room changes."""
+    keep = {0, len(grids) - 1, int(np.abs(alphas).argmin()), int(np.abs(alphas - 1).argmin())}
+    keep |= {i for i in range(1, len(grids)) if not np.array_equal(grids[i], grids[i - 1])}
+    idx = sorted(keep)
+    grids, alphas, valid = grids[idx], alphas[idx], [valid[i] for i in idx]
     n = len(grids)
-    fig, axes = plt.subplots(1, n, figsize=(1.0 * n, 1.6))
+    fig, axes = plt.subplots(1, n, figsize=(max(4.0, 1.1 * n), 1.8))
     for ax, g, a, v in zip(np.atleast_1d(axes), grids, alphas, valid, strict=True):
         ax.imshow(~g, cmap="Greys", vmin=0, vmax=1.4)
         ax.set_xticks([])
         ax.set_yticks([])
-        label = {0.0: rooms[0].name, 1.0: rooms[1].name}.get(round(float(a), 6), f"{a:.2f}")
+        label = {0.0: rooms[0].name, 1.0: rooms[1].name}.get(round(float(a), 6), f"a={a:.3f}")
         ax.set_title(label, fontsize=7, color="k" if v else "r")
-    fig.suptitle("Rooms generated along s2 = c_v + alpha (c_h - c_v); grey = wall (red title: not a valid room)",
+    fig.suptitle("Rooms generated along s2 = c_v + a (c_h - c_v), where they change; grey = wall, red: not valid",
                  fontsize=8)
     fig.tight_layout()
     fig.savefig(ctx.out / "interpolated_rooms.png", dpi=130)
