@@ -20,7 +20,7 @@ CLAIM = "Paper Sec. VII: longer episodes perform better, since the data availabl
 @dataclass(frozen=True)
 class Params:
     taus: str = "2,5,15,25,50"
-    train_transitions: int = 1_500_000  # per tau: train.episodes = train_transitions / tau
+    train_transitions: int = 1_000_000  # per tau: train.episodes = train_transitions / tau
     data_transitions: int = 300_000
     eval_episodes: int = 1000
 
