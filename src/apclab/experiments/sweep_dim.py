@@ -87,6 +87,7 @@ def _plot(ctx: Context, rows: list[dict]) -> str:
     for a in ax:
         a.set_xscale("log", base=2)
         a.set_xticks(d, [str(x) for x in d])
+        a.minorticks_off()
         a.set_xlabel("d, dimension of s2")
     ax[1].legend(fontsize=8)
     fig.suptitle("Sweep of d: prediction error vs separable latent codes", fontsize=10)

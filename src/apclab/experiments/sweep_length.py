@@ -56,6 +56,7 @@ def _plot(ctx: Context, rows: list[dict]) -> str:
     ax.plot(t, [r["future_next_state_accuracy"] for r in rows], "s:", label="future next-state accuracy")
     ax.set_xscale("log")
     ax.set_xticks(t, [str(x) for x in t])
+    ax.minorticks_off()
     ax.set_xlabel("episode length tau")
     ax.set_ylabel("accuracy")
     ax.set_ylim(0, 1.02)
