@@ -146,7 +146,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from apclab import experiments
-    from apclab.config import parse_value
+    from apclab.config import parse_set, parse_value, preset
 
     if args.list or not args.name:
         for name, (_, what) in experiments.EXPERIMENTS.items():
@@ -156,7 +156,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise ApclabError("experiment: --out DIR is required")
     sets = args.set or []
     exp = [s for s in sets if s.startswith("exp.")]
-    cfg = experiments.experiment_config(args.preset, [s for s in sets if not s.startswith("exp.")])
+    cfg = parse_set([s for s in sets if not s.startswith("exp.")], preset(args.preset))
     overrides = {}
     for item in exp:
         key, sep, raw = item[4:].partition("=")
@@ -228,8 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     x = sub.add_parser("experiment", help="run one paper experiment (--list names them)",
                        description="Run one paper result: writes DIR/metrics.json, its PNG figures and "
-                       "DIR/summary.md. The model is the preset's with d = 32 (the paper's figures); --set "
-                       "section.key=value changes the model config, --set exp.key=value an experiment parameter.")
+                       "DIR/summary.md. --set section.key=value changes the model config; --set exp.key=value "
+                       "an experiment parameter (tau, episodes...).")
     x.add_argument("name", nargs="?", help="experiment name")
     x.add_argument("--list", action="store_true", help="list the experiments")
     x.add_argument("--out", help="output directory")

@@ -146,10 +146,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # The paper's values (Sec. II, VII): one Adam step on s2 per transition at eta = 0.1.
     "paper": {},
     # Reaches the quality targets of DESIGN.md in minutes on 2 CPU cores (docs/core.md).
-    # d = 64 predicts best (experiment sweep-dim); the paper-figure experiments pin d = 32, the paper's choice.
     "small": {
-        "model": {"d": 64},
-        "inference": {"eta": 0.2, "steps_per_transition": 3, "window": "seen"},
+        "inference": {"eta": 0.2, "steps_per_transition": 4, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
     },
     # Runs the whole pipeline in seconds: for tests.

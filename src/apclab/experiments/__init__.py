@@ -24,21 +24,6 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
 }
 
 
-PAPER_D = 32  # the paper's figures use d = 32; experiments keep it whatever the preset says (but `debug`)
-
-
-def experiment_config(preset_name: str, sets: list[str]) -> Config:
-    """The model config of an experiment: the preset, d = 32 (the paper's figures), then `--set` overrides."""
-    from dataclasses import replace
-
-    from apclab.config import parse_set, preset
-
-    cfg = preset(preset_name)
-    if preset_name != "debug":
-        cfg = replace(cfg, model=replace(cfg.model, d=PAPER_D))
-    return parse_set(sets, cfg)
-
-
 def names() -> list[str]:
     return list(EXPERIMENTS)
 
