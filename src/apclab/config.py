@@ -159,7 +159,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def _coerce(key: str, value: Any, typ: type) -> Any:
+def coerce(key: str, value: Any, typ: type) -> Any:
     """Check a TOML value against the field type; ints are accepted for floats."""
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
@@ -172,8 +172,10 @@ def _coerce(key: str, value: Any, typ: type) -> Any:
     raise ConfigError(f"{key}: expected {typ.__name__}, got {type(value).__name__} {value!r}")
 
 
-def _field_types(cls: type) -> dict[str, type]:
-    return {f.name: {"int": int, "float": float, "str": str, "bool": bool}[f.type] for f in fields(cls)}
+def field_types(cls: type) -> dict[str, type]:
+    """Field name -> Python type of a dataclass's int, float, str and bool fields (others are left out)."""
+    scalars = {"int": int, "float": float, "str": str, "bool": bool}
+    return {f.name: scalars[str(f.type)] for f in fields(cls) if str(f.type) in scalars}
 
 
 def from_dict(data: dict[str, Any], base: Config | None = None, source: str = "config") -> Config:
@@ -184,12 +186,12 @@ def from_dict(data: dict[str, Any], base: Config | None = None, source: str = "c
             raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: [{section}] must be a table")
-        types = _field_types(SECTIONS[section])
+        types = field_types(SECTIONS[section])
         changes = {}
         for key, value in values.items():
             if key not in types:
                 raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(types)})")
-            changes[key] = _coerce(f"{source}: {section}.{key}", value, types[key])
+            changes[key] = coerce(f"{source}: {section}.{key}", value, types[key])
         cfg = replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
     return cfg
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from apclab import data
-from apclab.config import Config, ConfigError, _coerce
+from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
 from apclab.models.apc import APC
@@ -40,14 +40,14 @@ class Context:
 
 def apply_params(params: Any, overrides: dict[str, Any], name: str) -> Any:
     """`--set exp.KEY=VALUE` overrides of an experiment's parameter dataclass, checked by name and type."""
-    types = {f.name: f.type for f in fields(params)}
+    names = [f.name for f in fields(params)]
+    types = field_types(type(params))  # scalar fields are type-checked; others pass as given
     changes = {}
     for key, value in overrides.items():
-        if key not in types:
+        if key not in names:
             raise ConfigError(f"--set exp.{key}: experiment {name} has no parameter {key!r} "
-                              f"(has: {', '.join(types)})")
-        typ = {"int": int, "float": float, "str": str, "bool": bool}.get(str(types[key]), None)
-        changes[key] = _coerce(f"--set exp.{key}", value, typ) if typ else value
+                              f"(has: {', '.join(names)})")
+        changes[key] = coerce(f"--set exp.{key}", value, types[key]) if key in types else value
     return replace(params, **changes)
 
 
