@@ -44,22 +44,27 @@ def _writable_target(path: str) -> Path:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from apclab import data
+    from apclab import data, parallel
     from apclab.envs.layouts import load_rooms, load_world, select_rooms
 
     out = _writable_target(args.out)
     sources = [bool(args.world), bool(args.gym_env)]
     if sum(sources) > 1:
         raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env")
+    if args.workers < 1:
+        raise ApclabError(f"--workers: must be >= 1, got {args.workers}")
+    w = args.workers
     t0 = time.perf_counter()
     if args.gym_env:
         from apclab.envs.gym_adapter import collect_gym
 
-        ds = collect_gym(args.gym_env, args.episodes, args.length, args.seed, progress=_bar("episodes"))
+        ds = parallel.collect(collect_gym, {"env_ids": args.gym_env, "length": args.length, "seed": args.seed},
+                              args.episodes, w, parts=4 * w, progress=_bar("episodes"))
     elif args.world:
         rooms = load_rooms(args.rooms)
-        ds = data.collect_world(load_world(args.world, rooms), args.episodes, args.length, args.seed,
-                                args.obs, args.patch)
+        ds = parallel.collect(data.collect_world, {"world": load_world(args.world, rooms), "length": args.length,
+                                                   "seed": args.seed, "obs": args.obs, "patch": args.patch},
+                              args.episodes, w)
     else:
         from apclab.envs.layouts import INFERENCE_ROOMS
 
@@ -71,7 +76,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
             listing = ", ".join(f"[{r.name}] {r.shape[0]}x{r.shape[1]}" for r in rooms)
             raise ApclabError(f"{source}: rooms collected together must have one size, got {listing}; "
                               f"choose rooms of one size with --room")
-        ds = data.collect_rooms(rooms, args.episodes, args.length, args.seed, args.obs, args.patch)
+        ds = parallel.collect(data.collect_rooms, {"rooms": rooms, "length": args.length, "seed": args.seed,
+                                                   "obs": args.obs, "patch": args.patch}, args.episodes, w)
     data.save(ds, out)
     dt = time.perf_counter() - t0
     print(f"wrote {out}: {ds.n_episodes} episodes x {ds.tau} steps, {len(ds.label_names)} contexts "
@@ -100,28 +106,44 @@ def _bar(unit: str, scale: int = 1):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from apclab import data
-    from apclab.training import train
+    from apclab import data, distributed
+    from apclab.checkpoint import latest_checkpoint
+    from apclab.training import check_resume, train
 
     cfg = _config(args)
-    if args.nproc and args.nproc > 1:
-        raise ApclabError("--nproc > 1: multi-process training is not built yet (issue: torch.distributed)")
+    rank_of_torchrun = distributed.under_torchrun()
+    if rank_of_torchrun and args.nproc is not None and args.nproc != distributed.local_world_size():
+        raise ApclabError(f"--nproc {args.nproc}: this process was started by torchrun with "
+                          f"{distributed.local_world_size()} processes per node; leave --nproc out under torchrun")
+    nproc = distributed.world_size() if rank_of_torchrun else (1 if args.nproc is None else args.nproc)
+    distributed.check_processes(nproc, cfg.train.batch_size)
+    distributed.check_device(args.device, distributed.local_world_size() if rank_of_torchrun else nproc)
     ds = data.load(args.data)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ApclabError(f"--out {out}: exists and is not a directory")
     if not out.parent.exists():
         raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
+    data_hash = data.dataset_hash(args.data)
+    if nproc > 1 and not rank_of_torchrun:  # refuse here what every rank would refuse, then start the ranks
+        check_resume(latest_checkpoint(out), out, cfg, args.resume, data_hash)
+        return distributed.launch(nproc, args.argv)
     b = cfg.train.batch_size
     bar = _bar("episodes", scale=b)
 
     def progress(step: int, total: int, values: dict) -> None:
         bar(step, total, values)
 
-    result = train(ds, cfg, out, data_hash=data.dataset_hash(args.data), data_path=str(Path(args.data).resolve()),
-                   resume=args.resume, progress=progress)
-    print(f"trained {result.step} updates ({result.step * b} episodes) into {out} in {result.seconds:.1f}s; "
-          f"loss per transition {result.first_loss:.4f} -> {result.final_loss:.4f}")
+    ranks = distributed.init(args.device) if rank_of_torchrun else None
+    try:
+        result = train(ds, cfg, out, data_hash=data_hash, data_path=str(Path(args.data).resolve()),
+                       resume=args.resume, progress=progress, device=args.device)
+    finally:
+        distributed.shutdown()
+    if ranks is None or ranks.main:
+        on = "" if ranks is None else f" on {ranks.world_size} processes"
+        print(f"trained {result.step} updates ({result.step * b} episodes) into {out}{on} in {result.seconds:.1f}s; "
+              f"loss per transition {result.first_loss:.4f} -> {result.final_loss:.4f}")
     return 0
 
 
@@ -207,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gridworld observation: one-hot position, egocentric k x k wall patch, or both")
     c.add_argument("--patch", type=int, default=3, help="patch size k (odd; default 3)")
     c.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    c.add_argument("--workers", type=int, default=1, help="processes that collect, each a share of the episodes; "
+                   "the dataset is the same for any number (default 1)")
     c.add_argument("--out", required=True, help="dataset file to write (.npz)")
     c.set_defaults(func=cmd_collect)
 
@@ -223,7 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--seed", type=int, help="shortcut for --set train.seed=S")
-    t.add_argument("--nproc", type=int, default=1, help="processes (torch.distributed; not built yet: 1)")
+    t.add_argument("--nproc", type=int, help="processes on this machine (torch.distributed, DDP; launches "
+                   "torchrun --standalone; default 1; leave out under torchrun); docs/distributed.md")
+    t.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                   help="cpu (several processes: gloo) or cuda (one GPU per process: nccl); default cpu")
     t.set_defaults(func=cmd_train)
 
     x = sub.add_parser("experiment", help="run one paper experiment (--list names them)",
@@ -251,7 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # what `train --nproc N` hands on to each rank it starts
     try:
         return args.func(args)
     except ApclabError as e:

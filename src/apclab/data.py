@@ -71,23 +71,32 @@ def _balanced_labels(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
     return rng.permutation(np.arange(n) % k)
 
 
-def _walks(layout: Layout, rng: np.random.Generator, slot: np.ndarray, length: int, obs: str, patch: int):
+def _walks(layout: Layout, rng: np.random.Generator, slot: np.ndarray, length: int, obs: str, patch: int,
+           cut: slice = slice(None)):
+    """The walks `cut` of a dataset: the draws of all of them are made (cheap), only those in `cut` are walked,
+    so a part of a dataset equals the same episodes of the whole (parallel.py)."""
     pos = layout.random_starts(rng, slot)
     actions = rng.integers(0, 4, size=(len(slot), 2 * length))  # the walk and its continuation
+    slot, pos, actions = slot[cut], pos[cut], actions[cut]
     slots, positions = random_walks(layout, slot, pos, actions)
     o = np.stack([observe(layout, slots[:, t], positions[:, t], obs, patch) for t in range(2 * length + 1)], 1)
     return o, actions, slots, positions
 
 
 def collect_rooms(
-    rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3
+    rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3,
+    part: tuple[int, int] | None = None,
 ) -> Dataset:
-    """`episodes` random walks of `length` steps, an equal share in each room (labels = room index)."""
+    """`episodes` random walks of `length` steps, an equal share in each room (labels = room index).
+
+    With `part=(a, b)`, only episodes a..b-1 of that dataset (for workers: parallel.py)."""
     _check_counts(episodes, length)
+    cut = part_slice(part, episodes)
     layout = Layout.from_rooms(rooms)
     rng = np.random.default_rng(seed)
     labels = _balanced_labels(rng, episodes, len(rooms))
-    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch)
+    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch, cut)
+    labels = labels[cut]
     meta = {
         "generator": "rooms", "rooms": rooms_to_text({r.name: r for r in rooms}), "obs_mode": obs,
         "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
@@ -99,13 +108,17 @@ def collect_rooms(
 
 
 def collect_world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "position",
-                  patch: int = 3) -> Dataset:
-    """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room."""
+                  patch: int = 3, part: tuple[int, int] | None = None) -> Dataset:
+    """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room.
+
+    With `part=(a, b)`, only episodes a..b-1 of that dataset (for workers: parallel.py)."""
     _check_counts(episodes, length)
+    cut = part_slice(part, episodes)
     layout = Layout.from_world(world)
     rng = np.random.default_rng(seed)
     slot0 = _balanced_labels(rng, episodes, layout.n_slots)
-    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch)
+    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch, cut)
+    slot0 = slot0[cut]
     meta = {
         "generator": "world", "rooms": rooms_to_text(world.rooms), "world": world.to_text(), "obs_mode": obs,
         "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
@@ -114,6 +127,16 @@ def collect_world(world: World, episodes: int, length: int, seed: int = 0, obs: 
     return Dataset(o[:, : length + 1], actions[:, :length], layout.slot_room[slot0], list(layout.room_names),
                    meta, o[:, length + 1 :], actions[:, length:],
                    {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
+
+
+def part_slice(part: tuple[int, int] | None, episodes: int) -> slice:
+    """The episodes a..b-1 of a dataset of `episodes` (all of them for None)."""
+    if part is None:
+        return slice(0, episodes)
+    a, b = part
+    if not 0 <= a < b <= episodes:
+        raise ApclabError(f"part {part}: must be (a, b) with 0 <= a < b <= {episodes} episodes")
+    return slice(a, b)
 
 
 def _check_counts(episodes: int, length: int) -> None:

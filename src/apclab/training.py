@@ -5,6 +5,8 @@ transition weights on the episodes' prediction errors with Adam.
 
 The minibatch of update `k` is drawn by `np.random.default_rng([seed, k])`, so a run resumed from the
 checkpoint of update k draws exactly what the uninterrupted run would have drawn: resuming loses nothing.
+Under torch.distributed (distributed.py) every rank draws that same global minibatch and trains on its shard
+of it through DistributedDataParallel; rank 0 alone writes files.
 """
 
 from __future__ import annotations
@@ -17,8 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 
 import apclab
+from apclab import distributed
 from apclab.checkpoint import (
     CheckpointError,
     latest_checkpoint,
@@ -45,10 +50,15 @@ def batch_indices(seed: int, step: int, n: int, batch: int) -> np.ndarray:
     return np.random.default_rng([seed, step]).choice(n, size=batch, replace=batch > n)
 
 
+def episode_losses(model: APC, s2: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Eq. 3 with s2 frozen, one value per episode: (B,)."""
+    pred, _ = model.predict(s2.detach(), obs[:, :-1], actions)
+    return ((pred - obs[:, 1:]) ** 2).sum(-1).sum(-1)
+
+
 def learning_loss(model: APC, s2: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """Eq. 3 with s2 frozen, averaged over the episodes of the batch."""
-    pred, _ = model.predict(s2.detach(), obs[:, :-1], actions)
-    return ((pred - obs[:, 1:]) ** 2).sum(-1).sum(-1).mean()
+    return episode_losses(model, s2, obs, actions).mean()
 
 
 def train_step(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor):
@@ -59,6 +69,35 @@ def train_step(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.T
     loss.backward()
     opt.step()
     return loss.detach(), s2
+
+
+class _Learning(torch.nn.Module):
+    """Eq. 3 as a module's forward: DistributedDataParallel syncs the gradients of what its forward computes
+    (inference calls the model's methods directly and takes gradients for s2 only, which DDP never sees)."""
+
+    def __init__(self, model: APC):
+        super().__init__()
+        self.model = model
+
+    def forward(self, s2: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return episode_losses(self.model, s2, obs, actions)
+
+
+def distributed_step(learner: DistributedDataParallel, model: APC, opt: torch.optim.Optimizer, cfg: Config,
+                     obs: torch.Tensor, actions: torch.Tensor, ranks: distributed.Ranks, batch: int) -> torch.Tensor:
+    """`train_step` on this rank's shard of a global batch of `batch` episodes; returns the global mean loss.
+
+    DDP averages gradients over the N ranks, so each rank's loss is its episodes' sum times N / batch: the
+    average is then the gradient of the mean over all `batch` episodes, whatever the shard sizes.
+    """
+    s2 = infer(model, obs, actions, cfg.inference)
+    total = learner(s2, obs, actions).sum()
+    opt.zero_grad(set_to_none=True)
+    (total * (ranks.world_size / batch)).backward()
+    opt.step()
+    mean = total.detach() / batch
+    dist.all_reduce(mean)  # sum of the shares: the mean over the global batch, the same on every rank
+    return mean
 
 
 def build(cfg: Config, obs_dim: int, n_actions: int) -> tuple[APC, torch.optim.Optimizer]:
@@ -108,6 +147,35 @@ def _run_state(cfg: Config, ds: Dataset, data_hash: str, data_path: str) -> dict
             "obs_dim": ds.obs_dim, "n_actions": ds.n_actions, "tau": ds.tau, "label_names": ds.label_names}
 
 
+def check_resume(ckpt: Path | None, run_dir: Path, cfg: Config, resume: bool, data_hash: str = "") -> dict | None:
+    """The state of the checkpoint `ckpt` that a run continues from (None: a fresh run). Refuses a run directory
+    that holds a run without `resume`, and a checkpoint made with another config or another dataset."""
+    if ckpt is None:
+        return None
+    if not resume:
+        raise ApclabError(f"{run_dir}: already holds a run (checkpoint {ckpt.name}); pass --resume to continue "
+                          f"it or choose another --out")
+    state = read_state(ckpt)
+    saved = from_dict(state["config"], source=str(ckpt / "state.json"))
+    if saved != cfg:
+        raise CheckpointError(f"{ckpt / 'state.json'}: the run was made with another config; resume with the "
+                              f"same config (see {run_dir / 'config.toml'})")
+    if state.get("dataset_hash") and data_hash and state["dataset_hash"] != data_hash:
+        raise CheckpointError(f"{ckpt / 'state.json'}: the run was trained on another dataset "
+                              f"(hash {state['dataset_hash'][:12]}, given {data_hash[:12]})")
+    return state
+
+
+def _checkpoint_to_resume(run_dir: Path, ranks: distributed.Ranks | None) -> Path | None:
+    """The latest checkpoint; under torch.distributed the one rank 0 sees, so that every rank loads the same."""
+    ckpt = latest_checkpoint(run_dir)
+    if ranks is None or ranks.world_size == 1:
+        return ckpt
+    step = torch.tensor([-1 if ckpt is None else int(ckpt.name.removeprefix("step-"))], device=ranks.device)
+    dist.broadcast(step, src=0)
+    return None if int(step) < 0 else run_dir / "checkpoints" / f"step-{int(step):08d}"
+
+
 def train(
     ds: Dataset,
     cfg: Config,
@@ -118,34 +186,43 @@ def train(
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
     stop_after: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> TrainResult:
-    """Train on `ds` into `run_dir`; `progress(step, total, values)` is called after every update."""
+    """Train on `ds` into `run_dir`; `progress(step, total, values)` is called after every update.
+
+    In a process of an initialised torch.distributed group (`distributed.init`), this rank trains on its shard
+    of every global batch through DDP on the group's device (`device` is then ignored); only rank 0 writes
+    files and calls `progress`.
+    """
     run_dir = Path(run_dir)
+    ranks = distributed.current()
+    main = ranks is None or ranks.main
+    dev = ranks.device if ranks is not None else torch.device(device)
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
-    ckpt = latest_checkpoint(run_dir)
-    if ckpt is not None and not resume:
-        raise ApclabError(f"{run_dir}: already holds a run (checkpoint {ckpt.name}); pass --resume to continue "
-                          f"it or choose another --out")
+    elif ranks is not None:
+        torch.set_num_threads(distributed.threads_per_rank(ranks))
+    ckpt = _checkpoint_to_resume(run_dir, ranks)
+    state = check_resume(ckpt, run_dir, cfg, resume, data_hash)
     model, opt = build(cfg, ds.obs_dim, ds.n_actions)
+    model.to(dev)
     start = 0
-    if ckpt is not None:
-        state = read_state(ckpt)
-        saved = from_dict(state["config"], source=str(ckpt / "state.json"))
-        if saved != cfg:
-            raise CheckpointError(f"{ckpt / 'state.json'}: the run was made with another config; resume with the "
-                                  f"same config (see {run_dir / 'config.toml'})")
-        if state.get("dataset_hash") and data_hash and state["dataset_hash"] != data_hash:
-            raise CheckpointError(f"{ckpt / 'state.json'}: the run was trained on another dataset "
-                                  f"(hash {state['dataset_hash'][:12]}, given {data_hash[:12]})")
+    if state is not None:
         load_weights(ckpt, model)
         load_optimizer(ckpt, model, opt, state)
         start = int(state["step"])
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(to_toml(cfg))
+    learner = None
+    if ranks is not None:  # built after loading: DDP starts every rank from rank 0's weights
+        learner = DistributedDataParallel(_Learning(model), device_ids=[dev.index] if dev.type == "cuda" else None)
+    processes = 1 if ranks is None else ranks.world_size
     run_state = _run_state(cfg, ds, data_hash, data_path)
-    (run_dir / "run.json").write_text(json.dumps({**run_state, "apclab_version": apclab.__version__}, indent=1))
-    log = MetricsLog(run_dir / "metrics.jsonl", cfg.train.tensorboard, start)
+    log = None
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.toml").write_text(to_toml(cfg))
+        (run_dir / "run.json").write_text(json.dumps({**run_state, "apclab_version": apclab.__version__,
+                                                      "processes": processes}, indent=1))
+        log = MetricsLog(run_dir / "metrics.jsonl", cfg.train.tensorboard, start)
     total = cfg.train.updates
     end = total if stop_after is None else min(total, start + stop_after)
     b = cfg.train.batch_size
@@ -154,8 +231,12 @@ def train(
     loss = torch.tensor(float("nan"))
     try:
         for step in range(start, end):
-            obs, actions = to_tensors(ds, batch_indices(cfg.train.seed, step, ds.n_episodes, b))
-            loss, _ = train_step(model, opt, cfg, obs, actions)
+            idx = distributed.shard(batch_indices(cfg.train.seed, step, ds.n_episodes, b), ranks)
+            obs, actions = (x.to(dev) for x in to_tensors(ds, idx))
+            if learner is None:
+                loss, _ = train_step(model, opt, cfg, obs, actions)
+            else:
+                loss = distributed_step(learner, model, opt, cfg, obs, actions, ranks, b)
             value = float(loss) / ds.tau  # per transition
             if not np.isfinite(value):
                 raise ApclabError(f"train: loss became {value} at update {step + 1}; stopped, last good "
@@ -164,17 +245,21 @@ def train(
                 first_loss = value
             loss_sum, n_sum = loss_sum + value, n_sum + 1
             done = step + 1
-            if done % cfg.train.log_every == 0 or done == end:
+            if log is not None and (done % cfg.train.log_every == 0 or done == end):
                 now = time.perf_counter()
                 eps = n_sum * b / max(now - tick, 1e-9)
                 log.log(done, {"episodes": done * b, "train/loss": loss_sum / n_sum, "train/episodes_per_s": eps})
                 tick, loss_sum, n_sum = now, 0.0, 0
-            if done % cfg.train.checkpoint_every == 0 or done == end:
-                save_checkpoint(run_dir, done, model, opt, {**run_state, "episodes": done * b})
-            if progress is not None:
+            if main and (done % cfg.train.checkpoint_every == 0 or done == end):
+                save_checkpoint(run_dir, done, model, opt, {**run_state, "episodes": done * b,
+                                                            "processes": processes})
+            if main and progress is not None:
                 progress(done, total, {"loss": value})
+        if ranks is not None:
+            dist.barrier()  # on every rank, train returns once rank 0 has written the last checkpoint
     finally:
-        log.close()
+        if log is not None:
+            log.close()
     return TrainResult(model, end, float(loss) / ds.tau, first_loss, time.perf_counter() - t0)
 
 

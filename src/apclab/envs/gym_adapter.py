@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 import apclab
-from apclab.data import Dataset
+from apclab.data import Dataset, part_slice
 from apclab.errors import ApclabError
 
 MAX_RETRIES = 20  # episode attempts per wanted episode before giving up on an env that ends too early
@@ -44,14 +44,17 @@ def _check(env_id: str, env: gym.Env) -> None:
 
 def collect_gym(
     env_ids: list[str], episodes: int, length: int, seed: int = 0,
-    progress: Callable[[int, int, dict | None], None] | None = None,
+    progress: Callable[[int, int, dict | None], None] | None = None, part: tuple[int, int] | None = None,
 ) -> Dataset:
     """Random-policy episodes of `length` steps (plus a continuation of `length`), an equal share per env id.
 
-    An episode that terminates or truncates before 2 * length steps is dropped and a new one drawn.
+    An episode that terminates or truncates before 2 * length steps is dropped and a new one drawn from a
+    stream of its own, `default_rng([seed, episode, attempt])`: no episode depends on another's retries, so
+    `part=(a, b)` (episodes a..b-1 only, for workers: parallel.py) equals the same episodes of the whole.
     """
     if episodes < 1 or length < 1:
         raise ApclabError(f"--episodes and --length must be >= 1, got {episodes} and {length}")
+    cut = part_slice(part, episodes)
     envs = [make(e) for e in env_ids]
     for e, env in zip(env_ids, envs, strict=True):
         _check(e, env)
@@ -61,14 +64,18 @@ def collect_gym(
         raise ApclabError(f"--gym-env: env ids disagree on observation size {sorted(shapes)} or number of "
                           f"actions {sorted(n_act)}; one dataset needs one of each")
     rng = np.random.default_rng(seed)
-    labels = rng.permutation(np.arange(episodes) % len(env_ids))
     n_actions = n_act.pop()
-    obs = np.zeros((episodes, 2 * length + 1, shapes.pop()), dtype=np.float32)
-    actions = rng.integers(0, n_actions, size=(episodes, 2 * length))
-    for i in range(episodes):  # external envs step one at a time; this is collection, not a training hot path
+    # The whole dataset's first draws (cheap), then this part's: the draws of episode i do not depend on the part.
+    labels = rng.permutation(np.arange(episodes) % len(env_ids))[cut]
+    actions = rng.integers(0, n_actions, size=(episodes, 2 * length))[cut]
+    reset_seeds = rng.integers(2**31, size=episodes)[cut]
+    n = len(labels)
+    obs = np.zeros((n, 2 * length + 1, shapes.pop()), dtype=np.float32)
+    for i in range(n):  # external envs step one at a time; this is collection, not a training hot path
         env = envs[labels[i]]
+        reset_seed = int(reset_seeds[i])
         for attempt in range(MAX_RETRIES):
-            o, _ = env.reset(seed=int(rng.integers(2**31)))
+            o, _ = env.reset(seed=reset_seed)
             frames = [np.asarray(o, dtype=np.float32).reshape(-1)]
             for t in range(2 * length):
                 o, _, term, trunc, _ = env.step(int(actions[i, t]))
@@ -78,12 +85,14 @@ def collect_gym(
             if len(frames) == 2 * length + 1:
                 obs[i] = np.stack(frames)
                 break
-            actions[i] = rng.integers(0, n_actions, size=2 * length)
+            retry = np.random.default_rng([seed, cut.start + i, attempt + 1])
+            actions[i] = retry.integers(0, n_actions, size=2 * length)
+            reset_seed = int(retry.integers(2**31))
             if attempt == MAX_RETRIES - 1:
                 raise ApclabError(f"--gym-env {env_ids[labels[i]]}: episodes end before {2 * length} steps "
                                   f"{MAX_RETRIES} times in a row; use a shorter --length")
         if progress is not None:
-            progress(i + 1, episodes, None)
+            progress(i + 1, n, None)
     box = envs[0].observation_space
     kind = "integer" if np.issubdtype(box.dtype, np.integer) else "real"
     meta = {"generator": "gym", "env_ids": list(env_ids), "seed": seed, "n_actions": n_actions,
