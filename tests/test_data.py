@@ -193,7 +193,7 @@ def test_load_missing_file(tmp_path):
 
 
 def test_load_directory_is_not_a_file(tmp_path):
-    assert _refused(tmp_path) == f"{tmp_path}: no such file"
+    assert _refused(tmp_path) == f"{tmp_path}: is a directory, expected a .npz dataset file"
 
 
 def test_load_corrupt_zip(tmp_path):

@@ -302,7 +302,7 @@ def test_world_parses_and_round_trips():
 TEXT_ALPHABET = ".#[]; \nabcXY-"
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=2000, deadline=None)
 @given(st.text(alphabet=TEXT_ALPHABET, max_size=80))
 def test_random_text_parses_or_raises_layout_error(text):
     try:
@@ -345,7 +345,7 @@ NAMES = st.text(alphabet="abcdefghijklmnopqrstuvwxyzABC0123456789-_.#;", min_siz
 )
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=2000, deadline=None)
 @given(st.lists(st.tuples(NAMES, connected_grids()), min_size=1, max_size=3, unique_by=lambda t: t[0]))
 def test_valid_random_rooms_round_trip(items):
     rooms = {name: Room(name, free) for name, free in items}

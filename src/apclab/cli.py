@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,13 +35,63 @@ def _config(args: argparse.Namespace):
     return cfg
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's usage errors as one line, like every other bad input (argparse prints usage + error)."""
+
+    def error(self, message: str):
+        sys.stderr.write(f"apclab: error: {message} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
+def _check_writable(flag: str, p: Path, directory: Path) -> None:
+    """Create and drop an unnamed file in `directory`: the only sure test (root passes every access() check)."""
+    try:
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as e:
+        raise ApclabError(f"{flag} {p}: directory {directory} is not writable ({e.strerror})") from None
+
+
 def _writable_target(path: str) -> Path:
     p = Path(path)
     if p.exists() and p.is_dir():
         raise ApclabError(f"--out {p}: is a directory, expected a file path")
     if not p.parent.exists():
         raise ApclabError(f"--out {p}: directory {p.parent} does not exist")
+    _check_writable("--out", p, p.parent)
     return p
+
+
+def _output_dir(path: str, make_parents: bool = False) -> Path:
+    """An output directory that exists or can be made (its parent must exist unless `make_parents`)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ApclabError(f"--out {p}: exists and is not a directory")
+    base = p
+    while not base.exists():
+        if not make_parents and base == p.parent:
+            raise ApclabError(f"--out {p}: directory {p.parent} does not exist")
+        base = base.parent
+    if not base.is_dir():
+        raise ApclabError(f"--out {p}: {base} is not a directory")
+    _check_writable("--out", p, base)
+    return p
+
+
+def _missing_dirs(p: Path) -> list[Path]:
+    """`p` and those of its parents that do not exist yet, deepest first: what writing into `p` creates."""
+    missing = []
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    return missing
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    """After a refusal: remove the directories a command created, if it wrote nothing into them."""
+    for d in dirs:
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -51,6 +102,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     sources = [bool(args.world), bool(args.gym_env)]
     if sum(sources) > 1:
         raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env")
+    if "patch" in args.obs and (args.patch < 1 or args.patch % 2 == 0):
+        raise ApclabError(f"--patch: must be odd and >= 1, got {args.patch}")
     if args.workers < 1:
         raise ApclabError(f"--workers: must be >= 1, got {args.workers}")
     w = args.workers
@@ -91,6 +144,10 @@ def _bar(unit: str, scale: int = 1):
 
     state: dict = {}
 
+    def close() -> None:
+        if "bar" in state:
+            state["bar"].close()
+
     def update(done: int, total: int, values: dict | None = None) -> None:
         if "bar" not in state or state["bar"].total != total:
             state["bar"] = tqdm(total=total, unit=unit, initial=done - 1 if done else 0, dynamic_ncols=True,
@@ -102,6 +159,7 @@ def _bar(unit: str, scale: int = 1):
         if done >= total:
             bar.close()
 
+    update.close = close  # type: ignore[attr-defined]
     return update
 
 
@@ -119,11 +177,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     distributed.check_processes(nproc, cfg.train.batch_size)
     distributed.check_device(args.device, distributed.local_world_size() if rank_of_torchrun else nproc)
     ds = data.load(args.data)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ApclabError(f"--out {out}: exists and is not a directory")
-    if not out.parent.exists():
-        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
+    out = _output_dir(args.out)
     data_hash = data.dataset_hash(args.data)
     if nproc > 1 and not rank_of_torchrun:  # refuse here what every rank would refuse, then start the ranks
         check_resume(latest_checkpoint(out), out, cfg, args.resume, data_hash)
@@ -139,6 +193,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = train(ds, cfg, out, data_hash=data_hash, data_path=str(Path(args.data).resolve()),
                        resume=args.resume, progress=progress, device=args.device)
     finally:
+        bar.close()  # an error then starts on a line of its own
         distributed.shutdown()
     if ranks is None or ranks.main:
         on = "" if ranks is None else f" on {ranks.world_size} processes"
@@ -154,9 +209,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     model, cfg, state = load_run(args.run)
     ds = data.load(args.data)
+    if ds.obs_dim != model.obs_dim or ds.n_actions > model.n_actions:
+        raise ApclabError(f"{args.data}: episodes of {ds.obs_dim} values per observation and {ds.n_actions} "
+                          f"actions; the run {args.run} was trained on {model.obs_dim} and {model.n_actions}")
     train_path = Path(state.get("dataset_path", ""))
     if not train_path.is_file():
         raise ApclabError(f"{args.run}: its training dataset {train_path} is gone; room_accuracy needs it")
+    if state.get("dataset_hash") and data.dataset_hash(train_path) != state["dataset_hash"]:
+        raise ApclabError(f"{args.run}: its training dataset {train_path} has changed since training "
+                          f"(hash {data.dataset_hash(train_path)[:12]}, trained on {state['dataset_hash'][:12]})")
     metrics = evaluate(model, cfg, data.load(train_path), ds)
     if args.json:
         print(json.dumps(metrics))
@@ -176,6 +237,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise ApclabError("experiment: --out DIR is required")
+    out = _output_dir(args.out, make_parents=True)
     sets = args.set or []
     exp = [s for s in sets if s.startswith("exp.")]
     cfg = parse_set([s for s in sets if not s.startswith("exp.")], preset(args.preset))
@@ -186,8 +248,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise ApclabError(f"--set {item!r}: expected exp.key=value")
         overrides[key.strip()] = parse_value(raw)
     t0 = time.perf_counter()
-    metrics = experiments.run_experiment(args.name, Path(args.out), cfg, args.preset, overrides,
-                                         progress=_bar("upd"), log=lambda s: print(s, file=sys.stderr))
+    made, bar = _missing_dirs(out), _bar("upd")
+    try:
+        metrics = experiments.run_experiment(args.name, out, cfg, args.preset, overrides, progress=bar,
+                                             log=lambda s: print(s, file=sys.stderr))
+    except ApclabError:  # an experiment's own checks refused its parameters: leave no empty directory behind
+        _remove_empty(made)
+        raise
+    finally:
+        bar.close()
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, list)}, indent=1))
     print(f"wrote {args.out}/metrics.json, summary.md and figures in {time.perf_counter() - t0:.0f}s")
     return 0
@@ -196,8 +265,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from apclab.demo import run_demo
 
+    out = _output_dir(args.out, make_parents=True)
     bar = _bar("upd")
-    metrics = run_demo(Path(args.out), progress=bar, log=print)
+    try:
+        metrics = run_demo(out, progress=bar, log=print)
+    finally:
+        bar.close()
     print(json.dumps(metrics, indent=1))
     return 0
 
@@ -205,7 +278,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from apclab.config import PRESETS, describe
 
-    p = argparse.ArgumentParser(prog="apclab", description="Active Predictive Coding: learn hierarchical world "
+    p = _Parser(prog="apclab", description="Active Predictive Coding: learn hierarchical world "
                                 "models whose abstract state s2 generates the lower-level transition function.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -285,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ApclabError as e:
         print(f"apclab: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an I/O fault no check foresaw (disk full, a file removed meanwhile): still one line
+        print(f"apclab: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("apclab: interrupted", file=sys.stderr)

@@ -7,6 +7,7 @@ Validation happens once, at construction, with messages that name the field (`in
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -130,11 +131,18 @@ SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainCo
 def _positive(name: str, v: float) -> None:
     if not v > 0:
         raise ConfigError(f"{name}: must be > 0, got {v}")
+    _finite(name, v)
 
 
 def _nonnegative(name: str, v: float) -> None:
     if not v >= 0:
         raise ConfigError(f"{name}: must be >= 0, got {v}")
+    _finite(name, v)
+
+
+def _finite(name: str, v: float) -> None:
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{name}: must be finite, got {v}")
 
 
 def _choice(name: str, v: str, options: tuple[str, ...]) -> None:
@@ -183,17 +191,25 @@ def from_dict(data: dict[str, Any], base: Config | None = None, source: str = "c
     cfg = base or Config()
     for section, values in data.items():
         if section not in SECTIONS:
-            raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
+            raise ConfigError(f"{source}: unknown section [{_shown(section)}] (known: {', '.join(SECTIONS)})")
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: [{section}] must be a table")
         types = field_types(SECTIONS[section])
         changes = {}
         for key, value in values.items():
             if key not in types:
-                raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(types)})")
+                raise ConfigError(f"{source}: unknown key {section}.{_shown(key)} (known: {', '.join(types)})")
             changes[key] = coerce(f"{source}: {section}.{key}", value, types[key])
-        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
+        try:  # the section's own checks (ranges) run here; name where the value came from
+            cfg = replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from None
     return cfg
+
+
+def _shown(name: str) -> str:
+    """A user's section or key name in a message: as typed, or quoted when it holds a newline or the like."""
+    return name if name.isprintable() else repr(name)
 
 
 def preset(name: str) -> Config:
@@ -204,6 +220,8 @@ def preset(name: str) -> Config:
 
 def load_toml(path: str | Path, base: Config | None = None) -> Config:
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, expected a TOML file")
     if not p.is_file():
         raise ConfigError(f"{p}: no such file")
     try:
@@ -214,11 +232,13 @@ def load_toml(path: str | Path, base: Config | None = None) -> Config:
 
 
 def parse_value(raw: str) -> Any:
-    """A `--set` value: read as TOML (`3`, `0.1`, `true`, `"x"`), else taken as a bare string."""
+    """A `--set` value: read as one TOML value (`3`, `0.1`, `true`, `"x"`), else taken as a bare string."""
     try:
-        return tomllib.loads(f"v = {raw.strip()}")["v"]
+        parsed = tomllib.loads(f"v = {raw.strip()}")
     except tomllib.TOMLDecodeError:
         return raw.strip()
+    # `1\nw = 2` is valid TOML but not one value: keep it whole, as text (the field's type check refuses it).
+    return parsed["v"] if list(parsed) == ["v"] else raw.strip()
 
 
 def parse_set(items: list[str], base: Config) -> Config:

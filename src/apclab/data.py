@@ -8,6 +8,7 @@ for T more steps (for `future_next_state_accuracy`), and for gridworlds `positio
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -154,20 +155,37 @@ def dataset_hash(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | Path, write) -> None:
-    """Call `write(tmp_path)`, fsync, then rename over `path`: a crash leaves the old file or none."""
+    """Call `write(tmp_path)`, fsync, then rename over `path`: a crash leaves the old file or none.
+
+    The temporary file is `.NAME.XXXX.tmp` beside `path`. A crash (SIGKILL) leaves it behind, partly written
+    (the zip directory of an .npz comes last, so `load` refuses it); the next write to `path` removes it.
+    One writer per `path` at a time.
+    """
     path = Path(path)
     if not path.parent.is_dir():
         raise ApclabError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.fchmod(fd, 0o666 & ~_umask())  # the mode open() would give, not mkstemp's private 0600
+        os.close(fd)
         write(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):  # left by a killed writer
+            stale.unlink(missing_ok=True)
+    except OSError as e:
+        raise ApclabError(f"{path}: cannot write ({e.strerror or e})") from None
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
 
 
@@ -189,9 +207,21 @@ def save(ds: Dataset, path: str | Path) -> None:
 REQUIRED = ("obs", "actions", "labels", "label_names", "meta")
 
 
+def _finite(p: Path, name: str, x: np.ndarray) -> None:
+    """Refuse nan / inf observations: they would make the first loss non-finite and stop training."""
+    if np.issubdtype(x.dtype, np.inexact):
+        bad = ~np.isfinite(x)
+        if bad.any():
+            episode = int(np.argwhere(bad)[0][0])
+            raise DatasetError(f"{p}: {name} has {int(bad.sum())} non-finite values (nan or inf), the first "
+                               f"in episode {episode}")
+
+
 def load(path: str | Path) -> Dataset:
     """Read and validate a dataset; every fault names the file and the array."""
     p = Path(path)
+    if p.is_dir():
+        raise DatasetError(f"{p}: is a directory, expected a .npz dataset file")
     if not p.is_file():
         raise DatasetError(f"{p}: no such file")
     with open(p, "rb") as f:
@@ -214,6 +244,7 @@ def load(path: str | Path) -> Dataset:
         obs = obs.reshape(obs.shape[0], obs.shape[1], -1)
     if not (np.issubdtype(obs.dtype, np.number) or obs.dtype == bool):
         raise DatasetError(f"{p}: obs has dtype {obs.dtype}, expected a numeric type")
+    _finite(p, "obs", obs)
     n, t1 = obs.shape[:2]
     if t1 < 2:
         raise DatasetError(f"{p}: obs has {t1} steps per episode, need at least 2 (T >= 1)")
@@ -254,6 +285,7 @@ def load(path: str | Path) -> Dataset:
             else future_obs
         if future_obs.shape[0] != n or future_obs.shape[2:] != obs.shape[2:] or future_obs.ndim != 3:
             raise DatasetError(f"{p}: future_obs has shape {future_obs.shape}, expected ({n}, T', {obs.shape[2]})")
+        _finite(p, "future_obs", future_obs)
         if future_actions.shape != future_obs.shape[:2]:
             raise DatasetError(f"{p}: future_actions has shape {future_actions.shape}, "
                                f"expected {future_obs.shape[:2]}")

@@ -12,6 +12,7 @@ of it through DistributedDataParallel; rank 0 alone writes files.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -166,6 +167,32 @@ def check_resume(ckpt: Path | None, run_dir: Path, cfg: Config, resume: bool, da
     return state
 
 
+class NumericalError(ApclabError):
+    """A non-finite s2, loss or weight during training: the run stops before any checkpoint of it is written."""
+
+
+def check_finite(step: int, loss: float, s2: torch.Tensor | None, run_dir: Path) -> None:
+    """Stop at once on a non-finite s2 or loss of update `step`, naming it; the last good checkpoint stays."""
+    if s2 is not None and not bool(torch.isfinite(s2).all()):
+        bad = int((~torch.isfinite(s2).all(-1)).sum())
+        _stop(f"s2 became non-finite (in {bad} of {len(s2)} episodes)", step, run_dir)
+    if not math.isfinite(loss):
+        _stop(f"loss became {loss}", step, run_dir)
+
+
+def check_weights(step: int, model: APC, run_dir: Path) -> None:
+    """Before a checkpoint: finite weights (an infinite gradient can spoil them while the loss was finite)."""
+    bad = [n for n, p in model.named_parameters() if not bool(torch.isfinite(p).all())]
+    if bad:
+        _stop(f"weights became non-finite ({', '.join(bad)})", step, run_dir)
+
+
+def _stop(fault: str, step: int, run_dir: Path) -> None:
+    last = latest_checkpoint(run_dir)
+    kept = f"last good checkpoint {last} kept" if last is not None else "no checkpoint was written yet"
+    raise NumericalError(f"train: {fault} at update {step}; stopped, {kept}")
+
+
 def _checkpoint_to_resume(run_dir: Path, ranks: distributed.Ranks | None) -> Path | None:
     """The latest checkpoint; under torch.distributed the one rank 0 sees, so that every rank loads the same."""
     ckpt = latest_checkpoint(run_dir)
@@ -234,13 +261,11 @@ def train(
             idx = distributed.shard(batch_indices(cfg.train.seed, step, ds.n_episodes, b), ranks)
             obs, actions = (x.to(dev) for x in to_tensors(ds, idx))
             if learner is None:
-                loss, _ = train_step(model, opt, cfg, obs, actions)
-            else:
-                loss = distributed_step(learner, model, opt, cfg, obs, actions, ranks, b)
+                loss, s2 = train_step(model, opt, cfg, obs, actions)
+            else:  # s2 stays on its rank; a non-finite s2 there shows in the all-reduced loss
+                loss, s2 = distributed_step(learner, model, opt, cfg, obs, actions, ranks, b), None
             value = float(loss) / ds.tau  # per transition
-            if not np.isfinite(value):
-                raise ApclabError(f"train: loss became {value} at update {step + 1}; stopped, last good "
-                                  f"checkpoint kept in {run_dir / 'checkpoints'}")
+            check_finite(step + 1, value, s2, run_dir)
             if step == start:
                 first_loss = value
             loss_sum, n_sum = loss_sum + value, n_sum + 1
@@ -250,9 +275,11 @@ def train(
                 eps = n_sum * b / max(now - tick, 1e-9)
                 log.log(done, {"episodes": done * b, "train/loss": loss_sum / n_sum, "train/episodes_per_s": eps})
                 tick, loss_sum, n_sum = now, 0.0, 0
-            if main and (done % cfg.train.checkpoint_every == 0 or done == end):
-                save_checkpoint(run_dir, done, model, opt, {**run_state, "episodes": done * b,
-                                                            "processes": processes})
+            if done % cfg.train.checkpoint_every == 0 or done == end:
+                check_weights(done, model, run_dir)  # on every rank: DDP keeps their weights equal
+                if main:
+                    save_checkpoint(run_dir, done, model, opt, {**run_state, "episodes": done * b,
+                                                                "processes": processes})
             if main and progress is not None:
                 progress(done, total, {"loss": value})
         if ranks is not None:

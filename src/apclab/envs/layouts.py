@@ -183,6 +183,8 @@ def parse_world(text: str, rooms: dict[str, Room], source: str = "<world>") -> W
 
 def _read(path: str | Path) -> str:
     p = Path(path)
+    if p.is_dir():
+        raise LayoutError(f"{p}: is a directory, expected a text file")
     if not p.is_file():
         raise ApclabError(f"{p}: no such file")
     try:

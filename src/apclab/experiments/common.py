@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
@@ -38,17 +40,48 @@ class Context:
         return self.preset == "debug"
 
 
+COUNTS = re.compile(r"\d+(,\d+)*")  # a string parameter listing counts: "2,5,15,25,50"
+
+
 def apply_params(params: Any, overrides: dict[str, Any], name: str) -> Any:
-    """`--set exp.KEY=VALUE` overrides of an experiment's parameter dataclass, checked by name and type."""
+    """`--set exp.KEY=VALUE` overrides of an experiment's parameter dataclass, checked by name, type and range.
+
+    Experiment parameters are counts (an int >= 1: tau, episodes...; >= 0 where the default is 0: a seed, or
+    0 for automatic), finite floats, strings listing counts (`"2,5,15"`) or tuples of integers; a value of another
+    kind or out of range is refused by name (ranges that depend on other parameters, like baselines' ks in
+    1..tau, are the experiment's own checks).
+    """
     names = [f.name for f in fields(params)]
-    types = field_types(type(params))  # scalar fields are type-checked; others pass as given
+    types = field_types(type(params))  # scalar fields are type-checked; tuples below
     changes = {}
     for key, value in overrides.items():
         if key not in names:
-            raise ConfigError(f"--set exp.{key}: experiment {name} has no parameter {key!r} "
+            shown = key if key.isprintable() else repr(key)
+            raise ConfigError(f"--set exp.{shown}: experiment {name} has no parameter {key!r} "
                               f"(has: {', '.join(names)})")
-        changes[key] = coerce(f"--set exp.{key}", value, types[key]) if key in types else value
+        changes[key] = _check_param(f"--set exp.{key}", value, getattr(params, key), types.get(key))
     return replace(params, **changes)
+
+
+def _check_param(where: str, value: Any, default: Any, typ: type | None) -> Any:
+    counts_text = isinstance(default, str) and COUNTS.fullmatch(default)
+    if counts_text and isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)  # `--set exp.taus=15` reads as an int: one count
+    if isinstance(default, tuple):  # the type here; the experiment checks the range (ks: 1..tau)
+        if not isinstance(value, list | tuple) or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                          for x in value):
+            raise ConfigError(f"{where}: expected a list of integers like {list(default)}, got {value!r}")
+        return tuple(value)
+    value = coerce(where, value, typ) if typ is not None else value
+    least = 0 if default == 0 else 1  # a parameter that defaults to 0 (a seed, 0 = automatic) may be 0
+    if isinstance(value, int) and not isinstance(value, bool) and value < least:
+        raise ConfigError(f"{where}: must be >= {least}, got {value}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}: must be finite, got {value}")
+    if counts_text and (not COUNTS.fullmatch(value.replace(" ", "")) or
+                        any(int(x) < 1 for x in value.replace(" ", "").split(","))):
+        raise ConfigError(f"{where}: expected integers >= 1 separated by commas like {default!r}, got {value!r}")
+    return value
 
 
 def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: int, cfg: Config | None = None,
