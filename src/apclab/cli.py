@@ -247,6 +247,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if not sep:
             raise ApclabError(f"--set {item!r}: expected exp.key=value")
         overrides[key.strip()] = parse_value(raw)
+    for flag in ("rooms", "world"):  # --rooms/--world: shortcuts for exp.rooms / exp.world
+        if getattr(args, flag):
+            overrides[flag] = getattr(args, flag)
     t0 = time.perf_counter()
     made, bar = _missing_dirs(out), _bar("upd")
     try:
@@ -336,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--preset", default="small", choices=sorted(PRESETS),
                    help="model preset (default: small; paper = one inference step per transition)")
     x.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key or exp.PARAM")
+    x.add_argument("--rooms", help="rooms file, for experiments that take one (planning, changing-goals, new-world)")
+    x.add_argument("--world", help="world file, for experiments that take one (planning, changing-goals, new-world)")
     x.set_defaults(func=cmd_experiment)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",

@@ -201,10 +201,11 @@ def load_rooms(path: str | Path | None = None) -> dict[str, Room]:
     return parse_rooms(_read(path), str(path))
 
 
-def load_world(path: str | Path | None, rooms: dict[str, Room]) -> World:
+def load_world(path: str | Path | None, rooms: dict[str, Room], builtin: str = BUILTIN_WORLD) -> World:
+    """A world file, or with no path the built-in world named `builtin` (`builtin.world`, `new.world`)."""
     if path is None:
-        text = resources.files("apclab.assets").joinpath(BUILTIN_WORLD).read_text(encoding="utf-8")
-        return parse_world(text, rooms, f"<builtin>/{BUILTIN_WORLD}")
+        text = resources.files("apclab.assets").joinpath(builtin).read_text(encoding="utf-8")
+        return parse_world(text, rooms, f"<builtin>/{builtin}")
     return parse_world(_read(path), rooms, str(path))
 
 

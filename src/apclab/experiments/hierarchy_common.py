@@ -1,0 +1,124 @@
+"""What the hierarchy experiments (`planning`, `changing-goals`, `new-world`) share: the world, the learned lower
+level of its room types, an exploration to learn f2 from, and room-graph distances for choosing goals."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from apclab.envs.gridworld import Layout
+from apclab.envs.layouts import World, load_rooms, load_world
+from apclab.errors import ApclabError
+from apclab.experiments.common import Context, train_rooms
+from apclab.models.abstract import fit_f2
+from apclab.planning.hierarchy import Exploration, Lower, Planner, explore
+from apclab.planning.learn import learn_policy, score_policy, true_subgoals
+
+
+@dataclass(frozen=True)
+class HierarchyParams:
+    """Shared knobs; each experiment's `Params` starts from these."""
+
+    rooms: str = ""  # rooms file ("" = built-in)
+    world: str = ""  # world file ("" = built-in 3x3 world of ring and cross)
+    tau: int = 15
+    train_episodes: int = 64_000
+    walks_per_room: int = 32
+    policy_fit_steps: int = 800
+    explore_steps: int = 0  # higher-level steps of the exploration; 0 = 10 per room of the world
+    seed: int = 0
+
+
+def load_layout(p) -> tuple[World, Layout]:
+    rooms = load_rooms(p.rooms or None)
+    world = load_world(p.world or None, rooms)
+    return world, Layout.from_world(world)
+
+
+def world_rooms(world: World):
+    """The room types a world is built of, in the order of its `Layout.room_names`."""
+    return [world.rooms[n] for n in world.rooms]
+
+
+def learn_lower(ctx: Context, world: World, tag: str = "rooms") -> tuple[Lower, dict]:
+    """Train APC on random walks in the world's room types (each alone), then learn the subgoal policy."""
+    p = ctx.params
+    rooms = world_rooms(world)
+    if rooms[0].shape[0] < 3 or rooms[0].shape[1] < 3:
+        raise ApclabError(f"world rooms must be at least 3x3 for doors and subgoals, got {rooms[0].shape}")
+    cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes))
+    if ctx.debug:  # the debug preset's K = 8 left an output unit dead (a cell never predicted) on 3x3 rooms
+        cfg = replace(cfg, model=replace(cfg.model, n_basis=max(cfg.model.n_basis, 32)))
+    model, _, _ = train_rooms(ctx, tag, rooms, p.tau, p.train_episodes, cfg=cfg, seed=p.seed + 1)
+    lower, fit = learn_policy(model, ctx.cfg.inference, rooms, p.walks_per_room, p.tau, seed=p.seed,
+                              fit_steps=p.policy_fit_steps)
+    scores = score_policy(lower, rooms, seed=p.seed + 1)
+    ctx.log(f"policy: success {scores['policy_success_rate']:.3f}, optimal share {scores['policy_optimal_share']:.3f}")
+    return lower, {**fit, **scores}
+
+
+def start_of(layout: Layout, slot: int = 0) -> tuple[int, tuple[int, int]]:
+    """The first free cell of a slot."""
+    r, c = layout.free_cells(slot)[0]
+    return slot, (int(r), int(c))
+
+
+def explore_world(ctx: Context, lower: Lower, layout: Layout, seed: int, steps: int | None = None) -> Exploration:
+    """Explore from the first free cell of slot 0, knowing only that slot's place in the world."""
+    n = steps or ctx.params.explore_steps or 10 * layout.n_slots
+    slot, pos = start_of(layout)
+    place = tuple(int(x) for x in layout.slot_cell[slot])
+    return explore(lower, layout, slot, pos, place, n, np.random.default_rng([seed, 3]))
+
+
+def learn_planner(lower: Lower, memory: Exploration, seed: int) -> Planner:
+    f2 = fit_f2(memory.records, len(memory.places), lower.model.cfg.d, seed=seed)
+    return Planner(lower, f2, memory)
+
+
+def f2_scores(planner: Planner, held_out: Exploration) -> dict[str, float]:
+    """f2 on higher-level steps of another exploration: exit open/blocked, and the next room's type.
+
+    The next room's type is the nearest room-type centre (from the training exploration's s2, by true type)
+    of f2's predicted s2; true types are used for scoring only."""
+    mem = planner.memory
+    ids = mem.place_id()
+    rec = held_out.records
+    known = np.array([held_out.places[i] in ids for i in rec["place"]])
+    place = np.array([ids.get(held_out.places[i], 0) for i in rec["place"]])
+    opened, s2_next = planner.f2.predict(place[known], rec["s2"][known], rec["a2"][known])
+    types = np.unique(mem.true_room)
+    centres = np.stack([mem.records["s2"][mem.true_room == t].mean(0) for t in types])
+    nearest = types[((s2_next[:, None] - centres[None]) ** 2).sum(-1).argmin(1)]
+    went = rec["opened"][known]
+    return {"f2_heldout_steps": int(known.sum()),
+            "f2_open_accuracy": float((opened == went).mean()),
+            "f2_next_room_accuracy": float((nearest[went] == held_out.true_room_next[known][went]).mean())
+            if went.any() else float("nan")}
+
+
+def room_distances(layout: Layout) -> np.ndarray:
+    """(S, S) number of doors between slots (BFS over the room graph), -1 where not connected."""
+    n = layout.n_slots
+    out = np.full((n, n), -1, dtype=np.int64)
+    for s in range(n):
+        out[s, s] = 0
+        frontier, d = [s], 0
+        while frontier:
+            d += 1
+            nxt = []
+            for x in frontier:
+                for y in layout.neighbour[x]:
+                    if y >= 0 and out[s, y] < 0:
+                        out[s, y] = d
+                        nxt.append(int(y))
+            frontier = nxt
+    return out
+
+
+def goal_cells(world: World, layout: Layout, slot: int) -> np.ndarray:
+    """The true goal-subgoal cells of a slot's room (where goals are placed)."""
+    room = world.rooms[layout.room_names[layout.slot_room[slot]]]
+    g = true_subgoals(room)[4:]
+    return g[g >= 0]

@@ -1,0 +1,126 @@
+"""`new-world` (paper Sec. VIII, Fig. 10): a new composition of known room types needs only f2 relearned.
+
+The agent learns its lower level (APC on the room types, the subgoal policy) and explores the first world.
+Then it is put in a world it has never seen, built of the same room types: the lower-level model, `s2` and the
+policy are reused as they are; only f2 is learned again, from explorations of growing length. For each length,
+planning is scored on random (start, goal) queries in the new world. The exploration it needed is set against
+learning the new world from scratch, which needs the lower level's random-walk data as well.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from apclab.envs.gridworld import Layout
+from apclab.envs.layouts import load_rooms, load_world
+from apclab.errors import ApclabError
+from apclab.experiments.common import Context, write_results
+from apclab.experiments.hierarchy_common import (
+    HierarchyParams,
+    explore_world,
+    goal_cells,
+    learn_lower,
+    learn_planner,
+    load_layout,
+    room_distances,
+)
+from apclab.planning.search import state_id
+
+NAME = "new-world"
+CLAIM = ("Paper Sec. VIII / Fig. 10: when rooms are composed into a new world, only the transitions at the "
+         "higher level must be relearnt; the lower level's dynamics, s2 and policies transfer as they are.")
+
+
+@dataclass(frozen=True)
+class Params(HierarchyParams):
+    new_world: str = ""  # the new world file ("" = built-in new.world)
+    budgets: tuple[int, ...] = (4, 8, 16, 32, 64, 128)  # higher-level steps of each exploration of the new world
+    queries: int = 40
+
+
+def params_for(preset: str) -> Params:
+    if preset == "debug":
+        return Params(train_episodes=32_000, walks_per_room=12, policy_fit_steps=400, budgets=(8, 64),
+                      queries=10)
+    return Params()
+
+
+def score_planning(planner, world, layout: Layout, queries: int, rng: np.random.Generator) -> float:
+    """Share of random (start cell, goal subgoal cell) queries the plan takes to the goal in the true world."""
+    dist = room_distances(layout)
+    w = layout.room_shape[1]
+    ok = 0
+    for _ in range(queries):
+        s_slot = int(rng.integers(layout.n_slots))
+        g_slot = int(rng.choice(np.flatnonzero(dist[s_slot] >= 0)))
+        goal = int(rng.choice(goal_cells(world, layout, g_slot)))
+        cells = layout.free_cells(s_slot)
+        r, c = (int(x) for x in cells[int(rng.integers(len(cells)))])
+        place = (int(layout.slot_cell[s_slot][0]), int(layout.slot_cell[s_slot][1]))
+        gplace = (int(layout.slot_cell[g_slot][0]), int(layout.slot_cell[g_slot][1]))
+        plan = planner.plan(place, r * w + c, gplace, goal)
+        if plan is None:
+            continue
+        slot, pos, _, done = planner.execute(layout, plan, s_slot, (r, c))
+        ok += done and state_id(layout, slot, pos) == state_id(layout, g_slot, divmod(goal, w))
+    return ok / queries
+
+
+def run(ctx: Context) -> dict:
+    p = ctx.params
+    world, layout = load_layout(p)
+    rooms = load_rooms(p.rooms or None)
+    new = load_world(p.new_world or None, rooms, builtin="new.world")
+    unknown = sorted(set(new.rooms) - set(world.rooms))
+    if unknown:
+        raise ApclabError(f"{p.new_world}: room types the first world lacks: {', '.join(unknown)}")
+    new_layout = Layout.from_world(new)
+    lower, policy_metrics = learn_lower(ctx, world)
+    first = explore_world(ctx, lower, layout, p.seed)
+    rng = np.random.default_rng([p.seed, 23])
+    first_score = score_planning(learn_planner(lower, first, p.seed), world, layout, p.queries, rng)
+    curve = []
+    for budget in p.budgets:
+        memory = explore_world(ctx, lower, new_layout, p.seed + budget, steps=budget)
+        score = score_planning(learn_planner(lower, memory, p.seed), new, new_layout, p.queries, rng)
+        curve.append({"higher_level_steps": budget, "primitive_steps": memory.primitive_steps,
+                      "places_found": len(memory.places), "success_rate": score})
+        ctx.log(f"new world, {budget} higher-level steps ({memory.primitive_steps} primitive): success {score:.2f}")
+    solved = [c for c in curve if c["success_rate"] >= 1.0]
+    reuse = solved[0]["primitive_steps"] if solved else None
+    scratch_lower = p.train_episodes * p.tau  # the random-walk transitions the lower level was trained on
+    metrics = {
+        "first_world_success_rate": first_score,
+        "new_world_rooms": int(new_layout.n_slots),
+        "reuse_primitive_steps_to_solve": reuse,
+        "reuse_higher_level_steps_to_solve": solved[0]["higher_level_steps"] if solved else None,
+        "scratch_lower_level_transitions": scratch_lower,
+        "scratch_primitive_steps_to_solve": scratch_lower + reuse if reuse is not None else None,
+        "scratch_over_reuse": (scratch_lower + reuse) / reuse if reuse else None,
+        "final_success_rate": curve[-1]["success_rate"],
+        "policy_success_rate": policy_metrics["policy_success_rate"],
+        "by_budget": curve,
+    }
+    _plot(ctx, curve)
+    notes = ("From scratch = the lower level's random-walk training data in the new world plus the same "
+             "exploration for f2; reuse = the exploration alone. Queries: random start cells and goal "
+             "subgoal cells, scored in the true world.")
+    return write_results(ctx, NAME, CLAIM, metrics, ["new_world.png"], notes=notes)
+
+
+def _plot(ctx: Context, curve: list[dict]) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([c["primitive_steps"] for c in curve], [c["success_rate"] for c in curve], "o-",
+            label="reuse lower level, relearn f2")
+    ax.set_xscale("log")
+    ax.set_xlabel("exploration of the new world (primitive steps)")
+    ax.set_ylabel("planning success rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_title("New composition: success against exploration", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(ctx.out / "new_world.png", dpi=120)
+    plt.close(fig)

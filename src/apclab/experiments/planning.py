@@ -1,0 +1,131 @@
+"""`planning` (paper Fig. 6 right, Sec. VIII): planning over abstract actions against planners over primitive ones.
+
+The APC agent learns its lower level (APC on the world's room types, then the subgoal policy), explores the
+world to learn f2, and plans with Dijkstra over (place, entry cell). The baselines plan over primitive actions
+with the TRUE dynamics: the MPC tree search (no duplicate detection) and a graph search (with it). Cost is
+counted in model evaluations for all three.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from apclab.experiments.common import Context, write_results
+from apclab.experiments.hierarchy_common import (
+    HierarchyParams,
+    explore_world,
+    f2_scores,
+    goal_cells,
+    learn_lower,
+    learn_planner,
+    load_layout,
+    room_distances,
+)
+from apclab.planning.search import graph_search, state_id, tree_search_cost, world_table
+
+NAME = "planning"
+CLAIM = ("Paper Fig. 6 (right): with abstract actions, APC plans over a few room-to-room steps, so its planning "
+         "cost grows slowly with the goal's distance, while an MPC tree search over primitive actions grows "
+         "exponentially.")
+
+
+@dataclass(frozen=True)
+class Params(HierarchyParams):
+    queries_per_distance: int = 8
+
+
+def params_for(preset: str) -> Params:
+    if preset == "debug":
+        return Params(train_episodes=32_000, walks_per_room=12, policy_fit_steps=400, queries_per_distance=2)
+    return Params()
+
+
+def run(ctx: Context) -> dict:
+    p = ctx.params
+    world, layout = load_layout(p)
+    lower, policy_metrics = learn_lower(ctx, world)
+    memory = explore_world(ctx, lower, layout, p.seed)
+    planner = learn_planner(lower, memory, p.seed)
+    f2m = f2_scores(planner, explore_world(ctx, lower, layout, p.seed + 100))
+    table = world_table(layout)
+    dist = room_distances(layout)
+    rng = np.random.default_rng([p.seed, 5])
+    rows, successes = [], []
+    w = layout.room_shape[1]
+    for d in range(int(dist[0].max()) + 1):
+        costs = {k: [] for k in ("apc_cost", "mpc_tree_cost", "mpc_graph_cost", "apc_path_steps",
+                                 "optimal_path_steps")}
+        pairs = np.argwhere(dist == d)
+        for i in rng.permutation(len(pairs))[:p.queries_per_distance]:
+            s_slot, g_slot = (int(x) for x in pairs[i])
+            goal = int(rng.choice(goal_cells(world, layout, g_slot)))
+            free = [tuple(int(v) for v in c) for c in layout.free_cells(s_slot) if (s_slot, c[0] * w + c[1])
+                    != (g_slot, goal)]
+            start = free[int(rng.integers(len(free)))]
+            sid, gid = state_id(layout, s_slot, start), state_id(layout, g_slot, divmod(goal, w))
+            optimal, graph_cost, _ = graph_search(table, sid, gid)
+            _, tree_cost = tree_search_cost(table, sid, gid)
+            plan = planner.plan(_place(layout, s_slot), start[0] * w + start[1], _place(layout, g_slot), goal)
+            ok, steps = False, np.nan
+            if plan is not None:
+                slot, pos, steps, done = planner.execute(layout, plan, s_slot, start)
+                ok = done and state_id(layout, slot, pos) == gid
+                costs["apc_cost"].append(plan.evaluations)
+            successes.append(ok)
+            costs["mpc_tree_cost"].append(tree_cost)
+            costs["mpc_graph_cost"].append(graph_cost)
+            costs["apc_path_steps"].append(steps if ok else np.nan)
+            costs["optimal_path_steps"].append(optimal)
+        rows.append({"distance_rooms": d, "queries": len(costs["mpc_graph_cost"]),
+                     **{k: float(np.nanmean(v)) if len(v) else float("nan") for k, v in costs.items()}})
+    far = rows[-1]
+    metrics = {
+        "success_rate": float(np.mean(successes)),
+        "apc_path_over_optimal": float(sum(r["apc_path_steps"] * r["queries"] for r in rows)
+                                       / sum(r["optimal_path_steps"] * r["queries"] for r in rows)),
+        "tree_over_apc_cost_at_max_distance": far["mpc_tree_cost"] / far["apc_cost"],
+        "graph_over_apc_cost_at_max_distance": far["mpc_graph_cost"] / far["apc_cost"],
+        "world_rooms": int(layout.n_slots),
+        "explore_primitive_steps": memory.primitive_steps,
+        "explore_higher_level_steps": len(memory.records["a2"]),
+        "places_found": len(memory.places),
+        **f2m,
+        **{k: v for k, v in policy_metrics.items() if k != "policy_by_room"},
+        "policy_by_room": policy_metrics["policy_by_room"],
+        "by_distance": rows,
+    }
+    _plot(ctx, rows)
+    return write_results(ctx, NAME, CLAIM, metrics, ["planning_cost.png"],
+                         notes="Costs are means over the queries at each distance, in model evaluations.")
+
+
+def _place(layout, slot: int) -> tuple[int, int]:
+    return int(layout.slot_cell[slot][0]), int(layout.slot_cell[slot][1])
+
+
+def _plot(ctx: Context, rows: list[dict]) -> None:
+    d = [r["distance_rooms"] for r in rows]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    for key, label, style in (("mpc_tree_cost", "MPC tree search (true dynamics)", "s-"),
+                              ("mpc_graph_cost", "graph search (true dynamics)", "^-"),
+                              ("apc_cost", "APC, abstract actions (learned f2)", "o-")):
+        ax.plot(d, [max(r[key], 1) for r in rows], style, label=label)
+    ax.set_yscale("log")
+    ax.set_xticks(d)
+    ax.set_xlabel("distance to the goal (rooms)")
+    ax.set_ylabel("planning cost (model evaluations)")
+    ax.set_title("Planning cost against distance", fontsize=10)
+    ax.legend(fontsize=8)
+    bx.plot(d, [r["optimal_path_steps"] for r in rows], "k--", label="optimal")
+    bx.plot(d, [r["apc_path_steps"] for r in rows], "o-", label="APC (executed)")
+    bx.set_xticks(d)
+    bx.set_xlabel("distance to the goal (rooms)")
+    bx.set_ylabel("primitive steps to the goal")
+    bx.set_title("Path length", fontsize=10)
+    bx.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(ctx.out / "planning_cost.png", dpi=120)
+    plt.close(fig)
