@@ -47,6 +47,7 @@ class Row:
     message: str  # what follows `apclab: error: `
     files: dict[str, str | bytes] = field(default_factory=dict)  # written into the working directory first
     setup: Callable[[Path], None] | None = None  # more set-up: datasets, a trained run
+    skip: Callable[[], str | None] = lambda: None  # a reason this machine cannot show the fault, or None
 
 
 # --- set-up helpers -------------------------------------------------------------------------------------------
@@ -264,6 +265,8 @@ ROWS: list[Row] = [
         "collect --help)"),
     Row("collect", "two sources (--world and --gym-env)", f"collect --world w.world --gym-env CartPole-v1 {C}",
         "collect: give one of --rooms/--room, --world, --gym-env"),
+    Row("collect", "--workers 0", "collect --episodes 5 --length 3 --workers 0 --out d.npz",
+        "--workers: must be >= 1, got 0"),
     Row("collect", "--out missing", "collect --episodes 5 --length 3",
         "the following arguments are required: --out (see apclab collect --help)"),
     Row("collect", "--out in a directory that does not exist", "collect --episodes 5 --length 3 --out no/d.npz",
@@ -397,6 +400,14 @@ ROWS: list[Row] = [
          "--set: inference.window: must be one of current, seen, got 'all'"),
         ("--set: negative threads", "train.threads=-1", "--set: train.threads: must be >= 0, got -1"),
     ]],
+    Row("train", "--nproc 0", f"{TRAIN} --nproc 0", "--nproc: must be >= 1, got 0", setup=npz()),
+    Row("train", "--nproc above the batch size", f"{TRAIN} --nproc 33",
+        "33 processes: more than the episodes per update (train.batch_size = 32); each rank needs at least one "
+        "episode", setup=npz()),
+    Row("train", "--device cuda without a GPU", f"{TRAIN} --device cuda", "--device cuda: no CUDA device is visible...",
+        setup=npz(), skip=lambda: "a CUDA device is visible" if _cuda() else None),
+    Row("train", "--device unknown", f"{TRAIN} --device tpu", "argument --device: invalid choice: 'tpu' (choose from "
+        "'cpu', 'cuda') (see apclab train --help)", setup=npz()),
     Row("train", "--seed negative", f"{TRAIN} --seed -3", "--seed: must be >= 0, got -3", setup=npz()),
     # train: output and existing runs
     Row("train", "--out in a directory that does not exist", "train --data d.npz --preset debug --out no/run",
@@ -562,6 +573,8 @@ def snapshot(d: Path) -> dict[str, str]:
 def test_bad_input_refused_by_name(row: Row, tmp_path, monkeypatch, capsys):
     if str(READ_ONLY) in row.args and (not READ_ONLY.is_dir() or _writable(READ_ONLY)):
         pytest.skip(f"{READ_ONLY} is writable here")
+    if row.skip() is not None:
+        pytest.skip(row.skip())
     for name, content in row.files.items():
         (tmp_path / name).write_bytes(content if isinstance(content, bytes) else content.encode())
     if row.setup is not None:
@@ -589,6 +602,12 @@ def test_bad_input_refused_by_name(row: Row, tmp_path, monkeypatch, capsys):
     assert snapshot(tmp_path) == before, "the command left output behind"
 
 
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 def _writable(d: Path) -> bool:
     import tempfile
 
@@ -600,12 +619,14 @@ def _writable(d: Path) -> bool:
 
 
 def test_every_message_names_what_is_wrong():
-    """Each message carries one of its command line's own words: a file, a flag, a --set key, a name."""
+    """Each message carries one of its command line's own words (a file, a flag, a --set key, a name) or the
+    config field at fault (`train.batch_size`)."""
+    fields_ = {f"{s}.{k}" for s, cls in SECTIONS.items() for k in field_types(cls)}
     for row in ROWS:
         words = set()
         for arg in shlex.split(row.args):
             words.update({arg, arg.split("=")[0], Path(arg).name})
-        words |= set(row.files) | _options(row.command)
+        words |= set(row.files) | _options(row.command) | fields_
         words = {w for w in words if len(w) > 2}
         words.discard(row.command)
         assert any(w in row.message for w in words), row

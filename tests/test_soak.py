@@ -93,7 +93,7 @@ def _write_report(out: Path, samples: list, growth: float, slope: float, first: 
     ax.axvline(WARMUP / 1e3, color="grey", ls="--", lw=0.8, label="end of warm-up")
     ax.set_xlabel("episodes trained (thousands)")
     ax.set_ylabel("resident memory (MiB)")
-    ax.set_title(f"Soak: RSS every 10k episodes; growth after warm-up {growth:+.1f} MiB, slope {slope:+.1f} MiB/1M")
+    ax.set_title(f"1M episodes: growth after warm-up {growth:+.1f} MiB, slope {slope:+.1f} MiB per 1M", fontsize=10)
     ax.legend(loc="lower right")
     fig.tight_layout()
     fig.savefig(out / "soak_rss.png", dpi=110)
