@@ -215,13 +215,17 @@ class AbstractTransition(nn.Module):
 
 def fit_f2(records: dict[str, np.ndarray], n_places: int, d: int, steps: int = 800, lr: float = 3e-3,
            seed: int = 0) -> AbstractTransition:
-    """Learn f2 from higher-level steps: `place`, `s2`, `a2`, `opened`, `s2_next` arrays (eq.-free: BCE + MSE)."""
+    """Learn f2 from higher-level steps: `place`, `s2`, `a2`, `opened` and `s2_target` (else `s2_next`) arrays,
+    and `s2_memory` (the place's remembered s2) if given, by binary cross-entropy on the exit and squared
+    error on the next s2."""
     torch.manual_seed(seed)
     f2 = AbstractTransition(n_places, d)
-    place, a2 = torch.as_tensor(records["place"]), torch.as_tensor(records["a2"])
-    s2 = torch.as_tensor(records["s2"], dtype=torch.float32)
-    opened = torch.as_tensor(records["opened"], dtype=torch.float32)
-    s2_next = torch.as_tensor(records["s2_next"], dtype=torch.float32)
+    inputs = [records["s2"]] + ([records["s2_memory"]] if "s2_memory" in records else [])
+    k = len(inputs)  # each step once with the s2 inferred then, once with the s2 remembered of the place
+    place, a2 = torch.as_tensor(records["place"]).repeat(k), torch.as_tensor(records["a2"]).repeat(k)
+    s2 = torch.as_tensor(np.concatenate(inputs), dtype=torch.float32)
+    opened = torch.as_tensor(records["opened"], dtype=torch.float32).repeat(k)
+    s2_next = torch.as_tensor(records.get("s2_target", records["s2_next"]), dtype=torch.float32).repeat(k, 1)
     opt = torch.optim.Adam(f2.parameters(), lr=lr)
     for _ in range(steps):
         logit, pred = f2(place, s2, a2)

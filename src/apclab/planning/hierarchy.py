@@ -125,21 +125,28 @@ class Exploration:
 
 def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place: tuple[int, int],
             high_steps: int, rng: np.random.Generator) -> Exploration:
-    """Wander the world by abstract actions, preferring exits not yet tried from the current place.
-
-    On entering a room the agent infers its s2 by a short walk; each exit it takes is one higher-level step."""
+    """Explore the world by abstract actions: an untried exit of the current place if there is one, else the way
+    to the nearest place that has one; stops when every exit of every place found has been tried (or after
+    `high_steps`). On entering a room the agent infers its s2 by a short walk; each exit taken is one
+    higher-level step."""
     s = np.array([slot])
     p = np.array([pos])
     s2, s, p, prim = lower.infer_s2(layout, s, p, rng)
-    rec: dict[str, list] = {k: [] for k in ("place", "s2", "a2", "opened", "s2_next")}
+    rec: dict[str, list] = {k: [] for k in ("place", "s2", "a2", "opened", "s2_next", "place_next")}
     rooms, rooms_next = [], []
     ids: dict[tuple[int, int], int] = {place: 0}
     seen_s2: dict[int, list[np.ndarray]] = {0: [s2[0]]}
     tried: set[tuple[int, int]] = set()
+    graph: dict[int, dict[int, int]] = {0: {}}  # place id -> {exit: place id} for the exits found open
     for _ in range(high_steps):
         here = ids[place]
         untried = [a for a in range(4) if (here, a) not in tried]
-        a2 = int(rng.choice(untried)) if untried else int(rng.integers(4))
+        if untried:
+            a2 = int(rng.choice(untried))
+        else:  # head for the nearest place with an exit not yet tried, over the exits known to be open
+            a2 = _towards_untried(graph, here, tried)
+            if a2 < 0:
+                break  # every exit of every place reached has been tried: the exploration is complete
         room = int(layout.slot_room[s[0]])
         s, p, steps, _, crossed = lower.run_subgoal(layout, s, p, np.array([a2]), s2, np.array([-1]))
         prim += int(steps[0])
@@ -148,22 +155,45 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
         if crossed[0]:
             place = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
             ids.setdefault(place, len(ids))
+            graph[here][a2] = ids[place]
+            graph.setdefault(ids[place], {})
             s2_next, s, p, walk = lower.infer_s2(layout, s, p, rng)
             prim += walk
             seen_s2.setdefault(ids[place], []).append(s2_next[0])
-        for k, v in zip(rec, (here, s2[0], a2, bool(crossed[0]), s2_next[0]), strict=True):
+        for k, v in zip(rec, (here, s2[0], a2, bool(crossed[0]), s2_next[0], ids[place]), strict=True):
             rec[k].append(v)
         rooms.append(room)
         rooms_next.append(int(layout.slot_room[s[0]]))
         s2 = s2_next
     places = sorted(ids, key=ids.get)
-    place_s2 = np.stack([np.mean(seen_s2[i], axis=0) for i in range(len(places))])
+    place_s2 = np.stack([np.mean(seen_s2[i], axis=0) for i in range(len(places))]).astype(np.float32)
+    place_next = np.array(rec["place_next"], dtype=np.int64)
     return Exploration(
         records={"place": np.array(rec["place"], dtype=np.int64), "s2": np.array(rec["s2"], dtype=np.float32),
                  "a2": np.array(rec["a2"], dtype=np.int64), "opened": np.array(rec["opened"]),
-                 "s2_next": np.array(rec["s2_next"], dtype=np.float32)},
+                 "s2_next": np.array(rec["s2_next"], dtype=np.float32), "place_next": place_next,
+                 # f2's target: the next place's s2 averaged over every visit (one walk's inference is noisy)
+                 "s2_target": place_s2[place_next], "s2_memory": place_s2[np.array(rec["place"], dtype=np.int64)]},
         places=places, place_s2=place_s2, place_goals=lower.goal_cells(place_s2), primitive_steps=prim,
         true_room=np.array(rooms), true_room_next=np.array(rooms_next))
+
+
+def _towards_untried(graph: dict[int, dict[int, int]], here: int, tried: set[tuple[int, int]]) -> int:
+    """The first exit on a shortest path (in rooms) to a place with an untried exit; -1 if there is none."""
+    first = {here: -1}
+    frontier = [here]
+    while frontier:
+        nxt = []
+        for x in frontier:
+            for a2, y in sorted(graph[x].items()):
+                if y in first:
+                    continue
+                first[y] = a2 if x == here else first[x]
+                if any((y, a) not in tried for a in range(4)):
+                    return first[y]
+                nxt.append(y)
+        frontier = nxt
+    return -1
 
 
 @dataclass
@@ -215,7 +245,10 @@ class Planner:
             a2s = list(range(len(EXITS))) + ([len(EXITS) + int(goal_k[0])] if place == goal_place else [])
             dur = self.lower.policy.steps(np.full(len(a2s), entry), np.array(a2s), s2.repeat(len(a2s), 0))
             if place not in f2_of:  # f2 depends on the place and its s2, not on the entry cell: once per place
-                f2_of[place] = self.f2.predict(np.full(4, ids[place]), s2.repeat(4, 0), np.arange(4))
+                # f2's input is the s2 the agent remembers of the place, so its predictions do not drift along a
+                # chain of predictions; its output is the s2 the policy uses in the next room.
+                here_s2 = mem.place_s2[ids[place]][None].repeat(4, 0)
+                f2_of[place] = self.f2.predict(np.full(4, ids[place]), here_s2, np.arange(4))
                 evals += 4
             opened, s2_next = f2_of[place]
             evals += len(a2s)

@@ -8,6 +8,7 @@ looks at the rooms' true walls: `score_policy` does, to measure success and step
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from apclab.config import InferenceConfig
 from apclab.envs.gridworld import Layout
@@ -19,14 +20,21 @@ from apclab.planning.search import distances_to, world_table
 
 
 def learn_policy(model: APC, inference: InferenceConfig, rooms: list[Room], walks_per_room: int, walk: int,
-                 seed: int = 0, fit_steps: int = 1500) -> tuple[Lower, dict[str, float]]:
-    """The lower level of `rooms` (one size): policy fit on s2 inferred from `walks_per_room` walks per room."""
+                 seed: int = 0, fit_steps: int = 1500, augment: int = 3) -> tuple[Lower, dict[str, float]]:
+    """The lower level of `rooms` (one size): policy fit on s2 inferred from `walks_per_room` walks per room,
+    and `augment` noisy copies of each."""
     shape = rooms[0].shape
+    torch.manual_seed(seed)  # the policy's initial weights
     lower = Lower(model, inference, SubgoalPolicy(shape[0] * shape[1], model.cfg.d), shape, walk)
     rng = np.random.default_rng([seed, 7])
     layout = Layout.from_rooms(rooms)
     slot = np.repeat(np.arange(len(rooms)), walks_per_room)
     s2, _, _, _ = lower.infer_s2(layout, slot, layout.random_starts(rng, slot), rng)
+    # The policy meets s2 from other walks and from f2's predictions, not only these: train it on noisy copies
+    # too (noise of the s2 spread's own scale). The targets stay exact for every copy: they are planned through
+    # the model's transition function generated from that very s2.
+    noisy = s2[None] + rng.normal(size=(augment, *s2.shape)) * s2.std(0)
+    s2 = np.concatenate([s2, noisy.reshape(-1, s2.shape[1])]).astype(np.float32)
     examples, evals = policy_targets(model, s2, shape)
     fit = fit_policy(lower.policy, s2, examples, steps=fit_steps, seed=seed)
     return lower, {**fit, "policy_model_evaluations": evals, "policy_examples": len(examples[0])}
