@@ -37,7 +37,8 @@ CLAIM = ("Paper Sec. VIII / Fig. 10: when rooms are composed into a new world, o
 @dataclass(frozen=True)
 class Params(HierarchyParams):
     new_world: str = ""  # the new world file ("" = built-in new.world)
-    budgets: tuple[int, ...] = (4, 8, 16, 32, 64, 128)  # higher-level steps of each exploration of the new world
+    budgets: tuple[int, ...] = (4, 8, 16, 32, 48, 64, 128)  # most higher-level steps of each exploration
+    # (an exploration stops sooner when every exit of every room it found has been tried)
     queries: int = 40
 
 
@@ -84,11 +85,15 @@ def run(ctx: Context) -> dict:
     first_score = score_planning(learn_planner(lower, first, p.seed), world, layout, p.queries, rng)
     curve = []
     for budget in p.budgets:
-        memory = explore_world(ctx, lower, new_layout, p.seed + budget, steps=budget)
+        # One seed for every budget: each exploration is the first `budget` steps of the same one.
+        memory = explore_world(ctx, lower, new_layout, p.seed + 1, steps=budget)
         score = score_planning(learn_planner(lower, memory, p.seed), new, new_layout, p.queries, rng)
-        curve.append({"higher_level_steps": budget, "primitive_steps": memory.primitive_steps,
-                      "places_found": len(memory.places), "success_rate": score})
-        ctx.log(f"new world, {budget} higher-level steps ({memory.primitive_steps} primitive): success {score:.2f}")
+        curve.append({"budget": budget, "higher_level_steps": len(memory.records["a2"]),
+                      "primitive_steps": memory.primitive_steps, "places_found": len(memory.places),
+                      "success_rate": score})
+        took = curve[-1]["higher_level_steps"]
+        ctx.log(f"new world, exploration of at most {budget} higher-level steps (took {took}, "
+                f"{memory.primitive_steps} primitive): planning success {score:.2f}")
     solved = [c for c in curve if c["success_rate"] >= 1.0]
     reuse = solved[0]["primitive_steps"] if solved else None
     scratch_lower = p.train_episodes * p.tau  # the random-walk transitions the lower level was trained on
@@ -97,6 +102,7 @@ def run(ctx: Context) -> dict:
         "new_world_rooms": int(new_layout.n_slots),
         "reuse_primitive_steps_to_solve": reuse,
         "reuse_higher_level_steps_to_solve": solved[0]["higher_level_steps"] if solved else None,
+        "new_world_places_found": curve[-1]["places_found"],
         "scratch_lower_level_transitions": scratch_lower,
         "scratch_primitive_steps_to_solve": scratch_lower + reuse if reuse is not None else None,
         "scratch_over_reuse": (scratch_lower + reuse) / reuse if reuse else None,
@@ -104,21 +110,22 @@ def run(ctx: Context) -> dict:
         "policy_success_rate": policy_metrics["policy_success_rate"],
         "by_budget": curve,
     }
-    _plot(ctx, curve)
+    _plot(ctx, curve, scratch_lower)
     notes = ("From scratch = the lower level's random-walk training data in the new world plus the same "
              "exploration for f2; reuse = the exploration alone. Queries: random start cells and goal "
              "subgoal cells, scored in the true world.")
     return write_results(ctx, NAME, CLAIM, metrics, ["new_world.png"], notes=notes)
 
 
-def _plot(ctx: Context, curve: list[dict]) -> None:
+def _plot(ctx: Context, curve: list[dict], scratch_lower: int) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot([c["primitive_steps"] for c in curve], [c["success_rate"] for c in curve], "o-",
             label="reuse lower level, relearn f2")
-    ax.set_xscale("log")
     ax.set_xlabel("exploration of the new world (primitive steps)")
     ax.set_ylabel("planning success rate")
     ax.set_ylim(-0.05, 1.05)
+    ax.text(0.98, 0.05, f"from scratch: + {scratch_lower:,} random-walk transitions\nfor the lower level",
+            transform=ax.transAxes, ha="right", fontsize=8)
     ax.set_title("New composition: success against exploration", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
