@@ -138,8 +138,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bar(unit: str, scale: int = 1):
-    """A tqdm progress callback; with `scale` (episodes per update) it counts and rates episodes."""
+def _bar(unit: str, scale: int = 1, leave: bool = True):
+    """A tqdm progress callback; with `scale` (episodes per update) it counts and rates episodes; `leave=False`
+    clears the bar when done (reproduce: one bar per experiment under the bar over experiments)."""
     from tqdm import tqdm
 
     state: dict = {}
@@ -151,7 +152,7 @@ def _bar(unit: str, scale: int = 1):
     def update(done: int, total: int, values: dict | None = None) -> None:
         if "bar" not in state or state["bar"].total != total:
             state["bar"] = tqdm(total=total, unit=unit, initial=done - 1 if done else 0, dynamic_ncols=True,
-                                file=sys.stderr, unit_scale=scale if scale > 1 else False)
+                                file=sys.stderr, unit_scale=scale if scale > 1 else False, leave=leave)
         bar = state["bar"]
         bar.update(done - bar.n)
         if values:
@@ -278,11 +279,57 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from apclab import reproduce
+
+    names = reproduce.select(args.only)
+    out = _output_dir(args.out, make_parents=True)
+    made = _missing_dirs(out)
+    outer = tqdm(total=len(names), unit="exp", desc="reproduce", dynamic_ncols=True, file=sys.stderr)
+    state: dict = {}
+
+    def progress_for(name: str):
+        outer.set_description(name)
+        state["bar"] = _bar("upd", leave=False)
+        return state["bar"]
+
+    def done(o) -> None:
+        if "bar" in state:
+            state.pop("bar").close()
+        outer.update(1)
+        took = f"{o.seconds:.1f}s" if o.seconds is not None else "-"
+        tqdm.write(f"{o.name}: {o.status} ({took}){' - ' + o.error if o.error else ''}", file=sys.stderr)
+
+    try:
+        result = reproduce.reproduce(out, args.preset, args.only, progress_for=progress_for, done=done,
+                                     log=lambda s: tqdm.write(s, file=sys.stderr))
+    except ApclabError:  # refused before anything ran: leave no empty directory behind
+        _remove_empty(made)
+        raise
+    finally:
+        if "bar" in state:
+            state.pop("bar").close()
+        outer.close()
+    counts = {s: sum(o.status == s for o in result.outcomes) for s in ("ok", "skipped", "failed", "not run")}
+    print(f"wrote {result.report} in {result.seconds:.0f}s: " + ", ".join(f"{n} {s}" for s, n in counts.items()
+                                                                         if n))
+    if result.failed:
+        print(f"apclab: reproduce: {len(result.failed)} of {len(result.outcomes)} experiments failed "
+              f"({', '.join(o.name for o in result.failed)}); see {result.report}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from apclab.config import PRESETS, describe
 
     p = _Parser(prog="apclab", description="Active Predictive Coding: learn hierarchical world "
                                 "models whose abstract state s2 generates the lower-level transition function.")
+    from apclab import __version__
+
+    p.add_argument("--version", action="version", version=f"apclab {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="small end-to-end run: collect, train (small preset), evaluate, figures",
@@ -342,6 +389,19 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--rooms", help="rooms file, for experiments that take one (planning, changing-goals, new-world)")
     x.add_argument("--world", help="world file, for experiments that take one (planning, changing-goals, new-world)")
     x.set_defaults(func=cmd_experiment)
+
+    r = sub.add_parser("reproduce", help="every experiment, then DIR/index.html (skips current results)",
+                       description="Run every paper experiment in order into DIR/<name>/ and write the report "
+                       "DIR/index.html (self-contained: figures embedded). An experiment whose results in DIR are "
+                       "current (same preset, config, parameters and code version) is skipped. A failing "
+                       "experiment does not stop the others; it is shown as failed and the exit status is 1. "
+                       "docs/reproduce.md")
+    r.add_argument("--out", required=True, help="output directory (made if missing)")
+    r.add_argument("--preset", default="small", choices=sorted(PRESETS),
+                   help="model preset and experiment sizes (default: small; debug runs everything in minutes)")
+    r.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments (apclab experiment "
+                   "--list); the report still shows the others' current results")
+    r.set_defaults(func=cmd_reproduce)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",
                        description="Infers s2 for every episode and reports room_accuracy (5-NN on the training "
