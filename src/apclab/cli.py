@@ -98,6 +98,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from apclab import data, parallel
     from apclab.envs.layouts import load_rooms, load_world, select_rooms
 
+    if args.home:  # the egocentric 3D home: a chunked frames dataset (cli_frames.py)
+        from apclab.cli_frames import collect_home_cmd
+
+        return collect_home_cmd(args, _bar)
     out = _writable_target(args.out)
     sources = [bool(args.world), bool(args.gym_env)]
     if sum(sources) > 1:
@@ -170,6 +174,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     from apclab.training import check_resume, train
 
     cfg = _config(args)
+    from apclab.frames import is_frames_dataset
+
+    if is_frames_dataset(args.data):  # the image model (cli_frames.py)
+        from apclab.cli_frames import train_frames_cmd
+
+        return train_frames_cmd(args, cfg, _bar)
     rank_of_torchrun = distributed.under_torchrun()
     if rank_of_torchrun and args.nproc is not None and args.nproc != distributed.local_world_size():
         raise ApclabError(f"--nproc {args.nproc}: this process was started by torchrun with "
@@ -207,7 +217,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from apclab import data
     from apclab.evaluation import evaluate
     from apclab.training import load_run
+    from apclab.vision_training import is_vision_run
 
+    if is_vision_run(args.run):  # the image model (cli_frames.py)
+        from apclab.cli_frames import evaluate_frames_cmd
+
+        return evaluate_frames_cmd(args)
     model, cfg, state = load_run(args.run)
     ds = data.load(args.data)
     if ds.obs_dim != model.obs_dim or ds.n_actions > model.n_actions:
@@ -346,6 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "--rooms, the five built-in inference rooms)")
     c.add_argument("--world", help="world file (rooms from --rooms)")
     c.add_argument("--gym-env", action="append", help="a Gymnasium env id, one context each (repeat)")
+    c.add_argument("--home", help="home file (.toml/.json) of the egocentric 3D home, or `builtin`: RGB-D "
+                   "episodes into a chunked frames dataset (a directory; docs/formats.md)")
     c.add_argument("--episodes", type=int, required=True, help="number of episodes")
     c.add_argument("--length", type=int, required=True, help="tau, transitions per episode")
     c.add_argument("--obs", default="position", choices=["position", "patch", "position+patch"],
@@ -354,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     c.add_argument("--workers", type=int, default=1, help="processes that collect, each a share of the episodes; "
                    "the dataset is the same for any number (default 1)")
-    c.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    c.add_argument("--out", required=True, help="dataset file to write (.npz; with --home, a directory)")
     c.set_defaults(func=cmd_collect)
 
     keys = "\n".join(f"  {k} (default {v!r}): {h}" for k, v, h in describe())

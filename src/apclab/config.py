@@ -118,14 +118,51 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class VisionConfig:
+    width: int = 64
+    """channels of the first residual stage of the frame encoder/decoder; stages have w, 2w, 4w, 8w (ResNet-18: 64)"""
+    blocks: int = 2
+    """residual blocks per stage of the frame encoder and decoder (ResNet-18: 2)"""
+    state_dim: int = 256
+    """size of the lower-level state s_t, the frame encoder's code (image model)"""
+    rnn_hidden: int = 256
+    """size of h_t, the image model's RNN state (eq. 6)"""
+    context_width: int = 32
+    """channels of the first convolution of the amortized s2 encoder, which reads the 24x24 frames"""
+    context_hidden: int = 256
+    """width of the amortized s2 encoder's MLP"""
+    low_res: int = 24
+    """side of the low-resolution frames x^(2) that feed the higher level (paper: 24)"""
+    depth_max: float = 10.0
+    """metres of depth that map to 1 in the depth channel (farther is clipped)"""
+    decoder_top_down: bool = True
+    """the frame decoder also reads e_T = H(s2) beside s_hat_{t+1} (docs/experiments/home-clusters.md)"""
+    batch_size: int = 32
+    """episodes per update of the image model"""
+    epochs: float = 500.0
+    """passes over the training episodes (image model; paper Sec. III-D: 500)"""
+    pe_steps: int = 50
+    """Adam steps of prediction-error inference of s2 (eq. 1-2, all transitions of an episode) in evaluation"""
+
+    def __post_init__(self) -> None:
+        for name in ("width", "blocks", "state_dim", "rnn_hidden", "context_width", "context_hidden", "low_res",
+                     "batch_size", "pe_steps"):
+            _positive(f"vision.{name}", getattr(self, name))
+        _positive("vision.depth_max", self.depth_max)
+        _positive("vision.epochs", self.epochs)
+
+
+@dataclass(frozen=True)
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     inference: InferenceConfig = field(default_factory=InferenceConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
 
 
-SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainConfig, "eval": EvalConfig}
+SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainConfig, "eval": EvalConfig,
+            "vision": VisionConfig}
 
 
 def _positive(name: str, v: float) -> None:
@@ -157,12 +194,17 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "small": {
         "inference": {"eta": 0.2, "steps_per_transition": 4, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
+        # the image model (egocentric home): narrow residual nets that train on 2 CPU cores in minutes
+        "vision": {"width": 8, "blocks": 1, "state_dim": 32, "context_width": 8, "context_hidden": 64,
+                   "batch_size": 16, "epochs": 10.0},
     },
     # Runs the whole pipeline in seconds: for tests.
     "debug": {
         "model": {"d": 8, "hyper_hidden": 32, "hyper_layers": 2, "n_basis": 8, "embed_dim": 16, "rnn_hidden": 32},
         "train": {"batch_size": 32, "episodes": 3200, "lr": 0.003, "log_every": 10, "checkpoint_every": 25},
         "eval": {"reference_episodes": 500},
+        "vision": {"width": 4, "blocks": 1, "state_dim": 32, "rnn_hidden": 32, "context_width": 4,
+                   "context_hidden": 32, "batch_size": 8, "epochs": 2.0, "pe_steps": 5},
     },
 }
 

@@ -1,0 +1,169 @@
+"""The egocentric 3D home: a MiniWorld environment built from a home file (`envs/homes.py`), RGB-D frames.
+
+MiniWorld stands in for Habitat 2.0 (paper Sec. III-D; habitat-sim cannot be installed here, DESIGN.md).
+Rendering is headless through EGL on Mesa: `PYGLET_HEADLESS=true` is set before pyglet is first imported
+(`PYOPENGL_PLATFORM=egl` does not work). The Mesa libraries it needs come from Debian: libegl1 libegl-mesa0
+libgl1 libgl1-mesa-dri libglu1-mesa (installed by `.ci/run`).
+
+## Description
+The agent walks through the rooms of a home; each room has its own size, wall, floor and ceiling textures.
+An episode starts at a random place and heading inside the room given by `options={"room": i}` (default: a
+room drawn in proportion to area).
+
+## Observation
+A dict: `rgb` (S, S, 3) uint8 and `depth` (S, S, 1) float32, metres from the camera plane (the z-distance
+of `obs_fb.get_depth_map(0.04, 100.0)`, read after each step). `info` carries `room` (index of the room the
+agent stands in), `low_res` ((L, L, 3) uint8: the area-averaged frame that feeds the higher level, paper
+Fig. 3), `pos` (x, z) and `dir` (radians).
+
+## Action
+Discrete(3): 0 turn left, 1 turn right (15 degrees), 2 move forward (0.15 m; blocked by walls).
+
+## Reward
+Always 0: the environment exists to generate dynamics, not tasks.
+
+## Termination
+Never terminates; truncates after `max_episode_steps`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import sys
+
+import numpy as np
+
+from apclab.envs.homes import Home, load_home
+from apclab.errors import ApclabError
+
+APT_PACKAGES = ("libegl1", "libegl-mesa0", "libgl1", "libgl1-mesa-dri", "libglu1-mesa")
+ACTION_NAMES = ("turn_left", "turn_right", "move_forward")
+DOOR_HEIGHT = 2.2
+Z_NEAR, Z_FAR = 0.04, 100.0
+
+
+class RenderError(ApclabError):
+    """No headless OpenGL context could be made (EGL / Mesa missing)."""
+
+
+def _import_miniworld():
+    """Import miniworld with pyglet in headless (EGL) mode; explain what is missing if that fails."""
+    pyglet = sys.modules.get("pyglet")
+    if pyglet is None:
+        os.environ["PYGLET_HEADLESS"] = "true"
+    elif not pyglet.options.get("headless"):
+        if "pyglet.window" in sys.modules:
+            raise RenderError("pyglet was imported with a display before apclab.envs.egocentric; import apclab "
+                              "first or set PYGLET_HEADLESS=true")
+        pyglet.options["headless"] = True
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            import miniworld.miniworld as mw
+    except Exception as e:  # an ImportError or a pyglet error naming the missing EGL/GL library
+        raise RenderError(f"cannot render headless through EGL ({type(e).__name__}: {e}); install the Mesa "
+                          f"libraries: apt-get install -y {' '.join(APT_PACKAGES)}") from None
+    return mw
+
+
+def downsample(img: np.ndarray, size: int) -> np.ndarray:
+    """Area average to (size, size): exactly torch's adaptive_avg_pool2d (window i: floor(i*n/size) to
+    ceil((i+1)*n/size)). img (..., H, W, C) -> float64 (..., size, size, C)."""
+    out = img.astype(np.float64)
+    for axis in (-3, -2):
+        n = out.shape[axis]
+        lo = (np.arange(size) * n) // size
+        hi = -((-(np.arange(size) + 1) * n) // size)
+        c = np.cumsum(out, axis=axis)
+        c = np.concatenate([np.zeros_like(np.take(c, [0], axis=axis)), c], axis=axis)
+        out = (np.take(c, hi, axis=axis) - np.take(c, lo, axis=axis)) / (hi - lo).reshape(
+            (-1,) + (1,) * (-axis - 1))
+    return out
+
+
+def make_env_class():
+    """The env class, made on first use so that importing apclab never loads OpenGL."""
+    mw = _import_miniworld()
+    from gymnasium import spaces
+
+    class EgoHome(mw.MiniWorldEnv):
+        __doc__ = __doc__
+
+        def __init__(self, home: Home, size: int = 64, low_res: int = 24, max_episode_steps: int = 1000):
+            self.home, self.size, self.low_res = home, size, low_res
+            self._start_room: int | None = None
+            try:
+                with contextlib.redirect_stdout(io.StringIO()):  # MiniWorld prints its MSAA fallback
+                    super().__init__(max_episode_steps=max_episode_steps, obs_width=size, obs_height=size,
+                                     window_width=size, window_height=size)
+            except RenderError:
+                raise
+            except Exception as e:  # pyglet's errors when EGL has no device or a GL library is missing
+                raise RenderError(f"cannot open a headless OpenGL context ({type(e).__name__}: {e}); install "
+                                  f"the Mesa libraries: apt-get install -y {' '.join(APT_PACKAGES)}") from None
+            self.action_space = spaces.Discrete(len(ACTION_NAMES))
+            self.observation_space = spaces.Dict({
+                "rgb": spaces.Box(0, 255, (size, size, 3), np.uint8),
+                "depth": spaces.Box(0.0, Z_FAR, (size, size, 1), np.float32),
+            })
+
+        def _gen_world(self):
+            rooms = [self.add_rect_room(min_x=r.x[0], max_x=r.x[1], min_z=r.z[0], max_z=r.z[1], wall_tex=r.wall,
+                                        floor_tex=r.floor, ceil_tex=r.ceiling) for r in self.home.rooms]
+            for d in self.home.doors:
+                span = {"min_z": d.lo, "max_z": d.hi} if d.axis == "x" else {"min_x": d.lo, "max_x": d.hi}
+                self.connect_rooms(rooms[d.a], rooms[d.b], max_y=DOOR_HEIGHT, **span)
+            room = None if self._start_room is None else rooms[self._start_room]
+            self.place_agent(room=room)
+
+        def _observe(self, rgb: np.ndarray) -> tuple[dict, dict]:
+            depth = self.obs_fb.get_depth_map(Z_NEAR, Z_FAR)  # (S, S, 1) metres, after the render of this step
+            pos = self.agent.pos
+            info = {"room": self.home.room_at(float(pos[0]), float(pos[2])),
+                    "low_res": np.rint(downsample(rgb, self.low_res)).astype(np.uint8),
+                    "pos": np.array([pos[0], pos[2]], dtype=np.float32), "dir": float(self.agent.dir % (2 * math.pi))}
+            return {"rgb": rgb.copy(), "depth": depth.astype(np.float32)}, info
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None):
+            room = (options or {}).get("room")
+            if room is not None and not 0 <= int(room) < len(self.home.rooms):
+                raise ApclabError(f"reset: room {room} out of range (the home has {len(self.home.rooms)})")
+            self._start_room = None if room is None else int(room)
+            rgb, _ = super().reset(seed=seed)
+            return self._observe(rgb)
+
+        def step(self, action):
+            if not self.action_space.contains(int(action)):
+                raise ApclabError(f"step: action {action!r} is not one of 0..{len(ACTION_NAMES) - 1} "
+                                  f"({', '.join(ACTION_NAMES)})")
+            rgb, reward, term, trunc, _ = super().step(int(action))
+            obs, info = self._observe(rgb)
+            return obs, float(reward), term, trunc, info
+
+    return EgoHome
+
+
+_CLASS = None
+
+
+def make_home_env(home: Home | str | None = None, size: int = 64, low_res: int = 24, max_episode_steps: int = 1000):
+    """The egocentric home env for a Home, a home file path, or None (the built-in home)."""
+    global _CLASS
+    if not isinstance(home, Home):
+        home = load_home(home)
+    if _CLASS is None:
+        _CLASS = make_env_class()
+    return _CLASS(home, size, low_res, max_episode_steps)
+
+
+def render_available() -> tuple[bool, str]:
+    """(True, "") when a headless frame can be rendered here, else (False, why): for tests to skip by."""
+    try:
+        env = make_home_env(None, size=16, low_res=8)
+        env.reset(seed=0)
+        env.close()
+    except ApclabError as e:
+        return False, str(e)
+    return True, ""

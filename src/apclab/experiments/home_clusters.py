@@ -1,0 +1,169 @@
+"""`home-clusters` (paper Fig. 4, Sec. III-D): scaled APC on the egocentric 3D home.
+
+Collects random-policy episodes in a home (MiniWorld, standing in for Habitat), trains the image model (residual
+autoencoder, RNN with top-down embedding, amortized s2 encoder) on single-step next-frame prediction, then on
+held-out episodes: predicted next frames beside the truth for two rooms (Fig. 4A), 2-D and 3-D PCA of s2 by room
+(Fig. 4B), ari / room_accuracy of s2 by room, psnr_model against psnr_copy_last_frame, and the same s2 metrics
+for inference by prediction errors (eq. 1-2) on the same model.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from apclab.experiments.common import Context, write_results
+from apclab.frames import FramesDataset, is_frames_dataset, open_frames
+from apclab.frames_collect import collect_home
+from apclab.vision_eval import evaluate_vision, predict_frames
+from apclab.vision_training import load_batch, train_vision
+
+NAME = "home-clusters"
+CLAIM = ("Paper Fig. 4: trained on next-frame prediction alone, the scaled APC model's amortized s2 forms one "
+         "cluster per room of an egocentric 3D home, and its predicted frames beat copying the last frame.")
+
+
+@dataclass(frozen=True)
+class Params:
+    home: str = "builtin"  # a home file, or `builtin`
+    tau: int = 10
+    train_episodes: int = 4000
+    eval_episodes: int = 400  # held-out episodes (another seed)
+    reference: int = 400  # training episodes whose s2 fit the kNN room classifier
+    pe_episodes: int = 100  # held-out (and reference) episodes for prediction-error inference
+    workers: int = 2
+    seed: int = 0
+
+
+def params_for(preset: str) -> Params:
+    if preset == "debug":
+        return Params(tau=4, train_episodes=40, eval_episodes=20, reference=20, pe_episodes=10, workers=1)
+    return Params()
+
+
+def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> FramesDataset:
+    """Collect once; a later run of the experiment with the same parameters reuses the dataset."""
+    path = ctx.out / "data" / f"{name}.frames"
+    home = None if p.home == "builtin" else p.home
+    if is_frames_dataset(path):
+        ds = open_frames(path)
+        from apclab.envs.homes import load_home
+
+        if (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home")) == (episodes, p.tau, seed,
+                                                                                   load_home(home).text):
+            return ds
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ctx.log(f"[{NAME}] collecting {episodes} episodes of tau = {p.tau} in {p.home} ({p.workers} workers)")
+    r = collect_home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
+    ctx.timings[f"collect_{name}_seconds"] = r.seconds
+    ctx.timings[f"collect_{name}_frames_per_s"] = r.frames_per_s
+    return open_frames(path)
+
+
+def _figure_predictions(model, cfg, ev: FramesDataset, path: Path, steps: int = 6) -> None:
+    """Fig. 4A: for two rooms, ground-truth next frames (top) and predicted (bottom), RGB and depth."""
+    import matplotlib.pyplot as plt
+
+    rooms = [0, 1]
+    idx = np.array(rooms)  # episode i starts in room i % n_rooms
+    x, a, _ = load_batch(ev, idx, cfg, torch.device("cpu"))
+    with torch.no_grad():
+        pred = predict_frames(model, model.infer_s2(x), x, a)
+    steps = min(steps, ev.tau)
+    fig, axes = plt.subplots(4 * len(rooms), steps, figsize=(1.3 * steps, 1.35 * 4 * len(rooms)))
+    for r, ep in enumerate(idx):
+        for t in range(steps):
+            rows = [(x[ep, t + 1, :3], "truth"), (pred[ep, t, :3], "predicted"),
+                    (x[ep, t + 1, 3:], "truth depth"), (pred[ep, t, 3:], "pred. depth")]
+            for k, (img, label) in enumerate(rows):
+                ax = axes[4 * r + k, t]
+                if img.shape[0] == 3:
+                    ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+                else:
+                    ax.imshow(img[0].numpy(), cmap="gray", vmin=0, vmax=1)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if t == 0:
+                    ax.set_ylabel(f"{ev.label_names[rooms[r]]}\n{label}" if k == 0 else label, fontsize=7)
+                if r == 0 and k == 0:
+                    ax.set_title(f"t+1 = {t + 1}", fontsize=7)
+    fig.suptitle("Next-frame predictions (s2 amortized) beside the truth, two rooms", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _figure_pca(s2: np.ndarray, s2_pe: np.ndarray, labels: np.ndarray, labels_pe: np.ndarray, names: list[str],
+                path: Path) -> None:
+    """Fig. 4B: 2-D and 3-D PCA of amortized s2 by room, and 2-D PCA of prediction-error s2."""
+    import matplotlib.pyplot as plt
+
+    from apclab.analysis import pca_2d
+
+    fig = plt.figure(figsize=(15, 4.6))
+    xy, pca2 = pca_2d(s2)
+    xyz, pca3 = pca_2d(s2, n=3)
+    xy_pe, pca_pe = pca_2d(s2_pe)
+    ax1 = fig.add_subplot(1, 3, 1)
+    ax2 = fig.add_subplot(1, 3, 2, projection="3d")
+    ax3 = fig.add_subplot(1, 3, 3)
+    for i, name in enumerate(names):
+        m, mp = labels == i, labels_pe == i
+        ax1.scatter(xy[m, 0], xy[m, 1], s=8, alpha=0.6, label=name)
+        ax2.scatter(xyz[m, 0], xyz[m, 1], xyz[m, 2], s=6, alpha=0.6, label=name)
+        ax3.scatter(xy_pe[mp, 0], xy_pe[mp, 1], s=10, alpha=0.7, label=name)
+    ev2, ev3, evp = pca2.explained_variance_ratio_, pca3.explained_variance_ratio_, pca_pe.explained_variance_ratio_
+    ax1.set_title(f"amortized s2, 2-D PCA ({ev2[:2].sum():.0%} of variance)", fontsize=9)
+    ax2.set_title(f"amortized s2, 3-D PCA ({ev3[:3].sum():.0%})", fontsize=9)
+    ax3.set_title(f"s2 by prediction errors (eq. 1-2), 2-D PCA ({evp[:2].sum():.0%})", fontsize=9)
+    ax1.legend(markerscale=2, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(ctx: Context) -> dict:
+    p, cfg = ctx.params, ctx.cfg
+    train_ds = _dataset(ctx, "train", p, p.train_episodes, p.seed)
+    ev = _dataset(ctx, "heldout", p, p.eval_episodes, p.seed + 1)
+    run_dir = ctx.out / "runs" / "model"
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    ctx.log(f"[{NAME}] training the image model on {train_ds.n_episodes} episodes")
+    t0 = time.perf_counter()
+    result = train_vision(train_ds, cfg, run_dir, data_path=str(train_ds.path.resolve()),
+                          resume=(run_dir / "checkpoints").is_dir(), progress=ctx.progress)
+    ctx.timings["train_seconds"] = time.perf_counter() - t0
+    model = result.model
+    ctx.log(f"[{NAME}] evaluating on {ev.n_episodes} held-out episodes")
+    t0 = time.perf_counter()
+    s2: dict = {}
+    metrics = evaluate_vision(model, cfg, train_ds, ev, episodes=p.eval_episodes, reference=p.reference,
+                              prediction_errors=False, s2_out=s2)
+    n_pe = min(p.pe_episodes, ev.n_episodes)
+    s2_few: dict = {}
+    pe_metrics = evaluate_vision(model, cfg, train_ds, ev, episodes=n_pe, reference=p.pe_episodes, s2_out=s2_few)
+    metrics.update({
+        "pe_n_episodes": n_pe,
+        "ari_pe": pe_metrics["ari_pe"], "room_accuracy_pe": pe_metrics["room_accuracy_pe"],
+        "psnr_model_pe": pe_metrics["psnr_model_pe"],
+        # the amortized encoder on the same few episodes, for a like-for-like comparison
+        "ari_amortized_same_episodes": pe_metrics["ari"],
+        "room_accuracy_amortized_same_episodes": pe_metrics["room_accuracy"],
+        "psnr_model_amortized_same_episodes": pe_metrics["psnr_model"],
+    })
+    ctx.timings["evaluate_seconds"] = time.perf_counter() - t0
+    _figure_predictions(model, cfg, ev, ctx.out / "home_predictions.png")
+    _figure_pca(s2["amortized"], s2_few["pe"], ev.labels[: len(s2["amortized"])], ev.labels[:n_pe],
+                ev.label_names, ctx.out / "home_s2_pca.png")
+    bars = metrics["ari"] >= 0.8 and metrics["psnr_model"] > metrics["psnr_copy_last_frame"]
+    metrics.update({"train_updates": result.step, "rooms": ev.label_names, "meets_bars": bool(bars)})
+    (ctx.out / "home.json").write_text(json.dumps({"home": p.home, "rooms": ev.label_names}))
+    notes = ("PSNR pools the squared error over all predicted RGB frames (depth: `*_depth`). "
+             "`psnr_model_other_room_s2` predicts with the s2 of an episode from another room: the gap to "
+             "`psnr_model` is what s2 contributes. `*_pe`: s2 by prediction errors (eq. 1-2) on the same model.")
+    return write_results(ctx, NAME, CLAIM, metrics, ["home_predictions.png", "home_s2_pca.png"], notes)

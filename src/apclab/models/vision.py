@@ -1,0 +1,222 @@
+"""Scaled APC for image worlds (paper Sec. II-C, Fig. 3, eq. 5-7; Sec. III-D).
+
+    x_t (S x S RGB-D) --encoder--> s_t                      residual encoder, ResNet-18 style
+    x^(2) = 24x24 versions of x_0..x_T --context--> s2      amortized inference of s2 (feedforward)
+    e_T = H(s2)                                             eq. 5, the hypernetwork of the gridworld model
+    h_t = tanh([s_t, a_t] W1 + b1 + h_{t-1} W2 + b2 + e_T W3 + b3)      eq. 6
+    s_hat_{t+1} = ReLU(h_t W4 + b4)                         eq. 7
+    x_hat_{t+1} = decoder(s_hat_{t+1}, e_T)                 residual decoder, mirror of the encoder
+
+Eq. 6 writes `s_t W1`; the paper's model predicts "given the current inputs and actions", so we read it as
+eq. 12 does, with the action one-hot beside s_t: `[s_t, a_t] W1`. The encoder ends in a ReLU, so s_t lies in
+the same non-negative space as eq. 7's prediction s_hat_{t+1}.
+
+The decoder reads the top-down embedding e_T beside s_hat_{t+1} (`vision.decoder_top_down`, on by default): a
+reading of "top-down modulation" that lets the room's appearance reach the frame without passing through the
+n numbers of s_hat. Without it the teacher-forced lower level has everything it needs in s_t, s2 goes unused
+(measured: predictions with another room's s2 were as good, PSNR equal to 4 decimals) and its clusters are
+weak (ARI 0.19 on the built-in home); docs/experiments/home-clusters.md.
+
+Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm and a shortcut, He et al.)
+written in plain torch. BatchNorm, as in ResNet-18, rather than GroupNorm or LayerNorm: those normalise each
+frame by its own statistics and so remove its overall colour and brightness, which is what tells rooms apart
+(measured: frames of one uniform colour became indistinguishable). In eval mode BatchNorm uses its running
+statistics, so a frame's code does not depend on the other frames of its batch: encoding one frame online gives
+what encoding it in a batch gave (the model is in eval mode outside training). `width` is the first stage's
+channels (ResNet-18: 64) and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small.
+
+Besides the amortized encoder, s2 can be inferred as in the gridworld, by gradient steps on the prediction
+errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision_training.py.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from apclab.config import Config
+from apclab.models.hypernet import Hypernet
+
+CHANNELS = 4  # RGB + depth
+
+
+class ResBlock(nn.Module):
+    """ResNet's basic block: relu(bn(conv(relu(bn(conv(x))))) + shortcut(x))."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.shortcut = nn.Identity() if stride == 1 and c_in == c_out else nn.Sequential(
+            nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x))))) + self.shortcut(x))
+
+
+def _stage(c_in: int, c_out: int, blocks: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(ResBlock(c_in, c_out, stride), *[ResBlock(c_out, c_out) for _ in range(blocks - 1)])
+
+
+class FrameEncoder(nn.Module):
+    """(N, 4, S, S) in [0, 1] -> s (N, n) >= 0. A stride-2 stem, then 4 stages of widths w, 2w, 4w, 8w with
+    strides 1, 2, 2, 2 (ResNet-18's), so S = 64 ends at 4 x 4, then a linear layer and a ReLU."""
+
+    def __init__(self, size: int, width: int, blocks: int, state_dim: int):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(nn.Conv2d(CHANNELS, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
+        self.stages = nn.Sequential(_stage(w, w, blocks, 1), _stage(w, 2 * w, blocks, 2),
+                                    _stage(2 * w, 4 * w, blocks, 2), _stage(4 * w, 8 * w, blocks, 2))
+        self.side = size // 16
+        self.head = nn.Linear(8 * w * self.side**2, state_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.head(self.stages(self.stem(x)).flatten(1)))
+
+
+class UpBlock(nn.Module):
+    """Nearest-neighbour upsampling x2, then a residual block."""
+
+    def __init__(self, c_in: int, c_out: int, blocks: int):
+        super().__init__()
+        self.blocks = _stage(c_in, c_out, blocks, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.blocks(F.interpolate(x, scale_factor=2, mode="nearest"))
+
+
+class FrameDecoder(nn.Module):
+    """s (N, n) -> x_hat (N, 4, S, S) in [0, 1]: the encoder's mirror. A linear layer to 8w x S/16 x S/16,
+    three upsampling stages (4w, 2w, w: S/2 x S/2), then a stride-2 transposed convolution to S x S, the
+    mirror of the encoder's stem (no residual stage at full resolution, which would cost most of the time)."""
+
+    def __init__(self, size: int, width: int, blocks: int, state_dim: int, top_down: int = 0):
+        super().__init__()
+        w = width
+        self.side = size // 16
+        self.head = nn.Linear(state_dim + top_down, 8 * w * self.side**2)
+        self.stages = nn.Sequential(UpBlock(8 * w, 4 * w, blocks), UpBlock(4 * w, 2 * w, blocks),
+                                    UpBlock(2 * w, w, blocks))
+        self.out = nn.ConvTranspose2d(w, CHANNELS, 4, 2, 1)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """s (N, n), or [s_hat, e_T] (N, n + E) when the decoder reads the top-down embedding."""
+        x = F.relu(self.head(s)).view(s.shape[0], -1, self.side, self.side)
+        return torch.sigmoid(self.out(self.stages(x)))
+
+
+class ContextEncoder(nn.Module):
+    """Amortized inference of s2 (Fig. 3): low-res RGB frames (B, T, 3, L, L) -> s2 (B, d).
+
+    Each frame goes through three stride-2 convolutions; their feature maps are averaged over the frame's
+    positions and over the sequence (any length, order-free), then an MLP. Averaging over positions keeps what
+    the frames show (colours, textures) and drops where it is in the view: the room, not the agent's view of
+    it, is what s2 is meant to hold. (With the feature maps flattened instead, s2 learnt to carry the
+    episode's particular views: room accuracy 0.47, ARI 0.19 on the built-in home.)"""
+
+    def __init__(self, low_res: int, width: int, hidden: int, d: int):
+        super().__init__()
+        c = width
+        self.frame = nn.Sequential(
+            nn.Conv2d(3, c, 3, 2, 1), nn.ReLU(), nn.Conv2d(c, 2 * c, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(2 * c, 4 * c, 3, 2, 1), nn.ReLU())
+        self.mix = nn.Sequential(nn.Linear(4 * c, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, d))
+
+    def forward(self, low: torch.Tensor) -> torch.Tensor:
+        b, t = low.shape[:2]
+        maps = self.frame(low.flatten(0, 1))  # (B*T, 4c, 3, 3) for 24x24 frames
+        return self.mix(maps.mean((-2, -1)).view(b, t, -1).mean(1))  # positions, then frames
+
+
+def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
+    """The higher level's input x^(2): area-averaged frames (..., 4, S, S) -> (..., 4, L, L)
+    (equal to `envs.egocentric.downsample`)."""
+    lead = x.shape[:-3]
+    return F.adaptive_avg_pool2d(x.flatten(0, len(lead) - 1) if lead else x, size).view(*lead, x.shape[-3], size, size)
+
+
+def frames_to_input(rgb: torch.Tensor, depth_mm: torch.Tensor, depth_max_m: float) -> torch.Tensor:
+    """uint8 rgb (..., S, S, 3) and uint16 depth in mm (..., S, S) -> float (..., 4, S, S) in [0, 1];
+    depth scaled by `depth_max_m` and clipped."""
+    x = rgb.to(torch.float32).div_(255.0).movedim(-1, -3)
+    d = (depth_mm.to(torch.float32) / (1000.0 * depth_max_m)).clamp_(0.0, 1.0).unsqueeze(-3)
+    return torch.cat([x, d], dim=-3)
+
+
+class VisionAPC(nn.Module):
+    """Scaled APC (Fig. 3) as one class, one method per component: `encode`, `decode`, `infer_s2`, `top_down`,
+    `lower_inputs`, `unroll`, `predict`."""
+
+    def __init__(self, cfg: Config, size: int, n_actions: int):
+        super().__init__()
+        v, m = cfg.vision, cfg.model
+        if size % 16:
+            raise ValueError(f"frame size {size} is not a multiple of 16")
+        self.size, self.n_actions, self.d, self.low_res_size = size, n_actions, m.d, v.low_res
+        self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim)
+        self.top_down_decoder = v.decoder_top_down
+        self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
+        self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d)
+        self.hypernet = Hypernet(m.d, m.embed_dim, m.hyper_hidden, m.hyper_layers)
+        self.W1 = nn.Linear(v.state_dim + n_actions, v.rnn_hidden)  # [s_t, a_t] W1 + b1
+        self.W2 = nn.Linear(v.rnn_hidden, v.rnn_hidden)  # h_{t-1} W2 + b2
+        self.W3 = nn.Linear(m.embed_dim, v.rnn_hidden)  # e_T W3 + b3
+        self.W4 = nn.Linear(v.rnn_hidden, v.state_dim)  # h_t W4 + b4
+        self.rnn_hidden = v.rnn_hidden
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """s_t: frames (..., 4, S, S) -> (..., n)."""
+        lead = x.shape[:-3]
+        return self.encoder(x.reshape(-1, *x.shape[-3:])).view(*lead, -1)
+
+    def decode(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
+        """x_hat: states (B, T, n) and, if the decoder reads it, e_T (B, E) -> frames (B, T, 4, S, S)."""
+        if self.top_down_decoder:
+            if e is None:
+                raise ValueError("this decoder reads the top-down embedding e_T: pass e")
+            s = torch.cat([s, e[:, None].expand(-1, s.shape[1], -1)], dim=-1)
+        lead = s.shape[:-1]
+        return self.decoder(s.reshape(-1, s.shape[-1])).view(*lead, CHANNELS, self.size, self.size)
+
+    def infer_s2(self, x: torch.Tensor) -> torch.Tensor:
+        """Amortized inference: the episode's frames (B, T+1, 4, S, S) -> s2 (B, d), from their 24x24 RGB
+        versions (the paper's "resized images"; depth, which says where the agent stands more than which room it
+        is in, stays with the lower level)."""
+        return self.context(low_res(x[:, :, :3], self.low_res_size))
+
+    def top_down(self, s2: torch.Tensor) -> torch.Tensor:
+        """Eq. 5: e_T = H(s2), (B, d) -> (B, E)."""
+        return self.hypernet(s2)
+
+    def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """[s_t, a_t] W1 + b1, the part of eq. 6 that does not depend on s2: (B, T, n), (B, T) -> (B, T, H)."""
+        return self.W1(torch.cat([s, F.one_hot(a, self.n_actions).to(s.dtype)], dim=-1))
+
+    def unroll(self, e: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
+        """Eq. 6-7 over T teacher-forced steps: e (B, E), u (B, T, H) -> s_hat (B, T, n), h_T (B, H)."""
+        top = self.W3(e)  # (B, H), the same at every t
+        if h is None:
+            h = u.new_zeros(u.shape[0], self.rnn_hidden)
+        hs = []
+        for t in range(u.shape[1]):
+            h = torch.tanh(u[:, t] + self.W2(h) + top)
+            hs.append(h)
+        return F.relu(self.W4(torch.stack(hs, dim=1))), h
+
+    def predict(self, s2: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """s_hat_{t+1} of every transition under s2: (B, d), s (B, T, n), a (B, T) -> (B, T, n)."""
+        return self.unroll(self.top_down(s2), self.lower_inputs(s, a))[0]
+
+    def predict_frames(self, s2: torch.Tensor, x: torch.Tensor, a: torch.Tensor,
+                       s: torch.Tensor | None = None) -> torch.Tensor:
+        """x_hat_{t+1} of every transition, teacher-forced: s2 (B, d), frames x (B, T+1, 4, S, S), a (B, T)
+        -> (B, T, 4, S, S). `s`: the frames' codes (B, T+1, n), if already computed."""
+        s = self.encode(x) if s is None else s
+        e = self.top_down(s2)
+        s_hat = self.unroll(e, self.lower_inputs(s[:, :-1], a))[0]
+        return self.decode(s_hat, e)

@@ -1,0 +1,158 @@
+"""The scaled APC image model (models/vision.py, vision_training.py, vision_eval.py): shapes through the residual
+autoencoder, a frame's code independent of its batch, prediction-error inference batched == one at a time,
+training lowers the loss and learns a tiny world to a threshold, resume == uninterrupted, the CLI end to end."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from apclab.checkpoint import latest_checkpoint
+from apclab.config import parse_set, preset
+from apclab.frames import FramesWriter, base_meta, open_frames, write_chunk
+from apclab.models.vision import VisionAPC, frames_to_input, low_res
+from apclab.vision_eval import infer_s2_by_errors
+from apclab.vision_training import load_batch, losses, train_vision
+
+DEBUG = preset("debug")
+
+
+def synthetic(path, episodes: int = 64, tau: int = 4, size: int = 16, seed: int = 0):
+    """A world with a known optimum: each frame is one colour; the room sets the hue, action 0 darkens by 60,
+    1 brightens by 60, 2 changes nothing; depth is 1 m. Copying the last frame is wrong on 2 of 3 steps."""
+    rng = np.random.default_rng(seed)
+    hues = np.array([[1.0, 0.2, 0.2], [0.2, 0.3, 1.0]])
+    labels = np.arange(episodes) % 2
+    actions = rng.integers(0, 3, size=(episodes, tau))
+    level = np.empty((episodes, tau + 1))
+    level[:, 0] = rng.integers(2, 6, size=episodes) * 30.0
+    for t in range(tau):
+        level[:, t + 1] = np.clip(level[:, t] + np.select([actions[:, t] == 0, actions[:, t] == 1], [-60, 60], 0),
+                                  0, 240)
+    rgb = (level[:, :, None] * hues[labels][:, None, :]).round().astype(np.uint8)  # (N, T+1, 3)
+    rgb = np.broadcast_to(rgb[:, :, None, None, :], (episodes, tau + 1, size, size, 3))
+    w = FramesWriter(path)
+    arrays = {"rgb": rgb, "depth": np.full((episodes, tau + 1, size, size), 1000, np.uint16), "actions": actions,
+              "rooms": np.repeat(labels[:, None], tau + 1, 1), "pose": np.zeros((episodes, tau + 1, 3))}
+    hashes = write_chunk(w.tmp, 0, arrays)
+    w.commit(base_meta(episodes, tau, size, episodes, ["red", "blue"], n_actions=3, generator="synthetic",
+                       seed=seed, chunks=[{"index": 0, "episodes": episodes, "sha256": hashes}]))
+    return open_frames(path)
+
+
+def test_shapes_through_the_model():
+    torch.manual_seed(0)
+    m = VisionAPC(DEBUG, 64, 3)
+    x = torch.rand(2, 5, 4, 64, 64)
+    a = torch.randint(0, 3, (2, 4))
+    s = m.encode(x)
+    assert s.shape == (2, 5, DEBUG.vision.state_dim) and (s >= 0).all()
+    frames = m.predict_frames(m.infer_s2(x), x, a).detach()
+    assert frames.shape == (2, 4, 4, 64, 64) and 0 <= float(frames.min()) and float(frames.max()) <= 1
+    assert low_res(x, 24).shape == (2, 5, 4, 24, 24)
+    s2 = m.infer_s2(x)
+    assert s2.shape == (2, DEBUG.model.d)
+    pred = m.predict(s2, s[:, :-1], a)
+    assert pred.shape == (2, 4, DEBUG.vision.state_dim) and (pred >= 0).all()  # eq. 7's ReLU
+
+
+def test_frames_to_input_scales_rgb_and_depth():
+    rgb = torch.tensor([[[[0, 255, 51]]]], dtype=torch.uint8)  # (1, 1, 1, 3)
+    depth = torch.tensor([[[5000]]], dtype=torch.int32)  # 5 m
+    x = frames_to_input(rgb, depth, depth_max_m=10.0)
+    assert x.shape == (1, 4, 1, 1)
+    np.testing.assert_allclose(x[0, :, 0, 0].numpy(), [0.0, 1.0, 0.2, 0.5], atol=1e-6)
+    assert float(frames_to_input(rgb, depth * 3, 10.0)[0, 3, 0, 0]) == 1.0  # 15 m clipped
+
+
+def test_a_frames_code_does_not_depend_on_its_batch():
+    torch.manual_seed(0)
+    m = VisionAPC(DEBUG, 64, 3).eval()
+    x = torch.rand(6, 4, 64, 64)
+    together = m.encode(x)
+    alone = torch.cat([m.encode(x[i : i + 1]) for i in range(6)])
+    torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-6)
+
+
+def test_prediction_error_inference_batched_equals_one_at_a_time():
+    torch.manual_seed(0)
+    m = VisionAPC(DEBUG, 16, 3)
+    x, a = torch.rand(3, 4, 4, 16, 16), torch.randint(0, 3, (3, 3))
+    batch = infer_s2_by_errors(m, DEBUG, x, a, steps=6)
+    one = torch.cat([infer_s2_by_errors(m, DEBUG, x[i : i + 1], a[i : i + 1], steps=6) for i in range(3)])
+    torch.testing.assert_close(batch, one, rtol=1e-4, atol=1e-6)
+    assert float(batch.abs().max()) > 0  # it moved from the prior
+    assert all(p.requires_grad for p in m.parameters())  # the model is unfrozen again
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    cfg = parse_set(["vision.epochs=3", "train.checkpoint_every=2"], DEBUG)  # 6 updates
+    full = train_vision(ds, cfg, tmp_path / "full")
+    train_vision(ds, cfg, tmp_path / "cut", stop_after=4)
+    assert latest_checkpoint(tmp_path / "cut").name == "step-00000004"
+    with pytest.raises(Exception, match="already holds a run"):
+        train_vision(ds, cfg, tmp_path / "cut")
+    resumed = train_vision(ds, cfg, tmp_path / "cut", resume=True)
+    assert resumed.step == full.step == 6
+    for (k, p), q in zip(full.model.state_dict().items(), resumed.model.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k
+    with pytest.raises(Exception, match="another config"):
+        train_vision(ds, replace(cfg, train=replace(cfg.train, lr=0.01)), tmp_path / "cut", resume=True)
+
+
+def test_learns_rendered_frames_past_the_mean_frame(tmp_path):
+    """A few updates lower the loss, and 40 bring next-frame prediction below the error of the best constant
+    prediction (the per-pixel mean frame of the batch), a threshold known in closed form."""
+    from apclab.envs.egocentric import render_available
+
+    ok, why = render_available()
+    if not ok:
+        pytest.skip(f"no headless OpenGL (EGL/Mesa): {why}")
+    from apclab.frames_collect import collect_home
+
+    collect_home(None, 8, 3, tmp_path / "d.frames", seed=0)
+    ds = open_frames(tmp_path / "d.frames")
+    torch.manual_seed(0)
+    model = VisionAPC(DEBUG, ds.size, ds.n_actions)
+    opt = torch.optim.Adam(model.parameters(), lr=DEBUG.train.lr)
+    x, a, _ = load_batch(ds, np.arange(8), DEBUG, torch.device("cpu"))
+    target = x[:, 1:]
+    mean_frame_sse = float(((target - target.mean((0, 1), keepdim=True)) ** 2).sum((-3, -2, -1)).mean())
+    curve = []
+    for _ in range(40):
+        terms = losses(model, DEBUG, x, a)
+        curve.append(float(terms["pred"].detach()))
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+    assert curve[10] < 0.6 * curve[0]
+    assert float(losses(model, DEBUG, x, a)["pred"].detach()) < 0.8 * mean_frame_sse, (curve, mean_frame_sse)
+
+
+def test_cli_train_and_evaluate_on_frames(tmp_path):
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "apclab"]
+    r = subprocess.run(cmd + ["train", "--data", str(ds.path), "--preset", "debug", "--set", "vision.epochs=1",
+                              "--out", str(run)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "trained 2 updates (16 episodes) of the image model" in r.stdout
+    assert json.loads((run / "run.json").read_text())["dataset_kind"] == "frames"
+    r = subprocess.run(cmd + ["evaluate", "--run", str(run), "--data", str(ds.path), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    for key in ("ari", "room_accuracy", "psnr_model", "psnr_copy_last_frame", "ari_pe", "room_accuracy_pe",
+                "psnr_model_pe", "n_episodes"):
+        assert key in m
+    assert m["n_episodes"] == 16 and -1 <= m["ari"] <= 1 and 0 <= m["room_accuracy"] <= 1
+    for extra, message in ((["--nproc", "2"], "--nproc 2: the image model trains in one process"),
+                           (["--set", "vision.width=0"], "vision.width: must be > 0, got 0")):
+        r = subprocess.run(cmd + ["train", "--data", str(ds.path), "--preset", "debug", "--out",
+                                  str(tmp_path / "r2"), *extra], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
