@@ -78,3 +78,25 @@ def test_prior_pulls_s2_to_zero_without_prediction_error():
         model.transition.M.zero_()
     s2 = infer(model, *to_tensors(ds), cfg.inference)
     assert torch.equal(s2, torch.zeros_like(s2))
+
+
+@pytest.mark.parametrize("variant", ["basis", "rnn"])
+def test_final_steps_settle_on_the_whole_walk(variant):
+    """`final_steps` more Adam steps on every transition of the walk: batched still equals one episode at a
+    time, the estimate before them is unchanged, and the whole walk's prediction error goes down."""
+    cfg, ds, model = _setup(variant, "current", 1)
+    obs, act = to_tensors(ds)
+    settled_cfg = replace(cfg.inference, final_steps=30)
+    path = infer(model, obs, act, settled_cfg, trajectory=True)
+    assert path.shape[1] == ds.tau + 2
+    assert torch.equal(path[:, :-1], infer(model, obs, act, cfg.inference, trajectory=True))
+    for i in range(3):
+        alone = infer(model, obs[i : i + 1], act[i : i + 1], settled_cfg)
+        assert torch.allclose(path[i : i + 1, -1], alone, atol=1e-6, rtol=0)
+
+    def walk_error(s2):
+        with torch.no_grad():
+            pred, _ = model.predict(s2, obs[:, :-1], act)
+        return ((pred - obs[:, 1:]) ** 2).sum(-1).mean(-1)
+
+    assert walk_error(path[:, -1]).mean() < walk_error(path[:, -2]).mean()

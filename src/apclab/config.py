@@ -53,6 +53,8 @@ class InferenceConfig:
     """Adam steps on s2 after each observed transition (paper: 1)"""
     window: str = "current"
     """which prediction errors each step descends: `current` (the newest transition, eq. 1) or `seen` (all so far)"""
+    final_steps: int = 0
+    """Adam steps on the errors of all the episode's transitions after its last one (0: none, the paper's)"""
     adam_beta1: float = 0.9
     """Adam beta1 for s2"""
     adam_beta2: float = 0.999
@@ -65,6 +67,7 @@ class InferenceConfig:
         _nonnegative("inference.lam", self.lam)
         _positive("inference.steps_per_transition", self.steps_per_transition)
         _choice("inference.window", self.window, ("current", "seen"))
+        _nonnegative("inference.final_steps", self.final_steps)
         for name in ("adam_beta1", "adam_beta2"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:

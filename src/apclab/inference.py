@@ -57,21 +57,38 @@ class S2Inference:
         pred, _ = self.model.predict_from_inputs(top, u)
         return ((pred - torch.stack(self._targets, dim=1)) ** 2).sum(-1).mean(-1)
 
+    def _descend(self, errors) -> None:
+        """One Adam step on s2 down `errors(top) (B,)` + lam ||s2||^2 (eq. 1-2)."""
+        s2 = self.s2.detach().requires_grad_(True)
+        with torch.enable_grad():
+            top = self.model.top_down(s2)
+            loss = (errors(top) + self.cfg.lam * (s2**2).sum(-1)).sum()
+            (g,) = torch.autograd.grad(loss, s2)
+        self._adam(g)
+        self.s2 = self.s2.detach()
+
+    def settle(self, steps: int) -> torch.Tensor:
+        """`steps` more Adam steps on the errors of every transition seen, after the episode's last one:
+        inference run on towards convergence (`inference.final_steps`)."""
+        u, targets = torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)
+
+        def errors(top: torch.Tensor) -> torch.Tensor:
+            pred, _ = self.model.predict_from_inputs(top, u)
+            return ((pred - targets) ** 2).sum(-1).mean(-1)
+
+        for _ in range(steps):
+            self._descend(errors)
+        return self.s2
+
     def observe_batch(self, s_t: torch.Tensor, a_t: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """One transition per episode: s_t (B, n), a_t (B,), s_next (B, n) -> updated s2 (B, d)."""
         with torch.no_grad():
             u_t = self.model.lower_inputs(s_t[:, None], a_t[:, None])[:, 0]
-        if self.cfg.window == "seen":
+        if self.cfg.window == "seen" or self.cfg.final_steps:
             self._u.append(u_t)
             self._targets.append(s_next)
         for _ in range(self.cfg.steps_per_transition):
-            s2 = self.s2.detach().requires_grad_(True)
-            with torch.enable_grad():
-                top = self.model.top_down(s2)
-                loss = (self._errors(top, u_t, s_next) + self.cfg.lam * (s2**2).sum(-1)).sum()
-                (g,) = torch.autograd.grad(loss, s2)
-            self._adam(g)
-            self.s2 = self.s2.detach()
+            self._descend(lambda top: self._errors(top, u_t, s_next))
         if self.model.recurrent and self.cfg.window == "current":
             with torch.no_grad():  # carry h_t forward under the s2 just inferred
                 _, self._h = self.model.step(self.model.top_down(self.s2), u_t, self._h)
@@ -83,12 +100,15 @@ def infer(
 ) -> torch.Tensor:
     """s2 for each episode after its T transitions: obs (B, T+1, n), actions (B, T) -> (B, d).
 
-    With `trajectory=True`, returns every intermediate estimate: (B, T+1, d), index 0 being the prior s2 = 0.
+    With `trajectory=True`, returns every intermediate estimate: (B, T+1, d), index 0 being the prior s2 = 0
+    (and, with `cfg.final_steps`, the settled estimate after them: (B, T+2, d)).
     """
     state = S2Inference(model, cfg, obs.shape[0], obs.device)
     path = [state.s2]
     for t in range(actions.shape[1]):
         path.append(state.observe_batch(obs[:, t], actions[:, t], obs[:, t + 1]))
+    if cfg.final_steps:
+        path.append(state.settle(cfg.final_steps))
     return torch.stack(path, dim=1) if trajectory else path[-1]
 
 

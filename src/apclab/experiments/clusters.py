@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -22,6 +22,7 @@ class Params:
     tau: int = 10
     train_episodes: int = 192_000
     per_room: int = 100
+    final_steps: int = 100  # inference run on over the whole walk after its last step, for the scored s2
 
 
 def params_for(preset: str) -> Params:
@@ -33,8 +34,11 @@ def run(ctx: Context) -> dict:
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, train_ds, _ = train_rooms(ctx, "tau10", rooms, p.tau, p.train_episodes)
     ev = collect_rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
-    metrics = evaluate(model, ctx.cfg, train_ds, ev)
-    s2 = infer_dataset(model, ev, ctx.cfg)
+    # Scored after `final_steps` more Adam steps on the whole walk: with inference stopped at the last step, s2
+    # lies on a band from the prior outwards whose length is the evidence seen, and KMeans cuts bands poorly.
+    cfg = replace(ctx.cfg, inference=replace(ctx.cfg.inference, final_steps=p.final_steps))
+    metrics = evaluate(model, cfg, train_ds, ev)
+    s2 = infer_dataset(model, ev, cfg)
     scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",
                      title=f"Final s2 after tau = {p.tau} steps, {p.per_room} episodes per room (PCA)")
     metrics["s2_norm_mean"] = float(np.linalg.norm(s2, axis=1).mean())
