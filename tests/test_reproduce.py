@@ -231,3 +231,24 @@ def test_cli_reproduce_prints_where_the_report_is(copy, capsys):
     assert out.strip().startswith(f"wrote {copy / 'index.html'}") and out.strip().endswith(
         f"2 skipped, {len(EXPERIMENTS) - 2} not run")
     assert "sweep-length: skipped" in err
+
+
+def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, monkeypatch):
+    def interrupted(name, d, cfg, preset, overrides, progress=None, log=None):
+        (d / "sentinel").write_text("")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rep, "run_experiment", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        rep.reproduce(copy, "debug", ["one-shot", "sweep-length"])
+    page = (copy / "index.html").read_text()
+    assert _sections(page)["one-shot"] == "not run" and "the next run continues it in place" in page
+    assert _sections(page)["sweep-length"] == "skipped"  # it came after the interrupt: its earlier results shown
+    record = json.loads((copy / rep.RUN_RECORD).read_text())
+    assert record["interrupted"] is True
+    assert json.loads((copy / "one-shot" / rep.STAMP).read_text())["status"] == "running"
+    monkeypatch.setattr(rep, "run_experiment", lambda name, d, *a, **k: (d / "metrics.json").write_text(
+        json.dumps({"sentinel_kept": (d / "sentinel").exists()})))
+    result = rep.reproduce(copy, "debug", ["one-shot"])
+    assert _statuses(result)["one-shot"] == "ok"
+    assert json.loads((copy / "one-shot" / "metrics.json").read_text()) == {"sentinel_kept": True}

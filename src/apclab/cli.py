@@ -301,6 +301,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     names = reproduce.select(args.only)
     out = _output_dir(args.out, make_parents=True)
+    reproduce.check_out(out, names)  # refused before a progress bar is drawn: the error stays one line
     made = _missing_dirs(out)
     outer = tqdm(total=len(names), unit="exp", desc="reproduce", dynamic_ncols=True, file=sys.stderr)
     state: dict = {}

@@ -286,6 +286,8 @@ def _earlier(out: Path, name: str, preset: str, cfg: Config, code: dict, selecte
         return Outcome(name, "skipped", seconds=stamp.get("seconds"), stamp=stamp)
     if stamp and stamp.get("status") == "failed" and stamp.get("key") == key:
         return Outcome(name, "failed", seconds=stamp.get("seconds"), error=stamp.get("error", ""), stamp=stamp)
+    if stamp and stamp.get("status") == "running" and stamp.get("key") == key:
+        return Outcome(name, "not run", note="interrupted while it ran; the next run continues it in place")
     if stamp:
         why += f"; {d} holds results of another preset, config or code version"
     return Outcome(name, "not run", note=why)
