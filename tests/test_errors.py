@@ -494,7 +494,8 @@ ROWS: list[Row] = [
     Row("experiment", "--set: a bad config value", "experiment clusters --out x --set model.d=0",
         "--set: model.d: must be > 0, got 0"),
     Row("experiment", "--set: unknown parameter", "experiment clusters --out x --set exp.taus=5",
-        "--set exp.taus: experiment clusters has no parameter 'taus' (has: tau, train_episodes, per_room)"),
+        "--set exp.taus: experiment clusters has no parameter 'taus' (has: tau, train_episodes, per_room, "
+        "final_steps)"),
     Row("experiment", "--set: no `=`", "experiment clusters --out x --set exp.tau",
         "--set 'exp.tau': expected exp.key=value"),
     Row("experiment", "--set: text for a count", "experiment clusters --out x --set exp.tau=ten",
