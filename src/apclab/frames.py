@@ -117,7 +117,7 @@ class FramesDataset:
             buf = np.empty((len(idx), *shape(self.tau, self.size)), dtype=dtype)
             for c in np.unique(chunk):
                 sel = np.nonzero(chunk == c)[0]
-                mm = np.load(self.path / chunk_name(int(c), a), mmap_mode="r")
+                mm = np.load(self.path / chunk_name(int(c), a), mmap_mode="r", allow_pickle=False)
                 buf[sel] = mm[row[sel]]
                 del mm  # unmapped: its pages leave this process
             out[a] = buf
@@ -156,7 +156,7 @@ def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
             if not f.is_file():
                 raise FramesError(f"{f}: missing (the dataset is incomplete)")
             try:
-                mm = np.load(f, mmap_mode="r")
+                mm = np.load(f, mmap_mode="r", allow_pickle=False)
             except (ValueError, OSError) as e:
                 raise FramesError(f"{f}: not a readable .npy array ({e})") from None
             want = (int(c["episodes"]), *shape(ds.tau, ds.size))
