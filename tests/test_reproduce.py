@@ -252,3 +252,9 @@ def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, m
     result = rep.reproduce(copy, "debug", ["one-shot"])
     assert _statuses(result)["one-shot"] == "ok"
     assert json.loads((copy / "one-shot" / "metrics.json").read_text()) == {"sentinel_kept": True}
+
+
+def test_version_flag(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out == f"apclab {apclab.__version__}\n"
