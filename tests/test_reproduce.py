@@ -258,3 +258,21 @@ def test_version_flag(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out == f"apclab {apclab.__version__}\n"
+
+
+def test_jobs_run_in_processes_with_the_same_results(first, tmp_path):
+    """--jobs 2: the same experiments in two spawned processes give the same metrics (timings aside)."""
+    out, _ = first
+    result = rep.reproduce(tmp_path / "par", "debug", QUICK, jobs=2)
+    assert [o.status for o in result.outcomes if o.name in QUICK] == ["ok", "ok"]
+    def untimed(v):
+        if isinstance(v, dict):
+            return {k: untimed(x) for k, x in v.items() if not k.endswith("seconds")}
+        return [untimed(x) for x in v] if isinstance(v, list) else v
+
+    for name in QUICK:
+        a = json.loads((out / name / "metrics.json").read_text())
+        b = json.loads((tmp_path / "par" / name / "metrics.json").read_text())
+        assert untimed(a) == untimed(b)
+    with pytest.raises(ApclabError, match="--jobs"):
+        rep.reproduce(tmp_path / "bad", "debug", QUICK, jobs=0)

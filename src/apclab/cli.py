@@ -320,7 +320,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     try:
         result = reproduce.reproduce(out, args.preset, args.only, progress_for=progress_for, done=done,
-                                     log=lambda s: tqdm.write(s, file=sys.stderr))
+                                     log=lambda s: tqdm.write(s, file=sys.stderr), jobs=args.jobs)
     except ApclabError:  # refused before anything ran: leave no empty directory behind
         _remove_empty(made)
         raise
@@ -419,6 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model preset and experiment sizes (default: small; debug runs everything in minutes)")
     r.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments (apclab experiment "
                    "--list); the report still shows the others' current results")
+    r.add_argument("--jobs", type=int, default=1, help="experiments run at once, each in its own process with one "
+                   "torch thread (default 1; 2 on a 2-core machine halves the wall time)")
     r.set_defaults(func=cmd_reproduce)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",

@@ -201,17 +201,20 @@ def check_out(out: Path, names: list[str]) -> None:
 def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = None,
               progress_for: Callable[[str], Callable | None] = lambda name: None,
               done: Callable[[Outcome], None] = lambda outcome: None,
-              log: Callable[[str], None] = lambda s: None) -> Reproduction:
+              log: Callable[[str], None] = lambda s: None, jobs: int = 1) -> Reproduction:
     """Run every experiment (or those in `only`) into `out/<name>/` unless current, then write `out/index.html`.
 
     `progress_for(name)` is called before an experiment runs and returns its progress callback (or None);
     `done(outcome)` after each selected experiment, run or skipped. Bad input (unknown names, an output
     directory that cannot be used) raises `ApclabError` before anything is written; a failing experiment
-    does not: it is recorded and the next one runs.
+    does not: it is recorded and the next one runs. With `jobs` > 1, that many experiments run at once, each in
+    a process of its own with one torch thread (no progress or log callbacks from those processes).
     """
     from apclab.report import write_report
 
     out = Path(out)
+    if jobs < 1:
+        raise ApclabError(f"--jobs: must be >= 1, got {jobs}")
     names = select(only)
     cfg = preset_config(preset)
     if out.exists() and not out.is_dir():
@@ -224,9 +227,12 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     out.mkdir(parents=True, exist_ok=True)
     interrupted = False
     try:
+        if jobs > 1:
+            _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done)
         for name in names:
-            outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log)
-            done(outcomes[name])
+            if name not in outcomes:
+                outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log)
+                done(outcomes[name])
     except KeyboardInterrupt:  # the report still shows what finished; a rerun continues where this stopped
         interrupted = True
     for name in EXPERIMENTS:  # the unselected ones: their earlier results, where current, else `not run`
@@ -271,6 +277,39 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
         stamp.update(error=error, traceback=tb)
     _write_json(d / STAMP, stamp)
     return Outcome(name, status, seconds=seconds, error=error, stamp=stamp)
+
+
+def _one_thread() -> None:
+    """Each process of `--jobs`: one torch thread, so that N processes share N cores without oversubscribing."""
+    import torch
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
+
+
+def _no_progress(name: str) -> None:
+    return None
+
+
+def _quiet(s: str) -> None:
+    return None
+
+
+def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: dict, host: dict, jobs: int,
+                  outcomes: dict[str, Outcome], done: Callable[[Outcome], None]) -> None:
+    """Run `names` in `jobs` worker processes (spawned: no forked torch state), recording each as it ends."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_one_thread)
+    try:
+        futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet): n for n in names}
+        for f in as_completed(futures):
+            outcomes[futures[f]] = f.result()
+            done(outcomes[futures[f]])
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _earlier(out: Path, name: str, preset: str, cfg: Config, code: dict, selected: bool) -> Outcome:
