@@ -4,17 +4,24 @@
    tau Adam steps on s2, then one learning step) against apclab's batched training, same process, alternating
    rounds; episodes/s of each and the ratio (median over rounds). Correctness first: both give the same s2.
 2. Arithmetic efficiency: FLOPs per trained episode from the model's shapes, achieved FLOP/s, and the share of
-   the fp32 matmul peak measured in the same run, for batch sizes 64 to 4096.
+   the fp32 matmul peak measured in the same run (the faster of torch.matmul and oneDNN on a 2048^2 product),
+   for batch sizes 64 to 4096; the same with `model.precision = "bf16"`.
 3. Online inference latency: one `observe()` for one agent, one thread.
-Writes benchmarks/results.json and prints a table.
+4. Scaling: episodes/s and peak memory as tau, d and the number of (generated) rooms grow, each in a process
+   of its own.
+Writes benchmarks/results.json and prints a table. docs/performance.md has the numbers and the machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
 import statistics
+import subprocess
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -22,15 +29,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apclab.config import preset
+from apclab import kernels
+from apclab.config import Config, InferenceConfig, preset
 from apclab.data import collect_rooms
-from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, LayoutError, load_rooms, parse_rooms, select_rooms
 from apclab.inference import OnlineInference, infer
 from apclab.models.apc import APC
 from apclab.training import build, to_tensors, train_step
 
 
-def naive_episode(model: APC, opt: torch.optim.Optimizer, cfg, obs: torch.Tensor, actions: torch.Tensor):
+def naive_episode(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor):
     """One episode the plain way: eq. 1-2 with torch.optim.Adam on a (1, d) s2, then eq. 3-4."""
     params = list(model.parameters())
     for p in params:
@@ -54,36 +62,141 @@ def naive_episode(model: APC, opt: torch.optim.Optimizer, cfg, obs: torch.Tensor
     return s2.detach()
 
 
-def flops_per_episode(model: APC, tau: int, steps: int) -> int:
-    """Multiply-adds x 2 of one trained episode (basis variant, window `current`), from the shapes."""
+def flops_plain(model: APC, tau: int, steps: int) -> int:
+    """FLOPs of one trained episode as the plain algorithm computes it (basis variant, window `current`):
+    every step contracts s_t with all K basis matrices, runs H forward and back; learning 3x a forward."""
     n, k = model.obs_dim, model.cfg.n_basis
     f_h = model.hypernet.flops()
-    lower = 2 * n * k * n  # s_t^T M_k[a_t] for all k
-    mix = 2 * k * n
-    inference = tau * lower + tau * steps * (2 * f_h + 2 * mix)  # forward + input-gradient backward
-    learning = 3 * f_h + 3 * tau * lower + 3 * tau * mix  # forward + backward (weight and input grads)
-    return inference + learning
+    lower, mix = 2 * n * k * n, 2 * k * n
+    return tau * steps * (2 * f_h + lower + 2 * mix) + 3 * (f_h + tau * (lower + mix))
 
 
-def matmul_peak_gflops(size: int = 2048, reps: int = 10) -> float:
+def flops_batched(model: APC, tau: int, inf: InferenceConfig) -> int:
+    """FLOPs of one trained episode as apclab's batched path computes it, from the shapes.
+
+    Inference: s_t^T M_k[a_t] once per transition; per Adam step H forward + its input gradient (2 f_h) and the
+    error term and its gradient in w (4 K n per transition in the window); the first step maps through H's
+    Jacobian at s2 = 0 instead (2 K d; the Jacobian itself is K rows per batch). Learning: forward + backward
+    (3x a forward) of H and of `BasisTransition.predict` in the order it takes."""
+    n, k, d = model.obs_dim, model.cfg.n_basis, model.cfg.d
+    f_h = model.hypernet.flops()
+    total, first = 0, True
+    for t in range(1, tau + 1):
+        total += 2 * n * k * n
+        window = t if inf.window == "seen" else 1
+        for _ in range(inf.steps_per_transition):
+            total += 4 * k * n * window + (2 * k * d if first else 2 * f_h)
+            first = False
+    return total + 3 * (f_h + model.transition.flops_predict(tau))
+
+
+def matmul_peaks(size: int = 2048, reps: int = 10) -> dict[str, float]:
+    """GFLOP/s of a size^2 x size^2 product: torch.matmul (MKL) and oneDNN in fp32, and bfloat16."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    torch.matmul(a, b)
-    best = float("inf")
+    bt, a16, b16 = b.t().contiguous().t(), a.bfloat16(), b.bfloat16()
+    runs = {"mkl_fp32": lambda: torch.matmul(a, b), "bf16": lambda: torch.matmul(a16, b16)}
+    if kernels.HAVE_ONEDNN:
+        runs["onednn_fp32"] = lambda: torch.ops.mkldnn._linear_pointwise(a, bt, None, "none", [], "")
+    out = {}
+    for name, f in runs.items():
+        f()
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f()
+            best = min(best, time.perf_counter() - t0)
+        out[name] = 2 * size**3 / best / 1e9
+    return out
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+def rate_of_train_steps(model, opt, cfg, obs, act, reps: int) -> float:
+    t0 = time.perf_counter()
     for _ in range(reps):
+        train_step(model, opt, cfg, obs, act)
+    return reps * obs.shape[0] / (time.perf_counter() - t0)
+
+
+def random_rooms(count: int, seed: int, side: int = 5) -> list:
+    """`count` distinct random side x side rooms (walls with probability 0.2, free cells 4-connected)."""
+    rng, rooms, seen = np.random.default_rng(seed), [], set()
+    while len(rooms) < count:
+        free = rng.random((side, side)) > 0.2
+        rows = ["".join("." if f else "#" for f in row) for row in free]
+        if "".join(rows) in seen:
+            continue
+        try:
+            (room,) = parse_rooms(f"[r{len(rooms)}]\n" + "\n".join(rows) + "\n", "random").values()
+        except LayoutError:  # not connected, or no free cell: draw again
+            continue
+        seen.add("".join(rows))
+        rooms.append(room)
+    return rooms
+
+
+def scaling_case(tau: int, d: int, n_rooms: int, generated: bool, batch: int, reps: int) -> dict:
+    """Run in a process of its own: episodes/s of `train_step` and the peak RSS its steps add."""
+    rooms = random_rooms(n_rooms, seed=n_rooms) if generated else select_rooms(load_rooms(), INFERENCE_ROOMS, "b")
+    ds = collect_rooms(rooms, max(batch, 40 * n_rooms), tau, seed=1)
+    cfg = preset("paper")
+    cfg = replace(cfg, model=replace(cfg.model, d=d), train=replace(cfg.train, batch_size=batch))
+    model, opt = build(cfg, ds.obs_dim, 4)
+    obs, act = to_tensors(ds, np.arange(batch))
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    train_step(model, opt, cfg, obs, act)
+    rates = [rate_of_train_steps(model, opt, cfg, obs, act, reps) for _ in range(3)]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"tau": tau, "d": d, "rooms": n_rooms, "generated": generated, "episodes_in_dataset": ds.n_episodes,
+            "batch": batch,
+            "episodes_per_s": max(rates), "us_per_episode": 1e6 / max(rates),
+            "us_per_transition": 1e6 / max(rates) / tau, "peak_mib": (peak - base) / 1024,
+            "mflop_per_episode": flops_batched(model, tau, cfg.inference) / 1e6}
+
+
+def scaling(batch: int) -> list[dict]:
+    cases = ([(t, 32, 5, False) for t in (5, 10, 15, 25, 50)] + [(15, d, 5, False) for d in (8, 16, 64)]
+             + [(15, 32, r, True) for r in (5, 50, 500)])
+    rows = []
+    for case in cases:
+        out = subprocess.run([sys.executable, __file__, "--scaling-case", json.dumps([*case, batch, 2])],
+                             capture_output=True, text=True, check=True)
+        rows.append({**json.loads(out.stdout.strip().splitlines()[-1]), "load": load()})
+    return rows
+
+
+def online_latency(model: APC, inf: InferenceConfig, ds, tau: int, n: int = 3000) -> list[float]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    online = OnlineInference(model, inf)
+    lat = []
+    for i in range(n):
+        e, t = divmod(i, tau)
+        if t == 0:
+            online.reset()
         t0 = time.perf_counter()
-        torch.matmul(a, b)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * size**3 / best / 1e9
+        online.observe(ds.obs[e, t], int(ds.actions[e, t]), ds.obs[e, t + 1])
+        lat.append((time.perf_counter() - t0) * 1e6)
+    torch.set_num_threads(threads)
+    return lat[200:]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--naive-episodes", type=int, default=60)
     ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--no-scaling", action="store_true", help="skip the scaling table (item 4)")
+    ap.add_argument("--scaling-case", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).with_name("results.json")))
     args = ap.parse_args()
+    if args.scaling_case:
+        print(json.dumps(scaling_case(*json.loads(args.scaling_case))))
+        return
 
+    load_start = load()
     cfg = preset("paper")  # the paper's algorithm: one Adam step on s2 per transition
     tau = 15
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
@@ -98,70 +211,93 @@ def main() -> None:
     s2_gap = float((batched_s2 - naive_s2).abs().max())
     assert s2_gap < 1e-5, s2_gap
 
-    naive_rates, batched_rates = [], []
+    # 1. Alternating rounds: the naive loop, then batched training, then batched in bf16.
+    naive_rates, batched_rates, bf16_rates = [], [], []
     bcfg = replace(cfg, train=replace(cfg.train, batch_size=args.batch))
+    hcfg = replace(bcfg, model=replace(bcfg.model, precision="bf16"))
     bmodel, bopt = build(bcfg, ds.obs_dim, 4)
+    hmodel, hopt = build(hcfg, ds.obs_dim, 4)
     for r in range(args.rounds):
         t0 = time.perf_counter()
         for i in range(args.naive_episodes):
             naive_episode(naive_model, naive_opt, cfg, obs[i], act[i])
         naive_rates.append(args.naive_episodes / (time.perf_counter() - t0))
         idx = np.random.default_rng(r).choice(ds.n_episodes, args.batch, replace=False)
-        t0 = time.perf_counter()
-        reps = 3
-        for _ in range(reps):
-            train_step(bmodel, bopt, bcfg, obs[idx], act[idx])
-        batched_rates.append(reps * args.batch / (time.perf_counter() - t0))
-    naive, batched = statistics.median(naive_rates), statistics.median(batched_rates)
+        batched_rates.append(rate_of_train_steps(bmodel, bopt, bcfg, obs[idx], act[idx], 3))
+        bf16_rates.append(rate_of_train_steps(hmodel, hopt, hcfg, obs[idx], act[idx], 3))
+    naive, batched, bf16 = (statistics.median(x) for x in (naive_rates, batched_rates, bf16_rates))
+    load_train = load()
 
-    peak = matmul_peak_gflops()
-    fpe = flops_per_episode(bmodel, tau, cfg.inference.steps_per_transition)
+    # 2. Arithmetic efficiency.
+    peaks = matmul_peaks()
+    peak = max(peaks["mkl_fp32"], peaks.get("onednn_fp32", 0.0))
+    fpe = flops_batched(bmodel, tau, cfg.inference)
     by_batch = []
     for b in (64, 256, 1024, 4096):
-        c = replace(cfg, train=replace(cfg.train, batch_size=b))
-        m, o = build(c, ds.obs_dim, 4)
-        idx = np.arange(b) % ds.n_episodes
-        train_step(m, o, c, obs[idx], act[idx])
-        t0 = time.perf_counter()
-        reps = max(1, 4096 // b)
-        for _ in range(reps):
+        row = {"batch": b}
+        for name, c in (("fp32", replace(cfg, train=replace(cfg.train, batch_size=b))),
+                        ("bf16", replace(hcfg, train=replace(cfg.train, batch_size=b)))):
+            m, o = build(c, ds.obs_dim, 4)
+            idx = np.arange(b) % ds.n_episodes
             train_step(m, o, c, obs[idx], act[idx])
-        eps = reps * b / (time.perf_counter() - t0)
-        by_batch.append({"batch": b, "episodes_per_s": eps, "gflops": eps * fpe / 1e9,
-                         "peak_share": eps * fpe / 1e9 / peak})
+            eps = max(rate_of_train_steps(m, o, c, obs[idx], act[idx], max(1, 2048 // b)) for _ in range(3))
+            row |= {f"{name}_episodes_per_s": eps, f"{name}_gflops": eps * fpe / 1e9}
+        row["peak_share"] = row["fp32_gflops"] / peak
+        by_batch.append(row)
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    online = OnlineInference(model, cfg.inference)
-    lat = []
-    for i in range(2000):
-        e, t = divmod(i, tau)
-        if t == 0:
-            online.reset()
-        t0 = time.perf_counter()
-        online.observe(ds.obs[e, t], int(ds.actions[e, t]), ds.obs[e, t + 1])
-        lat.append((time.perf_counter() - t0) * 1e6)
-    torch.set_num_threads(threads)
-    lat = lat[100:]
+    # 3. Online latency.
+    lat = online_latency(model, cfg.inference, ds, tau)
+
+    # 4. Scaling.
+    scale = [] if args.no_scaling else scaling(512)
+
     at_batch = next(r for r in by_batch if r["batch"] == 1024)
     results = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "threads": threads,
-                    "torch": torch.__version__},
+        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "python": platform.python_version()},
+        "load_1min": {"start": load_start, "after_training_rounds": load_train, "end": load()},
         "naive_episodes_per_s": naive, "batched_episodes_per_s": batched, "train_ratio": batched / naive,
-        "batch": args.batch, "s2_max_abs_diff": s2_gap,
-        "flops_per_episode": fpe, "matmul_peak_gflops": peak, "peak_share": at_batch["peak_share"],
+        "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": bf16 / naive, "batch": args.batch,
+        "rounds": {"naive": naive_rates, "batched": batched_rates, "bf16": bf16_rates},
+        "s2_max_abs_diff": s2_gap, "s2_check": "batched (64 episodes) vs naive, episode 0, tol 1e-5",
+        "flops_per_episode": fpe, "flops_per_episode_plain_order": flops_plain(bmodel, tau, 1),
+        "matmul_peaks_gflops": peaks, "matmul_peak_gflops": peak, "peak_share": at_batch["peak_share"],
         "by_batch": by_batch,
         "observe_median_us": float(np.median(lat)), "observe_p99_us": float(np.percentile(lat, 99)),
+        "scaling": scale,
     }
     Path(args.out).write_text(json.dumps(results, indent=1))
+    print(f"machine: {results['machine']['cpu']}, {os.cpu_count()} cores; load {load_start:.1f} -> {load():.1f}")
+    print(f"s2 batched vs one at a time: max |diff| {s2_gap:.1e} (tol 1e-5)")
     print(f"naive (one episode at a time) {naive:10.0f} episodes/s")
-    print(f"batched (batch {args.batch})      {batched:10.0f} episodes/s   ratio {batched / naive:.1f}x")
-    print(f"fp32 matmul peak             {peak:10.1f} GFLOP/s; {fpe / 1e6:.2f} MFLOP per trained episode")
+    print(f"batched (batch {args.batch})      {batched:10.0f} episodes/s   ratio {batched / naive:6.1f}x")
+    print(f"batched, bf16                {bf16:10.0f} episodes/s   ratio {bf16 / naive:6.1f}x")
+    print(f"matmul peak {peak:.0f} GFLOP/s fp32 (MKL {peaks['mkl_fp32']:.0f}, oneDNN "
+          f"{peaks.get('onednn_fp32', float('nan')):.0f}; bf16 {peaks['bf16']:.0f}); "
+          f"{fpe / 1e6:.2f} MFLOP per trained episode (plain order {flops_plain(bmodel, tau, 1) / 1e6:.2f})")
+    print("  batch   fp32 eps/s  GFLOP/s  of fp32 peak    bf16 eps/s  GFLOP/s")
     for r in by_batch:
-        print(f"  batch {r['batch']:5d}: {r['episodes_per_s']:9.0f} episodes/s  {r['gflops']:6.1f} GFLOP/s  "
-              f"{r['peak_share']:.0%} of peak")
+        print(f"  {r['batch']:5d}  {r['fp32_episodes_per_s']:10.0f}  {r['fp32_gflops']:7.1f}  {r['peak_share']:11.0%}"
+              f"    {r['bf16_episodes_per_s']:10.0f}  {r['bf16_gflops']:7.1f}")
     print(f"online observe(): median {results['observe_median_us']:.0f} us, p99 {results['observe_p99_us']:.0f} us")
+    if scale:
+        print("  tau    d  rooms (generated)  episodes/s  us/episode  us/transition  peak MiB  MFLOP/episode")
+        for r in scale:
+            print(f"  {r['tau']:3d}  {r['d']:3d}  {r['rooms']:5d} {'yes' if r['generated'] else 'no ':>11s}  "
+                  f"{r['episodes_per_s']:10.0f}  "
+                  f"{r['us_per_episode']:10.1f}  {r['us_per_transition']:13.2f}  {r['peak_mib']:8.0f}  "
+                  f"{r['mflop_per_episode']:13.2f}")
     print(f"wrote {args.out}")
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 if __name__ == "__main__":

@@ -210,7 +210,8 @@ def test_set_known_key_any_value_sets_exactly_it_or_raises_config_error(known, r
     assert all(getattr(getattr(cfg, s), k) == getattr(getattr(preset("paper"), s), k) for s, k in others)
 
 
-CHOICES = ["basis", "rnn", "current", "seen"]  # the values of the str fields (each field refuses the others)
+CHOICES = ["basis", "rnn", "current", "seen", "auto", "torch", "fp32", "bf16", "analytic",
+           "autograd"]  # the values of the str fields (each field refuses the others)
 VALUES = {int: st.integers(0, 2**40), bool: st.booleans(), str: st.sampled_from(CHOICES),
           float: st.one_of(st.floats(0, 1), st.floats(1e-30, 1e30), st.just(0.0))}
 

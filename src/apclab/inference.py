@@ -19,11 +19,18 @@ import numpy as np
 import torch
 
 from apclab.config import InferenceConfig
+from apclab.kernels import linear
 from apclab.models.apc import APC
 
 
 class S2Inference:
-    """Running inference of s2 for a batch of episodes, one transition at a time."""
+    """Running inference of s2 for a batch of episodes, one transition at a time.
+
+    With `cfg.gradient = "analytic"` (basis variant) each step's gradient is eq. 1 differentiated by hand,
+    `Hypernet.input_grad(BasisTransition.error_grad(...))`, with no autograd graph; the first step, where every
+    episode's s2 is the prior 0, maps the error gradients through H's Jacobian at 0, computed once. Otherwise
+    autograd differentiates `_errors`. Both give the same s2 to rounding (tests/test_fast_paths.py).
+    """
 
     def __init__(self, model: APC, cfg: InferenceConfig, batch: int = 1, device: str | torch.device = "cpu"):
         self.model, self.cfg = model, cfg
@@ -33,51 +40,69 @@ class S2Inference:
         self._m = torch.zeros_like(self.s2)  # Adam first moment
         self._v = torch.zeros_like(self.s2)  # Adam second moment
         self._k = 0  # Adam step count
+        self._step = torch.zeros((), device=device, dtype=dtype)  # the same, for torch._fused_adam_
         self._h: torch.Tensor | None = None  # RNN state h_{t-1} (rnn variant, window "current")
         self._u: list[torch.Tensor] = []  # s2-independent inputs of the transitions seen (window "seen")
         self._targets: list[torch.Tensor] = []
+        self.analytic = cfg.gradient == "analytic" and not model.recurrent
 
     def _adam(self, g: torch.Tensor) -> None:
         """torch.optim.Adam's update, written out so that it runs on a (B, d) batch of independent s2."""
         c = self.cfg
         self._k += 1
+        s2 = self.s2.clone()  # a new tensor: the s2 returned before stays as it was
+        if c.fused_adam:
+            self._step += 1
+            torch._fused_adam_([s2], [g], [self._m], [self._v], [], [self._step], lr=c.eta, beta1=c.adam_beta1,
+                               beta2=c.adam_beta2, weight_decay=0.0, eps=c.adam_eps, amsgrad=False, maximize=False)
+            self.s2 = s2
+            return
         self._m.mul_(c.adam_beta1).add_(g, alpha=1 - c.adam_beta1)
         self._v.mul_(c.adam_beta2).addcmul_(g, g, value=1 - c.adam_beta2)
         bias1 = 1 - c.adam_beta1**self._k
         bias2 = 1 - c.adam_beta2**self._k
         denom = (self._v.sqrt() / (bias2**0.5)).add_(c.adam_eps)
-        self.s2 = self.s2.addcdiv(self._m, denom, value=-c.eta / bias1)
+        self.s2 = s2.addcdiv_(self._m, denom, value=-c.eta / bias1)
 
-    def _errors(self, top: torch.Tensor, u_t: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """Prediction error per episode (B,) under the current s2: eq. 1's first term."""
-        if self.cfg.window == "current":
-            pred, _ = self.model.step(top, u_t, self._h)
+    def _errors(self, top: torch.Tensor, u: torch.Tensor, target: torch.Tensor, seen: bool) -> torch.Tensor:
+        """Prediction error per episode (B,) under the current s2: eq. 1's first term. u, target are the newest
+        transition's (B, ...), or with `seen` all the transitions' so far (B, t, ...)."""
+        if not seen:
+            pred, _ = self.model.step(top, u, self._h)
             return ((pred - target) ** 2).sum(-1)
-        u = torch.stack(self._u, dim=1)  # (B, t, ...)
         pred, _ = self.model.predict_from_inputs(top, u)
-        return ((pred - torch.stack(self._targets, dim=1)) ** 2).sum(-1).mean(-1)
+        return ((pred - target) ** 2).sum(-1).mean(-1)
 
-    def _descend(self, errors) -> None:
-        """One Adam step on s2 down `errors(top) (B,)` + lam ||s2||^2 (eq. 1-2)."""
-        s2 = self.s2.detach().requires_grad_(True)
-        with torch.enable_grad():
-            top = self.model.top_down(s2)
-            loss = (errors(top) + self.cfg.lam * (s2**2).sum(-1)).sum()
-            (g,) = torch.autograd.grad(loss, s2)
-        self._adam(g)
-        self.s2 = self.s2.detach()
+    def _gradient(self, u: torch.Tensor, target: torch.Tensor, seen: bool) -> torch.Tensor:
+        """d/ds2 of the summed errors + lam ||s2||^2 (eq. 1) at the current s2: (B, d)."""
+        if not self.analytic:
+            s2 = self.s2.detach().requires_grad_(True)
+            with torch.enable_grad():
+                loss = (self._errors(self.model.top_down(s2), u, target, seen) + self.cfg.lam * (s2**2).sum(-1)).sum()
+                (g,) = torch.autograd.grad(loss, s2)
+            return g
+        hyper, transition = self.model.hypernet, self.model.transition
+        with torch.no_grad():
+            if self._k == 0:  # every s2 is the prior 0: one H(0) for all
+                w0, hidden = hyper.forward_saving(self.s2[:1])
+                eye = torch.eye(transition.n_basis, dtype=self.s2.dtype, device=self.s2.device)
+                jacobian = hyper.input_grad([h.expand(len(eye), -1) for h in hidden], eye)  # (K, d): dw/ds2 at 0
+                g_w = transition.error_grad(w0.expand(len(self.s2), -1), u, target)
+                return linear(g_w, jacobian.t(), matmul=hyper.matmul, min_rows=1)  # g_w @ jacobian
+            w, hidden = hyper.forward_saving(self.s2)
+            g = hyper.input_grad(hidden, transition.error_grad(w, u, target))
+            return g.add_(self.s2, alpha=2 * self.cfg.lam)
+
+    def _descend(self, u: torch.Tensor, target: torch.Tensor, seen: bool) -> None:
+        """One Adam step on s2 down the errors of `u`, `target` + lam ||s2||^2 (eq. 1-2)."""
+        self._adam(self._gradient(u, target, seen))
 
     def settle(self, steps: int) -> torch.Tensor:
         """`steps` more Adam steps on the errors of every transition seen, after the episode's last one:
         inference run on towards convergence (`inference.final_steps`)."""
         u, targets = torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)
-
-        def errors(top: torch.Tensor) -> torch.Tensor:
-            pred, _ = self.model.predict_from_inputs(top, u)
-            return ((pred - targets) ** 2).sum(-1).mean(-1)
-
         for _ in range(steps):
-            self._descend(errors)
+            self._descend(u, targets, True)
         return self.s2
 
     def observe_batch(self, s_t: torch.Tensor, a_t: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
@@ -87,8 +112,10 @@ class S2Inference:
         if self.cfg.window == "seen" or self.cfg.final_steps:
             self._u.append(u_t)
             self._targets.append(s_next)
+        seen = self.cfg.window == "seen"
+        u, target = (torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)) if seen else (u_t, s_next)
         for _ in range(self.cfg.steps_per_transition):
-            self._descend(lambda top: self._errors(top, u_t, s_next))
+            self._descend(u, target, seen)
         if self.model.recurrent and self.cfg.window == "current":
             with torch.no_grad():  # carry h_t forward under the s2 just inferred
                 _, self._h = self.model.step(self.model.top_down(self.s2), u_t, self._h)

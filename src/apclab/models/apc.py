@@ -17,10 +17,13 @@ class APC(nn.Module):
         super().__init__()
         self.cfg, self.obs_dim, self.n_actions = cfg, obs_dim, n_actions
         if cfg.variant == "basis":
-            self.hypernet = Hypernet(cfg.d, cfg.n_basis, cfg.hyper_hidden, cfg.hyper_layers)
-            self.transition: BasisTransition | RNNTransition = BasisTransition(obs_dim, n_actions, cfg.n_basis)
+            self.hypernet = Hypernet(cfg.d, cfg.n_basis, cfg.hyper_hidden, cfg.hyper_layers, cfg.matmul,
+                                     cfg.precision)
+            self.transition: BasisTransition | RNNTransition = BasisTransition(obs_dim, n_actions, cfg.n_basis,
+                                                                               cfg.matmul)
         else:
-            self.hypernet = Hypernet(cfg.d, cfg.embed_dim, cfg.hyper_hidden, cfg.hyper_layers)
+            self.hypernet = Hypernet(cfg.d, cfg.embed_dim, cfg.hyper_hidden, cfg.hyper_layers, cfg.matmul,
+                                     cfg.precision)
             self.transition = RNNTransition(obs_dim, n_actions, cfg.embed_dim, cfg.rnn_hidden)
 
     @property
@@ -47,6 +50,8 @@ class APC(nn.Module):
 
     def predict(self, s2: torch.Tensor, s: torch.Tensor, a: torch.Tensor, h: torch.Tensor | None = None):
         """s_hat_{t+1} for every transition of each episode under its s2: (B, d), (B, T, n), (B, T)."""
+        if isinstance(self.transition, BasisTransition):  # in the cheaper contraction order
+            return self.transition.predict(self.top_down(s2), s, a), h
         return self.predict_from_inputs(self.top_down(s2), self.lower_inputs(s, a), h)
 
     def flops_per_transition(self) -> int:

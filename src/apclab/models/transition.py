@@ -19,31 +19,89 @@ import math
 import torch
 from torch import nn
 
+from apclab.kernels import linear, matmul_autograd
+
 
 class BasisTransition(nn.Module):
-    def __init__(self, obs_dim: int, n_actions: int, n_basis: int):
+    def __init__(self, obs_dim: int, n_actions: int, n_basis: int, matmul: str = "torch"):
         super().__init__()
         self.obs_dim, self.n_actions, self.n_basis = obs_dim, n_actions, n_basis
         # M: (K, A, n, n); row i of M_k[a] is the k-th basis prediction of the next state from state i.
         self.M = nn.Parameter(torch.randn(n_basis, n_actions, obs_dim, obs_dim) / math.sqrt(obs_dim))
+        self.matmul = matmul  # kernels of the frozen-model products (kernels.py)
 
     def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """u[b, t, k] = s_t^T M_k[a_t]: (B, T, n), (B, T) -> (B, T, K, n)."""
         b, t, n = s.shape
+        k = self.n_basis
         flat_s, flat_a = s.reshape(b * t, n), a.reshape(b * t)
-        out = s.new_zeros(b * t, self.n_basis, n)
+        if b * t == 1:  # one transition (online inference): K products s^T M_k[a], no regrouping of M
+            return torch.matmul(flat_s, self.M[:, int(flat_a)]).view(b, t, k, n)
+        by_action = self.M.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n)  # (A, n, K*n): M[:, a] per row
+        grad = torch.is_grad_enabled() and self.M.requires_grad
+        out = s.new_zeros(b * t, k, n)
         for act in range(self.n_actions):  # A is small (4 moves): one matmul per action
             idx = (flat_a == act).nonzero(as_tuple=True)[0]
-            if idx.numel():
-                m = self.M[:, act].permute(1, 0, 2).reshape(n, self.n_basis * n)  # (n, K*n)
-                out = out.index_copy(0, idx, (flat_s[idx] @ m).view(-1, self.n_basis, n))
-        return out.view(b, t, self.n_basis, n)
+            if not idx.numel():
+                continue
+            if grad:
+                out = out.index_copy(0, idx, (flat_s[idx] @ by_action[act]).view(-1, k, n))
+            else:  # inference, model frozen: in place, on the fastest kernels (one row too: batch invariance)
+                u = linear(flat_s[idx], by_action[act].t(), matmul=self.matmul, min_rows=1)
+                out.index_copy_(0, idx, u.view(-1, k, n))
+        return out.view(b, t, k, n)
 
     def step(self, w: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
         """Eq. 9-10 for one or many transitions: w (B, K), u (B, [T,] K, n) -> s_hat (B, [T,] n)."""
         if u.dim() == 4:
             w = w[:, None]
         return torch.relu(torch.einsum("...k,...kn->...n", w, u)), h
+
+    def predict(self, w: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Eq. 9-10 for all T transitions of each episode: w (B, K), s (B, T, n), a (B, T) -> s_hat (B, T, n).
+
+        Two contraction orders give the same sum: contract each s_t with every basis matrix, then mix by w
+        (`lower_inputs`, 2 n K n per transition), or mix the K basis matrices into each episode's own
+        sum_k w_k M_k[a] once (2 K A n n per episode), then apply it (2 A n n per transition, with s_t placed in
+        a_t's slot of an A n vector). The cheaper one is taken: mixing first once T is more than about A.
+        """
+        b, t, n = s.shape
+        if not self.mix_first(t):
+            return self.step(w, self.lower_inputs(s, a))[0]
+        k, na = self.n_basis, self.n_actions
+        # (B, A*n, n): row a*n+i is sum_k w_k M_k[a, i]
+        mix = matmul_autograd(w, self.M.reshape(k, na * n * n).t(), self.matmul).view(b, na * n, n)
+        x = (nn.functional.one_hot(a, na).to(s.dtype)[..., None] * s[..., None, :]).reshape(b, t, na * n)
+        return torch.relu(torch.bmm(x, mix))  # (B, T, n)
+
+    def mix_first(self, t: int) -> bool:
+        """Whether `predict` mixes the basis matrices first for episodes of t transitions (fewer FLOPs)."""
+        return self.flops_predict(t, True) < self.flops_predict(t, False)
+
+    def flops_predict(self, t: int, mix_first: bool | None = None) -> int:
+        """FLOPs of `predict`'s forward for one episode of t transitions, in the given order (default: taken)."""
+        n, k, na = self.obs_dim, self.n_basis, self.n_actions
+        if mix_first is None:
+            mix_first = self.mix_first(t)
+        if mix_first:
+            return 2 * k * na * n * n + 2 * t * na * n * n
+        return t * (2 * n * k * n + 2 * k * n)
+
+    def error_grad(self, w: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The gradient in w of eq. 1's error term, summed over episodes, without autograd.
+
+        w (B, K), u (B, K, n), target (B, n): E_b = ||ReLU(w_b u_b) - target_b||^2. With u (B, t, K, n) and
+        target (B, t, n), E_b is the mean over the t transitions (inference window `seen`). -> (B, K).
+        """
+        # Products and sums written elementwise, not as batched matrix products: MKL's batched GEMV rounds an
+        # episode's sums differently depending on its place in the batch, these do not (batch invariance).
+        if u.dim() == 3:
+            pre = (w[:, :, None] * u).sum(1)  # (B, n)
+            g = torch.ops.aten.threshold_backward((pre.clamp_min(0) - target).mul_(2), pre, 0)
+            return (u * g[:, None, :]).sum(2)  # (B, K)
+        pre = (w[:, None, :, None] * u).sum(2)  # (B, t, n)
+        g = torch.ops.aten.threshold_backward((pre.clamp_min(0) - target).mul_(2 / u.shape[1]), pre, 0)
+        return (u * g[:, :, None, :]).sum(3).sum(1)
 
     def flops_per_transition(self) -> int:
         return 2 * self.obs_dim * self.n_basis * self.obs_dim + 2 * self.n_basis * self.obs_dim

@@ -1,0 +1,85 @@
+"""Dense layers of the hypernet on the fastest matrix-product kernels torch has on this machine.
+
+torch.matmul runs fp32 products on MKL, which on AMD CPUs takes its AVX2 path; oneDNN's AVX-512 kernels (the
+ones torch.compile's CPU backend calls, `torch.ops.mkldnn._linear_pointwise`) compute the same fp32 products
+about twice as fast there (docs/performance.md). `linear` and `Linear` pick them for CPU batches of `MIN_ROWS`
+rows or more when `matmul = "auto"`; below that oneDNN's call overhead (about 10 us) costs more than it saves,
+and elsewhere (CUDA, other dtypes) torch.matmul is used. Results differ from torch.matmul's only in rounding.
+
+`precision = "bf16"` computes the products in bfloat16 (inputs rounded to bfloat16, sums in fp32, as
+`torch.autocast` does) and returns fp32: about 2x again on CPUs with AVX512-BF16 or AMX.
+"""
+
+from __future__ import annotations
+
+import torch
+
+MATMULS = ("auto", "torch")
+PRECISIONS = ("fp32", "bf16")
+MIN_ROWS = 2
+HAVE_ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def onednn(x: torch.Tensor, matmul: str, min_rows: int = MIN_ROWS) -> bool:
+    """Whether the product of `x` (B, in) goes to oneDNN."""
+    return (matmul == "auto" and HAVE_ONEDNN and x.device.type == "cpu" and x.dtype == torch.float32
+            and x.shape[0] >= min_rows)
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False,
+           matmul: str = "auto", precision: str = "fp32", min_rows: int = MIN_ROWS) -> torch.Tensor:
+    """ReLU?(x W^T + b) without autograd: x (B, in), W (out, in) (any strides), b (out,) -> (B, out) fp32."""
+    use_dnn = onednn(x, matmul, min_rows)
+    if precision == "bf16":
+        x, weight = x.to(torch.bfloat16), weight.to(torch.bfloat16)
+        bias = None if bias is None else bias.to(torch.bfloat16)
+    if use_dnn:
+        y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
+    else:
+        y = torch.nn.functional.linear(x, weight, bias)
+        if relu:
+            y = y.clamp_min_(0)
+    return y.float() if precision == "bf16" else y
+
+
+def linear_t(g: torch.Tensor, weight: torch.Tensor, matmul: str = "auto", precision: str = "fp32") -> torch.Tensor:
+    """g W (the input gradient of a linear layer): g (B, out), W (out, in) -> (B, in)."""
+    if precision == "fp32" and not onednn(g, matmul):
+        return g @ weight
+    return linear(g, weight.t(), None, False, matmul, precision)
+
+
+class _LinearFn(torch.autograd.Function):
+    """A linear layer (with fused ReLU) whose forward and backward products all go through `linear`."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, relu: bool, matmul: str, precision: str):  # type: ignore[override]
+        y = linear(x, weight, bias, relu, matmul, precision)
+        ctx.save_for_backward(x, weight, y)
+        ctx.relu, ctx.matmul, ctx.precision = relu, matmul, precision
+        return y
+
+    @staticmethod
+    def backward(ctx, g):  # type: ignore[override]
+        x, weight, y = ctx.saved_tensors
+        if ctx.relu:
+            g = torch.ops.aten.threshold_backward(g, y, 0)
+        gx = linear_t(g, weight, ctx.matmul, ctx.precision) if ctx.needs_input_grad[0] else None
+        gw = linear(g.t(), x.t(), None, False, ctx.matmul, ctx.precision) if ctx.needs_input_grad[1] else None
+        gb = g.sum(0) if ctx.needs_input_grad[2] else None
+        return gx, gw, gb, None, None, None
+
+
+def linear_autograd(x: torch.Tensor, layer: torch.nn.Linear, relu: bool, matmul: str, precision: str) -> torch.Tensor:
+    """`layer(x)` (then ReLU) on `linear`'s kernels, differentiable in x and in the layer's weights."""
+    if matmul == "torch" and precision == "fp32":
+        y = layer(x)
+        return torch.relu(y) if relu else y
+    return _LinearFn.apply(x, layer.weight, layer.bias, relu, matmul, precision)
+
+
+def matmul_autograd(x: torch.Tensor, weight: torch.Tensor, matmul: str) -> torch.Tensor:
+    """x W^T on `linear`'s fp32 kernels, differentiable in x and W: x (B, in), W (out, in) -> (B, out)."""
+    if not onednn(x, matmul):
+        return x @ weight.t()
+    return _LinearFn.apply(x, weight, None, False, matmul, "fp32")
