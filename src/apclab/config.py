@@ -36,15 +36,9 @@ class ModelConfig:
     """size of the top-down embedding e = H(s2) (rnn variant)"""
     rnn_hidden: int = 128
     """size of the RNN state h_t (rnn variant)"""
-    matmul: str = "auto"
-    """kernels of the hypernet's fp32 products: `auto` (oneDNN's AVX-512 ones on CPU, kernels.py) or `torch` (MKL)"""
-    precision: str = "fp32"
-    """the hypernet's products in `fp32`, or in `bf16` (bfloat16 inputs, fp32 sums; docs/performance.md)"""
 
     def __post_init__(self) -> None:
         _choice("model.variant", self.variant, ("basis", "rnn"))
-        _choice("model.matmul", self.matmul, ("auto", "torch"))
-        _choice("model.precision", self.precision, ("fp32", "bf16"))
         for name in ("d", "hyper_hidden", "hyper_layers", "n_basis", "embed_dim", "rnn_hidden"):
             _positive(f"model.{name}", getattr(self, name))
 
@@ -67,10 +61,6 @@ class InferenceConfig:
     """Adam beta2 for s2"""
     adam_eps: float = 1e-8
     """Adam epsilon for s2"""
-    gradient: str = "analytic"
-    """how each step gets s2's gradient: `analytic` (eq. 1 differentiated by hand; basis variant) or `autograd`"""
-    fused_adam: bool = True
-    """s2's Adam step as one fused kernel (torch._fused_adam_) instead of six elementwise ops"""
 
     def __post_init__(self) -> None:
         _positive("inference.eta", self.eta)
@@ -78,7 +68,6 @@ class InferenceConfig:
         _positive("inference.steps_per_transition", self.steps_per_transition)
         _choice("inference.window", self.window, ("current", "seen"))
         _nonnegative("inference.final_steps", self.final_steps)
-        _choice("inference.gradient", self.gradient, ("analytic", "autograd"))
         for name in ("adam_beta1", "adam_beta2"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
@@ -151,6 +140,8 @@ class VisionConfig:
     """metres of depth that map to 1 in the depth channel (farther is clipped)"""
     decoder_top_down: bool = True
     """the frame decoder also reads e_T = H(s2) beside s_hat_{t+1} (docs/experiments/home-clusters.md)"""
+    lower_input: str = "rgbd"
+    """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
     batch_size: int = 32
     """episodes per update of the image model"""
     epochs: float = 500.0
@@ -164,6 +155,7 @@ class VisionConfig:
             _positive(f"vision.{name}", getattr(self, name))
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
+        _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
 
 
 @dataclass(frozen=True)
@@ -210,7 +202,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
         # the image model (egocentric home): narrow residual nets that train on 2 CPU cores in minutes
         "vision": {"width": 8, "blocks": 1, "state_dim": 32, "context_width": 8, "context_hidden": 64,
-                   "batch_size": 16, "epochs": 10.0},
+                   "batch_size": 16, "epochs": 4.0},
     },
     # Runs the whole pipeline in seconds: for tests.
     "debug": {
