@@ -36,9 +36,15 @@ class ModelConfig:
     """size of the top-down embedding e = H(s2) (rnn variant)"""
     rnn_hidden: int = 128
     """size of the RNN state h_t (rnn variant)"""
+    matmul: str = "auto"
+    """kernels of the hypernet's fp32 products: `auto` (oneDNN's AVX-512 ones on CPU, kernels.py) or `torch` (MKL)"""
+    precision: str = "fp32"
+    """the hypernet's products in `fp32`, or in `bf16` (bfloat16 inputs, fp32 sums; docs/performance.md)"""
 
     def __post_init__(self) -> None:
         _choice("model.variant", self.variant, ("basis", "rnn"))
+        _choice("model.matmul", self.matmul, ("auto", "torch"))
+        _choice("model.precision", self.precision, ("fp32", "bf16"))
         for name in ("d", "hyper_hidden", "hyper_layers", "n_basis", "embed_dim", "rnn_hidden"):
             _positive(f"model.{name}", getattr(self, name))
 
@@ -61,6 +67,10 @@ class InferenceConfig:
     """Adam beta2 for s2"""
     adam_eps: float = 1e-8
     """Adam epsilon for s2"""
+    gradient: str = "analytic"
+    """how each step gets s2's gradient: `analytic` (eq. 1 differentiated by hand; basis variant) or `autograd`"""
+    fused_adam: bool = True
+    """s2's Adam step as one fused kernel (torch._fused_adam_) instead of six elementwise ops"""
 
     def __post_init__(self) -> None:
         _positive("inference.eta", self.eta)
@@ -68,6 +78,7 @@ class InferenceConfig:
         _positive("inference.steps_per_transition", self.steps_per_transition)
         _choice("inference.window", self.window, ("current", "seen"))
         _nonnegative("inference.final_steps", self.final_steps)
+        _choice("inference.gradient", self.gradient, ("analytic", "autograd"))
         for name in ("adam_beta1", "adam_beta2"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
