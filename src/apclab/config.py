@@ -151,6 +151,8 @@ class VisionConfig:
     """metres of depth that map to 1 in the depth channel (farther is clipped)"""
     decoder_top_down: bool = True
     """the frame decoder also reads e_T = H(s2) beside s_hat_{t+1} (docs/experiments/home-clusters.md)"""
+    lower_input: str = "rgbd"
+    """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
     batch_size: int = 32
     """episodes per update of the image model"""
     epochs: float = 500.0
@@ -164,6 +166,7 @@ class VisionConfig:
             _positive(f"vision.{name}", getattr(self, name))
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
+        _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
 
 
 @dataclass(frozen=True)
@@ -210,7 +213,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
         # the image model (egocentric home): narrow residual nets that train on 2 CPU cores in minutes
         "vision": {"width": 8, "blocks": 1, "state_dim": 32, "context_width": 8, "context_hidden": 64,
-                   "batch_size": 16, "epochs": 10.0},
+                   "batch_size": 16, "epochs": 4.0},
     },
     # Runs the whole pipeline in seconds: for tests.
     "debug": {

@@ -32,7 +32,7 @@ CLAIM = ("Paper Fig. 4: trained on next-frame prediction alone, the scaled APC m
 class Params:
     home: str = "builtin"  # a home file, or `builtin`
     tau: int = 10
-    train_episodes: int = 4000
+    train_episodes: int = 5000  # 1.05 GiB of frames: more than is ever held in memory
     eval_episodes: int = 400  # held-out episodes (another seed)
     reference: int = 400  # training episodes whose s2 fit the kNN room classifier
     pe_episodes: int = 100  # held-out (and reference) episodes for prediction-error inference

@@ -13,9 +13,10 @@ the same non-negative space as eq. 7's prediction s_hat_{t+1}.
 
 The decoder reads the top-down embedding e_T beside s_hat_{t+1} (`vision.decoder_top_down`, on by default): a
 reading of "top-down modulation" that lets the room's appearance reach the frame without passing through the
-n numbers of s_hat. Without it the teacher-forced lower level has everything it needs in s_t, s2 goes unused
-(measured: predictions with another room's s2 were as good, PSNR equal to 4 decimals) and its clusters are
-weak (ARI 0.19 on the built-in home); docs/experiments/home-clusters.md.
+n numbers of s_hat. Without it the teacher-forced lower level has everything it needs in s_t and s2 went
+unused (measured: predictions with another room's s2 were as good, PSNR equal to 4 decimals). Even with it,
+s2 does little and clusters by room only partly (docs/experiments/home-clusters.md). `vision.lower_input`
+"depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame only through s2.
 
 Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm and a shortcut, He et al.)
 written in plain torch. BatchNorm, as in ResNet-18, rather than GroupNorm or LayerNorm: those normalise each
@@ -26,7 +27,7 @@ what encoding it in a batch gave (the model is in eval mode outside training). `
 channels (ResNet-18: 64) and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small.
 
 Besides the amortized encoder, s2 can be inferred as in the gridworld, by gradient steps on the prediction
-errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision_training.py.
+errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision_eval.py.
 """
 
 from __future__ import annotations
@@ -65,10 +66,10 @@ class FrameEncoder(nn.Module):
     """(N, 4, S, S) in [0, 1] -> s (N, n) >= 0. A stride-2 stem, then 4 stages of widths w, 2w, 4w, 8w with
     strides 1, 2, 2, 2 (ResNet-18's), so S = 64 ends at 4 x 4, then a linear layer and a ReLU."""
 
-    def __init__(self, size: int, width: int, blocks: int, state_dim: int):
+    def __init__(self, size: int, width: int, blocks: int, state_dim: int, channels: int = CHANNELS):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(CHANNELS, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
+        self.stem = nn.Sequential(nn.Conv2d(channels, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
         self.stages = nn.Sequential(_stage(w, w, blocks, 1), _stage(w, 2 * w, blocks, 2),
                                     _stage(2 * w, 4 * w, blocks, 2), _stage(4 * w, 8 * w, blocks, 2))
         self.side = size // 16
@@ -158,7 +159,8 @@ class VisionAPC(nn.Module):
         if size % 16:
             raise ValueError(f"frame size {size} is not a multiple of 16")
         self.size, self.n_actions, self.d, self.low_res_size = size, n_actions, m.d, v.low_res
-        self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim)
+        self.lower_channels = slice(0, 4) if v.lower_input == "rgbd" else slice(3, 4)
+        self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim, 4 if v.lower_input == "rgbd" else 1)
         self.top_down_decoder = v.decoder_top_down
         self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
         self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d)
@@ -170,8 +172,10 @@ class VisionAPC(nn.Module):
         self.rnn_hidden = v.rnn_hidden
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """s_t: frames (..., 4, S, S) -> (..., n)."""
+        """s_t: frames (..., 4, S, S) -> (..., n); from the depth channel alone with `vision.lower_input`
+        "depth"."""
         lead = x.shape[:-3]
+        x = x[..., self.lower_channels, :, :]
         return self.encoder(x.reshape(-1, *x.shape[-3:])).view(*lead, -1)
 
     def decode(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
