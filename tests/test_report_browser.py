@@ -31,10 +31,10 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 # Added to a copy of the report only: once the page has loaded, mark <body> with how many images decoded. (A PNG
 # cut short still decodes, partly, in a browser: test_reproduce checks that each embedded image is its whole file.)
 CHECK = """<script>
-window.addEventListener("load", async () => {
+window.addEventListener("load", () => {  // synchronous: at "load" every image has loaded or failed
   const imgs = Array.from(document.images);
-  const decoded = await Promise.all(imgs.map(i => i.decode().then(() => i.naturalWidth > 0, () => false)));
-  document.body.setAttribute("data-images-loaded", decoded.filter(Boolean).length + "/" + imgs.length);
+  const decoded = imgs.filter(i => i.complete && i.naturalWidth > 0).length;
+  document.body.setAttribute("data-images-loaded", decoded + "/" + imgs.length);
 });
 </script>"""
 
