@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -145,26 +144,38 @@ def scaling_case(tau: int, d: int, n_rooms: int, generated: bool, batch: int, re
     cfg = replace(cfg, model=replace(cfg.model, d=d), train=replace(cfg.train, batch_size=batch))
     model, opt = build(cfg, ds.obs_dim, 4)
     obs, act = to_tensors(ds, np.arange(batch))
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    Path("/proc/self/clear_refs").write_text("5")  # reset the peak RSS (VmHWM) to the current RSS
+    base = _status_kib("VmRSS")
     train_step(model, opt, cfg, obs, act)
     rates = [rate_of_train_steps(model, opt, cfg, obs, act, reps) for _ in range(3)]
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = _status_kib("VmHWM")
     return {"tau": tau, "d": d, "rooms": n_rooms, "generated": generated, "episodes_in_dataset": ds.n_episodes,
             "batch": batch,
             "episodes_per_s": max(rates), "us_per_episode": 1e6 / max(rates),
-            "us_per_transition": 1e6 / max(rates) / tau, "peak_mib": (peak - base) / 1024,
+            "us_per_transition": 1e6 / max(rates) / tau, "peak_mib": (peak - base) / 1024, "rss_mib": peak / 1024,
             "mflop_per_episode": flops_batched(model, tau, cfg.inference) / 1e6}
+
+
+def _status_kib(key: str) -> int:
+    """A `kB` line of /proc/self/status (VmRSS: resident now, VmHWM: its peak)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+    raise KeyError(key)
 
 
 def scaling(batch: int) -> list[dict]:
     cases = ([(t, 32, 5, False) for t in (5, 10, 15, 25, 50)] + [(15, d, 5, False) for d in (8, 16, 64)]
              + [(15, 32, r, True) for r in (5, 50, 500)])
-    rows = []
-    for case in cases:
-        out = subprocess.run([sys.executable, __file__, "--scaling-case", json.dumps([*case, batch, 2])],
-                             capture_output=True, text=True, check=True)
-        rows.append({**json.loads(out.stdout.strip().splitlines()[-1]), "load": load()})
-    return rows
+    best: dict[int, dict] = {}
+    for _ in range(2):  # two passes, each case in a fresh process; the faster of the two is kept
+        for i, case in enumerate(cases):
+            out = subprocess.run([sys.executable, __file__, "--scaling-case", json.dumps([*case, batch, 2])],
+                                 capture_output=True, text=True, check=True)
+            row = {**json.loads(out.stdout.strip().splitlines()[-1]), "load": load()}
+            if i not in best or row["episodes_per_s"] > best[i]["episodes_per_s"]:
+                best[i] = row
+    return [best[i] for i in range(len(cases))]
 
 
 def online_latency(model: APC, inf: InferenceConfig, ds, tau: int, n: int = 3000) -> list[float]:
@@ -245,8 +256,29 @@ def main() -> None:
         row["peak_share"] = row["fp32_gflops"] / peak
         by_batch.append(row)
 
+    # Each fast path's share: the reference paths, then the switches turned on one by one (alternating rounds).
+    ladder = {"reference: torch.matmul, autograd, Adam written out": replace(
+        bcfg, model=replace(bcfg.model, matmul="torch"),
+        inference=replace(bcfg.inference, gradient="autograd", fused_adam=False))}
+    ladder["+ oneDNN products (model.matmul=auto)"] = replace(
+        bcfg, inference=replace(bcfg.inference, gradient="autograd", fused_adam=False))
+    ladder["+ analytic s2 gradient (inference.gradient=analytic)"] = replace(
+        bcfg, inference=replace(bcfg.inference, fused_adam=False))
+    ladder["+ fused Adam (inference.fused_adam=true): the defaults"] = bcfg
+    ladder["+ bfloat16 products (model.precision=bf16)"] = hcfg
+    built = {name: build(c, ds.obs_dim, 4) for name, c in ladder.items()}
+    idx = np.arange(args.batch)
+    path_rates: dict[str, list[float]] = {name: [] for name in ladder}
+    for _ in range(3):
+        for name, c in ladder.items():
+            path_rates[name].append(rate_of_train_steps(*built[name], c, obs[idx], act[idx], 2))
+    paths = [{"path": name, "episodes_per_s": max(r)} for name, r in path_rates.items()]
+
     # 3. Online latency.
     lat = online_latency(model, cfg.inference, ds, tau)
+    ref_inf = replace(cfg.inference, gradient="autograd", fused_adam=False)
+    ref_model, _ = build(replace(cfg, model=replace(cfg.model, matmul="torch")), ds.obs_dim, 4)
+    ref_lat = online_latency(ref_model, ref_inf, ds, tau)
 
     # 4. Scaling.
     scale = [] if args.no_scaling else scaling(512)
@@ -262,8 +294,10 @@ def main() -> None:
         "s2_max_abs_diff": s2_gap, "s2_check": "batched (64 episodes) vs naive, episode 0, tol 1e-5",
         "flops_per_episode": fpe, "flops_per_episode_plain_order": flops_plain(bmodel, tau, 1),
         "matmul_peaks_gflops": peaks, "matmul_peak_gflops": peak, "peak_share": at_batch["peak_share"],
-        "by_batch": by_batch,
+        "by_batch": by_batch, "paths": paths,
         "observe_median_us": float(np.median(lat)), "observe_p99_us": float(np.percentile(lat, 99)),
+        "observe_reference_paths_median_us": float(np.median(ref_lat)),
+        "observe_reference_paths_p99_us": float(np.percentile(ref_lat, 99)),
         "scaling": scale,
     }
     Path(args.out).write_text(json.dumps(results, indent=1))
@@ -279,14 +313,19 @@ def main() -> None:
     for r in by_batch:
         print(f"  {r['batch']:5d}  {r['fp32_episodes_per_s']:10.0f}  {r['fp32_gflops']:7.1f}  {r['peak_share']:11.0%}"
               f"    {r['bf16_episodes_per_s']:10.0f}  {r['bf16_gflops']:7.1f}")
-    print(f"online observe(): median {results['observe_median_us']:.0f} us, p99 {results['observe_p99_us']:.0f} us")
+    print(f"  batch {args.batch}, fast paths one by one:")
+    for r in paths:
+        print(f"  {r['episodes_per_s']:10.0f} episodes/s  {r['episodes_per_s'] / paths[0]['episodes_per_s']:5.2f}x  "
+              f"{r['path']}")
+    print(f"online observe(): median {results['observe_median_us']:.0f} us, p99 {results['observe_p99_us']:.0f} us "
+          f"(reference paths: {results['observe_reference_paths_median_us']:.0f}, "
+          f"{results['observe_reference_paths_p99_us']:.0f})")
     if scale:
-        print("  tau    d  rooms (generated)  episodes/s  us/episode  us/transition  peak MiB  MFLOP/episode")
+        print("  tau    d  rooms (generated)  episodes/s  us/episode  us/transition  +MiB (RSS MiB)  MFLOP/episode")
         for r in scale:
             print(f"  {r['tau']:3d}  {r['d']:3d}  {r['rooms']:5d} {'yes' if r['generated'] else 'no ':>11s}  "
-                  f"{r['episodes_per_s']:10.0f}  "
-                  f"{r['us_per_episode']:10.1f}  {r['us_per_transition']:13.2f}  {r['peak_mib']:8.0f}  "
-                  f"{r['mflop_per_episode']:13.2f}")
+                  f"{r['episodes_per_s']:10.0f}  {r['us_per_episode']:10.1f}  {r['us_per_transition']:13.2f}  "
+                  f"{r['peak_mib']:5.0f} ({r['rss_mib']:5.0f})  {r['mflop_per_episode']:13.2f}")
     print(f"wrote {args.out}")
 
 

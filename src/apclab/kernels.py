@@ -65,7 +65,10 @@ class _LinearFn(torch.autograd.Function):
         if ctx.relu:
             g = torch.ops.aten.threshold_backward(g, y, 0)
         gx = linear_t(g, weight, ctx.matmul, ctx.precision) if ctx.needs_input_grad[0] else None
-        gw = linear(g.t(), x.t(), None, False, ctx.matmul, ctx.precision) if ctx.needs_input_grad[1] else None
+        gw = None
+        if ctx.needs_input_grad[1]:  # g^T x: torch.mm takes the transposes as they are (no copy of g^T)
+            gw = (torch.mm(g.t().bfloat16(), x.bfloat16()).float() if ctx.precision == "bf16"
+                  else torch.mm(g.t(), x))
         gb = g.sum(0) if ctx.needs_input_grad[2] else None
         return gx, gw, gb, None, None, None
 

@@ -39,16 +39,20 @@ class BasisTransition(nn.Module):
             return torch.matmul(flat_s, self.M[:, int(flat_a)]).view(b, t, k, n)
         by_action = self.M.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n)  # (A, n, K*n): M[:, a] per row
         grad = torch.is_grad_enabled() and self.M.requires_grad
-        out = s.new_zeros(b * t, k, n)
+        out = s.new_zeros(b * t, k, n) if grad else s.new_empty(b * t, k, n)
+        covered = 0
         for act in range(self.n_actions):  # A is small (4 moves): one matmul per action
             idx = (flat_a == act).nonzero(as_tuple=True)[0]
             if not idx.numel():
                 continue
+            covered += idx.numel()
             if grad:
                 out = out.index_copy(0, idx, (flat_s[idx] @ by_action[act]).view(-1, k, n))
             else:  # inference, model frozen: in place, on the fastest kernels (one row too: batch invariance)
                 u = linear(flat_s[idx], by_action[act].t(), matmul=self.matmul, min_rows=1)
                 out.index_copy_(0, idx, u.view(-1, k, n))
+        if not grad and covered < b * t:  # an action outside 0..A-1 contributes nothing, as with autograd
+            out[(flat_a < 0) | (flat_a >= self.n_actions)] = 0
         return out.view(b, t, k, n)
 
     def step(self, w: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
@@ -93,15 +97,19 @@ class BasisTransition(nn.Module):
         w (B, K), u (B, K, n), target (B, n): E_b = ||ReLU(w_b u_b) - target_b||^2. With u (B, t, K, n) and
         target (B, t, n), E_b is the mean over the t transitions (inference window `seen`). -> (B, K).
         """
-        # Products and sums written elementwise, not as batched matrix products: MKL's batched GEMV rounds an
-        # episode's sums differently depending on its place in the batch, these do not (batch invariance).
+        # The forward sum over k is written elementwise, not as a batched product: MKL's batched GEMV rounds an
+        # episode's sum differently depending on its place in the batch (for n = 25), the elementwise sum does
+        # not; the product for g_w rounds the same anywhere (tests/test_fast_paths.py: batch invariance).
+        b, n = u.shape[0], u.shape[-1]
         if u.dim() == 3:
             pre = (w[:, :, None] * u).sum(1)  # (B, n)
             g = torch.ops.aten.threshold_backward((pre.clamp_min(0) - target).mul_(2), pre, 0)
-            return (u * g[:, None, :]).sum(2)  # (B, K)
+            return torch.bmm(g[:, None], u.transpose(1, 2))[:, 0]  # (B, K)
+        t = u.shape[1]
         pre = (w[:, None, :, None] * u).sum(2)  # (B, t, n)
-        g = torch.ops.aten.threshold_backward((pre.clamp_min(0) - target).mul_(2 / u.shape[1]), pre, 0)
-        return (u * g[:, :, None, :]).sum(3).sum(1)
+        g = torch.ops.aten.threshold_backward((pre.clamp_min(0) - target).mul_(2 / t), pre, 0)
+        g_w = torch.bmm(g.reshape(b * t, 1, n), u.reshape(b * t, -1, n).transpose(1, 2))  # (B*t, 1, K)
+        return g_w.view(b, t, -1).sum(1)
 
     def flops_per_transition(self) -> int:
         return 2 * self.obs_dim * self.n_basis * self.obs_dim + 2 * self.n_basis * self.obs_dim
