@@ -27,8 +27,9 @@ class S2Inference:
     """Running inference of s2 for a batch of episodes, one transition at a time.
 
     With `cfg.gradient = "analytic"` (basis variant) each step's gradient is eq. 1 differentiated by hand,
-    `Hypernet.input_grad(BasisTransition.error_grad(...))`, with no autograd graph; the first step, where every
-    episode's s2 is the prior 0, maps the error gradients through H's Jacobian at 0, computed once. Otherwise
+    `Hypernet.input_grad(BasisTransition.error_grad(...))`, with no autograd graph; the first step of a batch of
+    2 or more, where every episode's s2 is the prior 0, maps the error gradients through H's Jacobian at 0,
+    computed once for all of them. Otherwise
     autograd differentiates `_errors`. Both give the same s2 to rounding (tests/test_fast_paths.py).
     """
 
@@ -83,7 +84,7 @@ class S2Inference:
             return g
         hyper, transition = self.model.hypernet, self.model.transition
         with torch.no_grad():
-            if self._k == 0:  # every s2 is the prior 0: one H(0) for all
+            if self._k == 0 and len(self.s2) > 1:  # every s2 is the prior 0: one H(0) for all (batches of 2+)
                 w0, hidden = hyper.forward_saving(self.s2[:1])
                 eye = torch.eye(transition.n_basis, dtype=self.s2.dtype, device=self.s2.device)
                 jacobian = hyper.input_grad([h.expand(len(eye), -1) for h in hidden], eye)  # (K, d): dw/ds2 at 0

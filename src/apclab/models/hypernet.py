@@ -33,7 +33,9 @@ class Hypernet(nn.Module):
         return [m for m in self.net if isinstance(m, nn.Linear)]
 
     def forward(self, s2: torch.Tensor) -> torch.Tensor:
-        if self.precision == "fp32" and not onednn(s2, self.matmul):
+        # autograd through s2 (inference with inference.gradient = "autograd") stays on nn.Linear: a custom
+        # Function cannot tell that the weights' gradients are not wanted there, and would compute them
+        if self.precision == "fp32" and (s2.requires_grad or not onednn(s2, self.matmul)):
             return self.net(s2)  # (B, d) -> (B, out)
         layers = self.linears
         x = s2
