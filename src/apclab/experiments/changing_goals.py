@@ -20,6 +20,7 @@ from apclab.experiments.hierarchy_common import (
     learn_lower,
     learn_planner,
     load_layout,
+    place_of,
     room_distances,
     start_of,
 )
@@ -80,7 +81,7 @@ def run(ctx: Context) -> dict:
     a2c = A2CAgent(world_table(layout), A2CConfig(envs=p.ac_envs), seed=p.seed)
     table = world_table(layout)
     start = start_of(layout)
-    place = (int(layout.slot_cell[start[0]][0]), int(layout.slot_cell[start[0]][1]))
+    place = place_of(layout, start[0])
     sid = state_id(layout, *start)
     w = layout.room_shape[1]
     apc, ac, optimal, goal_log = [], [], [], []

@@ -64,11 +64,16 @@ def start_of(layout: Layout, slot: int = 0) -> tuple[int, tuple[int, int]]:
     return slot, (int(r), int(c))
 
 
+def place_of(layout: Layout, slot: int) -> tuple[int, int]:
+    """A slot's place (row, col) in its world, as plain ints (the planner's dictionary keys)."""
+    return int(layout.slot_cell[slot][0]), int(layout.slot_cell[slot][1])
+
+
 def explore_world(ctx: Context, lower: Lower, layout: Layout, seed: int, steps: int | None = None) -> Exploration:
     """Explore from the first free cell of slot 0, knowing only that slot's place in the world."""
     n = steps or ctx.params.explore_steps or 10 * layout.n_slots
     slot, pos = start_of(layout)
-    place = tuple(int(x) for x in layout.slot_cell[slot])
+    place = place_of(layout, slot)
     return explore(lower, layout, slot, pos, place, n, np.random.default_rng([seed, 3]))
 
 

@@ -25,6 +25,7 @@ from apclab.experiments.hierarchy_common import (
     learn_lower,
     learn_planner,
     load_layout,
+    place_of,
     room_distances,
 )
 from apclab.planning.search import state_id
@@ -60,9 +61,7 @@ def score_planning(planner, world, layout: Layout, queries: int, rng: np.random.
         goal = int(rng.choice(goal_cells(world, layout, g_slot)))
         cells = layout.free_cells(s_slot)
         r, c = (int(x) for x in cells[int(rng.integers(len(cells)))])
-        place = (int(layout.slot_cell[s_slot][0]), int(layout.slot_cell[s_slot][1]))
-        gplace = (int(layout.slot_cell[g_slot][0]), int(layout.slot_cell[g_slot][1]))
-        plan = planner.plan(place, r * w + c, gplace, goal)
+        plan = planner.plan(place_of(layout, s_slot), r * w + c, place_of(layout, g_slot), goal)
         if plan is None:
             continue
         slot, pos, _, done = planner.execute(layout, plan, s_slot, (r, c))

@@ -22,6 +22,7 @@ from apclab.experiments.hierarchy_common import (
     learn_lower,
     learn_planner,
     load_layout,
+    place_of,
     room_distances,
 )
 from apclab.planning.search import graph_search, state_id, tree_search_cost, world_table
@@ -68,7 +69,7 @@ def run(ctx: Context) -> dict:
             sid, gid = state_id(layout, s_slot, start), state_id(layout, g_slot, divmod(goal, w))
             optimal, graph_cost, _ = graph_search(table, sid, gid)
             _, tree_cost = tree_search_cost(table, sid, gid)
-            plan = planner.plan(_place(layout, s_slot), start[0] * w + start[1], _place(layout, g_slot), goal)
+            plan = planner.plan(place_of(layout, s_slot), start[0] * w + start[1], place_of(layout, g_slot), goal)
             ok, steps = False, np.nan
             if plan is not None:
                 slot, pos, steps, done = planner.execute(layout, plan, s_slot, start)
@@ -100,10 +101,6 @@ def run(ctx: Context) -> dict:
     _plot(ctx, rows)
     return write_results(ctx, NAME, CLAIM, metrics, ["planning_cost.png"],
                          notes="Costs are means over the queries at each distance, in model evaluations.")
-
-
-def _place(layout, slot: int) -> tuple[int, int]:
-    return int(layout.slot_cell[slot][0]), int(layout.slot_cell[slot][1])
 
 
 def _plot(ctx: Context, rows: list[dict]) -> None:
