@@ -78,6 +78,24 @@ def test_a_frames_code_does_not_depend_on_its_batch():
     torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("pool", ["mean", "max"])
+def test_amortized_s2_by_pool(pool):
+    """Both pools ignore the order of the frames; max pooling also ignores how often a view recurs (how much of
+    the episode a wall fills), which mean pooling does not: the s2 of an episode stays put when one of its
+    frames is shown again."""
+    torch.manual_seed(0)
+    m = VisionAPC(parse_set([f"vision.context_pool={pool}"], DEBUG), 64, 3).eval()
+    x = torch.rand(1, 5, 4, 64, 64)
+    with torch.no_grad():
+        s2 = m.infer_s2(x)
+        torch.testing.assert_close(m.infer_s2(x.flip(1)), s2, rtol=1e-5, atol=1e-6)
+        repeated = m.infer_s2(torch.cat([x, x[:, :1], x[:, :1]], dim=1))
+    if pool == "max":
+        torch.testing.assert_close(repeated, s2, rtol=0, atol=0)
+    else:
+        assert float((repeated - s2).abs().max()) > 1e-4
+
+
 def test_prediction_error_inference_batched_equals_one_at_a_time():
     torch.manual_seed(0)
     m = VisionAPC(DEBUG, 16, 3)

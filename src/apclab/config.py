@@ -153,6 +153,8 @@ class VisionConfig:
     """the frame decoder also reads e_T = H(s2) beside s_hat_{t+1} (docs/experiments/home-clusters.md)"""
     lower_input: str = "rgbd"
     """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
+    context_pool: str = "mean"
+    """how the amortized s2 encoder pools its feature maps over positions and frames: `mean` or `max`"""
     batch_size: int = 32
     """episodes per update of the image model"""
     epochs: float = 500.0
@@ -167,6 +169,7 @@ class VisionConfig:
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
+        _choice("vision.context_pool", self.context_pool, ("mean", "max"))
 
 
 @dataclass(frozen=True)
@@ -212,8 +215,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "inference": {"eta": 0.2, "steps_per_transition": 4, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
         # the image model (egocentric home): narrow residual nets that train on 2 CPU cores in minutes
+        # lower level on depth and s2 pooled by max: what makes s2 cluster by room (docs/experiments/home-clusters.md)
         "vision": {"width": 8, "blocks": 1, "state_dim": 32, "context_width": 8, "context_hidden": 64,
-                   "batch_size": 16, "epochs": 4.0},
+                   "lower_input": "depth", "context_pool": "max", "batch_size": 16, "epochs": 6.0},
     },
     # Runs the whole pipeline in seconds: for tests.
     "debug": {
@@ -221,7 +225,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"batch_size": 32, "episodes": 3200, "lr": 0.003, "log_every": 10, "checkpoint_every": 25},
         "eval": {"reference_episodes": 500},
         "vision": {"width": 4, "blocks": 1, "state_dim": 32, "rnn_hidden": 32, "context_width": 4,
-                   "context_hidden": 32, "batch_size": 8, "epochs": 2.0, "pe_steps": 5},
+                   "context_hidden": 32, "lower_input": "depth", "context_pool": "max", "batch_size": 8, "epochs": 2.0,
+                   "pe_steps": 5},
     },
 }
 

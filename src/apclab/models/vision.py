@@ -16,7 +16,10 @@ reading of "top-down modulation" that lets the room's appearance reach the frame
 n numbers of s_hat. Without it the teacher-forced lower level has everything it needs in s_t and s2 went
 unused (measured: predictions with another room's s2 were as good, PSNR equal to 4 decimals). Even with it,
 s2 does little and clusters by room only partly (docs/experiments/home-clusters.md). `vision.lower_input`
-"depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame only through s2.
+"depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame only through s2: the
+lower level models how the geometry in view changes with each action, the higher level which room's colours
+and textures it has. The `small` preset takes it, with `vision.context_pool` "max"; the paper's reading (RGB-D
+into s_t, mean pooling) stays the default.
 
 Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm and a shortcut, He et al.)
 written in plain torch. BatchNorm, as in ResNet-18, rather than GroupNorm or LayerNorm: those normalise each
@@ -113,15 +116,20 @@ class FrameDecoder(nn.Module):
 class ContextEncoder(nn.Module):
     """Amortized inference of s2 (Fig. 3): low-res RGB frames (B, T, 3, L, L) -> s2 (B, d).
 
-    Each frame goes through three stride-2 convolutions; their feature maps are averaged over the frame's
-    positions and over the sequence (any length, order-free), then an MLP. Averaging over positions keeps what
+    Each frame goes through three stride-2 convolutions; their feature maps are pooled over the frame's
+    positions and over the sequence (any length, order-free), then an MLP. Pooling over positions keeps what
     the frames show (colours, textures) and drops where it is in the view: the room, not the agent's view of
     it, is what s2 is meant to hold. (With the feature maps flattened instead, s2 learnt to carry the
-    episode's particular views: room accuracy 0.47, ARI 0.19 on the built-in home.)"""
+    episode's particular views: room accuracy 0.47, ARI 0.19 on the built-in home.)
 
-    def __init__(self, low_res: int, width: int, hidden: int, d: int):
+    `pool` "mean" averages; "max" keeps each feature's largest response, so s2 says which textures the episode
+    saw and not how much of the view they filled. With the mean, an episode facing a wall for most of its steps
+    lay far out along its room's line from one that saw the wall in a corner of the view (docs/experiments/
+    home-clusters.md: ARI 0.35 against 0.87 with max on the same home)."""
+
+    def __init__(self, low_res: int, width: int, hidden: int, d: int, pool: str = "mean"):
         super().__init__()
-        c = width
+        c, self.pool = width, pool
         self.frame = nn.Sequential(
             nn.Conv2d(3, c, 3, 2, 1), nn.ReLU(), nn.Conv2d(c, 2 * c, 3, 2, 1), nn.ReLU(),
             nn.Conv2d(2 * c, 4 * c, 3, 2, 1), nn.ReLU())
@@ -131,6 +139,8 @@ class ContextEncoder(nn.Module):
     def forward(self, low: torch.Tensor) -> torch.Tensor:
         b, t = low.shape[:2]
         maps = self.frame(low.flatten(0, 1))  # (B*T, 4c, 3, 3) for 24x24 frames
+        if self.pool == "max":
+            return self.mix(maps.amax((-2, -1)).view(b, t, -1).amax(1))
         return self.mix(maps.mean((-2, -1)).view(b, t, -1).mean(1))  # positions, then frames
 
 
@@ -163,7 +173,7 @@ class VisionAPC(nn.Module):
         self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim, 4 if v.lower_input == "rgbd" else 1)
         self.top_down_decoder = v.decoder_top_down
         self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
-        self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d)
+        self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d, v.context_pool)
         self.hypernet = Hypernet(m.d, m.embed_dim, m.hyper_hidden, m.hyper_layers)
         self.W1 = nn.Linear(v.state_dim + n_actions, v.rnn_hidden)  # [s_t, a_t] W1 + b1
         self.W2 = nn.Linear(v.rnn_hidden, v.rnn_hidden)  # h_{t-1} W2 + b2
