@@ -78,9 +78,11 @@ def _plot(ctx: Context, rows: list[dict]) -> str:
     ax[0].set_ylabel("prediction MSE (held-out)")
     ax0 = ax[0].twinx()
     ax0.plot(d, [r["state_action_dependence"] for r in rows], "s--", color="C2", label="state/action dependence")
-    ax0.set_ylabel("state/action dependence")
-    ax[0].legend(loc="upper left", fontsize=8)
-    ax0.legend(loc="upper right", fontsize=8)
+    ax0.set_ylabel("state/action dependence (0 = collapse)")
+    ax0.set_ylim(0, 1.15 * max(max(r["state_action_dependence"] for r in rows), 1e-9))  # from 0: collapse shows
+    ax[0].set_ylim(0, 1.15 * max(max(r["prediction_mse"] for r in rows), 1e-9))
+    lines = ax[0].get_lines() + ax0.get_lines()
+    ax[0].legend(lines, [line.get_label() for line in lines], loc="lower left", fontsize=8)
     for key, style in (("ari", "o-"), ("silhouette", "s-"), ("room_accuracy", "^-")):
         ax[1].plot(d, [r[key] for r in rows], style, label=key)
     ax[1].set_ylabel("cluster separability")
