@@ -49,6 +49,15 @@ def test_example_flat_parses_with_other_rooms():
     assert not {(r.wall, r.floor) for r in home.rooms} & {(r.wall, r.floor) for r in load_home().rooms}
 
 
+def test_example_cottage_has_no_two_rooms_alike():
+    home = load_home(ROOT / "examples" / "cottage.home.toml")
+    assert home.room_names == ["hall", "den", "pool", "greenhouse"]
+    assert len({r.wall for r in home.rooms}) == 4 and len(home.doors) == 5
+    for d in home.doors:  # each door's middle lies on the wall of the two rooms it joins
+        mid = (d.wall, (d.lo + d.hi) / 2) if d.axis == "x" else ((d.lo + d.hi) / 2, d.wall)
+        assert home.rooms[d.a].contains(*mid) and home.rooms[d.b].contains(*mid)
+
+
 def test_door_geometry_and_room_lookup():
     home = parse_home(TWO_ROOMS, "t.toml")
     (door,) = home.doors
