@@ -38,7 +38,7 @@ from apclab.config import Config, from_dict, to_dict, to_toml
 from apclab.errors import ApclabError
 from apclab.frames import FramesDataset
 from apclab.models.vision import VisionAPC, frames_to_input
-from apclab.training import MetricsLog, check_resume
+from apclab.training import MetricsLog, batch_indices, check_resume
 
 KIND = "frames"  # run.json's dataset kind: `apclab evaluate` dispatches on it
 
@@ -57,11 +57,6 @@ def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.de
     x = frames_to_input(torch.from_numpy(b["rgb"]), torch.from_numpy(b["depth"].astype(np.int32)),
                         cfg.vision.depth_max)
     return x.to(device), torch.from_numpy(b["actions"]).to(device), b["rooms"]
-
-
-def batch_indices(seed: int, step: int, n: int, batch: int) -> np.ndarray:
-    """Episodes of update `step`: a pure function of (seed, step)."""
-    return np.random.default_rng([seed, step]).choice(n, size=batch, replace=batch > n)
 
 
 def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
