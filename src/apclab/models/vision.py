@@ -123,9 +123,9 @@ class ContextEncoder(nn.Module):
     episode's particular views: room accuracy 0.47, ARI 0.19 on the built-in home.)
 
     `pool` "mean" averages; "max" keeps each feature's largest response, so s2 says which textures the episode
-    saw and not how much of the view they filled. With the mean, an episode facing a wall for most of its steps
-    lay far out along its room's line from one that saw the wall in a corner of the view (docs/experiments/
-    home-clusters.md: ARI 0.62 with the mean against 0.87 with max, the same home and training)."""
+    saw and not how much of the view they filled. With the mean, each room's s2 lay along a line and KMeans cut
+    the lines across rooms (docs/experiments/home-clusters.md: ARI 0.62 with the mean against 0.87 with max,
+    the same home and training)."""
 
     def __init__(self, low_res: int, width: int, hidden: int, d: int, pool: str = "mean"):
         super().__init__()
