@@ -290,15 +290,20 @@ def train(
     return TrainResult(model, end, float(loss) / ds.tau, first_loss, time.perf_counter() - t0)
 
 
-def load_run(run_dir: str | Path) -> tuple[APC, Config, dict]:
-    """The model of a run's latest checkpoint, its config and its recorded state."""
+def latest_run_state(run_dir: str | Path) -> tuple[Path, dict]:
+    """A run directory's latest checkpoint and its recorded state; one error for a missing directory or none."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ApclabError(f"{run_dir}: no such run directory")
     ckpt = latest_checkpoint(run_dir)
     if ckpt is None:
         raise CheckpointError(f"{run_dir}: no checkpoint (checkpoints/step-*/) in this run directory")
-    state = read_state(ckpt)
+    return ckpt, read_state(ckpt)
+
+
+def load_run(run_dir: str | Path) -> tuple[APC, Config, dict]:
+    """The model of a run's latest checkpoint, its config and its recorded state."""
+    ckpt, state = latest_run_state(run_dir)
     try:
         cfg = from_dict(state["config"], source=str(ckpt / "state.json"))
         model = APC(cfg.model, int(state["obs_dim"]), int(state["n_actions"]))

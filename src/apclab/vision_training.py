@@ -31,14 +31,13 @@ from apclab.checkpoint import (
     latest_checkpoint,
     load_optimizer,
     load_weights,
-    read_state,
     save_checkpoint,
 )
 from apclab.config import Config, from_dict, to_dict, to_toml
 from apclab.errors import ApclabError
 from apclab.frames import FramesDataset
 from apclab.models.vision import VisionAPC, frames_to_input
-from apclab.training import MetricsLog, batch_indices, check_resume
+from apclab.training import MetricsLog, batch_indices, check_resume, latest_run_state
 
 KIND = "frames"  # run.json's dataset kind: `apclab evaluate` dispatches on it
 
@@ -164,13 +163,7 @@ def train_vision(
 
 def load_vision_run(run_dir: str | Path, device: str = "cpu") -> tuple[VisionAPC, Config, dict]:
     """The image model of a run's latest checkpoint, its config and its recorded state."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ApclabError(f"{run_dir}: no such run directory")
-    ckpt = latest_checkpoint(run_dir)
-    if ckpt is None:
-        raise CheckpointError(f"{run_dir}: no checkpoint (checkpoints/step-*/) in this run directory")
-    state = read_state(ckpt)
+    ckpt, state = latest_run_state(run_dir)
     if state.get("dataset_kind") != KIND:
         raise CheckpointError(f"{ckpt / 'state.json'}: not a run of the image model (trained on a .npz dataset)")
     try:
