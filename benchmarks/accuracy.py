@@ -17,8 +17,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from apclab import collect
 from apclab.config import preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
 from apclab.training import train
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).with_name("accuracy.json")))
     args = ap.parse_args()
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    train_ds, test_ds = collect_rooms(rooms, 20_000, 15, seed=1), collect_rooms(rooms, 2_000, 15, seed=2)
+    train_ds, test_ds = collect.rooms(rooms, 20_000, 15, seed=1), collect.rooms(rooms, 2_000, 15, seed=2)
     base = preset("small")
     base = replace(base, train=replace(base.train, episodes=args.episodes))
     variants = {

@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apclab import kernels
+from apclab import collect, kernels
 from apclab.config import Config, InferenceConfig, preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, LayoutError, load_rooms, parse_rooms, select_rooms
 from apclab.inference import OnlineInference, infer
 from apclab.models.apc import APC
@@ -139,7 +138,7 @@ def random_rooms(count: int, seed: int, side: int = 5) -> list:
 def scaling_case(tau: int, d: int, n_rooms: int, generated: bool, batch: int, reps: int) -> dict:
     """Run in a process of its own: episodes/s of `train_step` and the peak RSS its steps add."""
     rooms = random_rooms(n_rooms, seed=n_rooms) if generated else select_rooms(load_rooms(), INFERENCE_ROOMS, "b")
-    ds = collect_rooms(rooms, max(batch, 40 * n_rooms), tau, seed=1)
+    ds = collect.rooms(rooms, max(batch, 40 * n_rooms), tau, seed=1)
     cfg = preset("paper")
     cfg = replace(cfg, model=replace(cfg.model, d=d), train=replace(cfg.train, batch_size=batch))
     model, opt = build(cfg, ds.obs_dim, 4)
@@ -211,7 +210,7 @@ def main() -> None:
     cfg = preset("paper")  # the paper's algorithm: one Adam step on s2 per transition
     tau = 15
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    ds = collect_rooms(rooms, 8192, tau, seed=1)
+    ds = collect.rooms(rooms, 8192, tau, seed=1)
     obs, act = to_tensors(ds)
 
     # Correctness: the same initial weights and data give the same s2 for one episode.

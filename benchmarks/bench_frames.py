@@ -20,14 +20,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from apclab.frames import frames_hash, open_frames
-from apclab.frames_collect import collect_home
+from apclab import collect
+from apclab.vision.frames import frames_hash, open_frames
 
 STREAM_CHILD = """
 import sys, time, resource
 from apclab.config import parse_set, preset
-from apclab.frames import open_frames
-from apclab.vision_training import train_vision
+from apclab.vision.frames import open_frames
+from apclab.vision.training import train_vision
 ds = open_frames(sys.argv[1])
 cfg = parse_set(["vision.epochs=1000"], preset("small"))
 t0 = time.perf_counter()
@@ -41,7 +41,7 @@ def collection(episodes: int, tau: int, home: str | None) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
             out = Path(tmp) / f"w{workers}.frames"
-            r = collect_home(home, episodes, tau, out, seed=0, workers=workers)
+            r = collect.home(home, episodes, tau, out, seed=0, workers=workers)
             hashes.append(frames_hash(out))
             rows.append({"workers": workers, "episodes": episodes, "frames": r.frames, "seconds": r.seconds,
                          "frames_per_s": r.frames_per_s})

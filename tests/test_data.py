@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apclab import data
+from apclab import collect, data
 from apclab.bayes import bayes_accuracy, consistent_rooms
 from apclab.data import DatasetError
 from apclab.envs.gridworld import Layout, observe
@@ -21,7 +21,7 @@ FIVE = [BUILTIN[n] for n in INFERENCE_ROOMS]
 
 
 def small(seed: int = 0, episodes: int = 50, length: int = 6, obs: str = "position") -> data.Dataset:
-    return data.collect_rooms(FIVE, episodes, length, seed=seed, obs=obs)
+    return collect.rooms(FIVE, episodes, length, seed=seed, obs=obs)
 
 
 # --- collection -----------------------------------------------------------------------------------------------
@@ -95,7 +95,7 @@ def test_future_obs_first_step_after_last_obs():
 def test_collect_world_walks_cross_doors():
     rooms = load_rooms()
     world = load_world(None, rooms)
-    ds = data.collect_world(world, 90, 20, seed=0)
+    ds = collect.world(world, 90, 20, seed=0)
     layout = Layout.from_world(world)
     slots = ds.extra["slots"]
     np.testing.assert_array_equal(np.bincount(slots[:, 0], minlength=9), [10] * 9)
@@ -113,7 +113,7 @@ def test_collect_world_walks_cross_doors():
 @pytest.mark.parametrize("episodes, length, field", [(0, 5, "--episodes"), (5, 0, "--length"), (-1, 5, "--episodes")])
 def test_collect_counts_checked(episodes, length, field):
     with pytest.raises(ApclabError, match=f"^{field}: must be >= 1"):
-        data.collect_rooms(FIVE, episodes, length)
+        collect.rooms(FIVE, episodes, length)
 
 
 # --- save / load ----------------------------------------------------------------------------------------------
@@ -339,7 +339,7 @@ def test_dataset_error_is_apclab_error():
 def test_identical_rooms_ceiling_exactly_half():
     free = BUILTIN["kitchen"].free
     twins = [Room("one", free), Room("two", free.copy())]
-    ds = data.collect_rooms(twins, 200, 10, seed=0)
+    ds = collect.rooms(twins, 200, 10, seed=0)
     layout = Layout.from_rooms(twins)
     cons = consistent_rooms(layout, ds.obs, ds.actions, "position")
     assert cons.shape == (200, 2, 11)
@@ -350,7 +350,7 @@ def test_identical_rooms_ceiling_exactly_half():
 def test_disjoint_free_cells_ceiling_one_from_start():
     # 2x2 rooms: top row free vs bottom row free; the first position tells them apart
     rooms = list(parse_rooms("[top]\n..\n##\n[bottom]\n##\n..\n").values())
-    ds = data.collect_rooms(rooms, 40, 5, seed=1)
+    ds = collect.rooms(rooms, 40, 5, seed=1)
     cons = consistent_rooms(Layout.from_rooms(rooms), ds.obs, ds.actions, "position")
     np.testing.assert_array_equal(cons[np.arange(40), ds.labels], np.ones((40, 6), dtype=bool))
     np.testing.assert_array_equal(cons.sum(axis=1), np.ones((40, 6)))
@@ -372,7 +372,7 @@ def test_ceiling_hand_worked():
 
 
 def test_ceiling_builtin_rooms_non_decreasing_and_high():
-    ds = data.collect_rooms(FIVE, 1000, 15, seed=0)
+    ds = collect.rooms(FIVE, 1000, 15, seed=0)
     cons = consistent_rooms(Layout.from_rooms(FIVE), ds.obs, ds.actions, "position")
     assert cons[np.arange(1000), ds.labels].all()  # the true room always explains its own walk
     acc = bayes_accuracy(cons, ds.labels)
@@ -384,8 +384,8 @@ def test_ceiling_builtin_rooms_non_decreasing_and_high():
 
 
 def test_ceiling_with_patch_observations_is_at_least_position():
-    ds_pos = data.collect_rooms(FIVE, 300, 5, seed=4, obs="position")
-    ds_both = data.collect_rooms(FIVE, 300, 5, seed=4, obs="position+patch")
+    ds_pos = collect.rooms(FIVE, 300, 5, seed=4, obs="position")
+    ds_both = collect.rooms(FIVE, 300, 5, seed=4, obs="position+patch")
     np.testing.assert_array_equal(ds_pos.actions, ds_both.actions)
     layout = Layout.from_rooms(FIVE)
     a = bayes_accuracy(consistent_rooms(layout, ds_pos.obs, ds_pos.actions, "position"), ds_pos.labels)

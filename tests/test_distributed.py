@@ -20,12 +20,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from apclab import cli, data, distributed, parallel
+from apclab import cli, collect, data, distributed
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
-from apclab.data import collect_rooms, collect_world
-from apclab.envs.gym_adapter import collect_gym
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, load_world, select_rooms
+from apclab.fileio import sha256_file
 from apclab.training import load_run, train
 
 TIMEOUT = 180  # seconds for any one launch: a hang fails the test instead of stalling the suite
@@ -36,7 +35,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "MASTER
 def dataset(tmp_path_factory):
     path = tmp_path_factory.mktemp("dist") / "d.npz"
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    data.save(collect_rooms(rooms, 1000, 5, seed=1), path)
+    data.save(collect.rooms(rooms, 1000, 5, seed=1), path)
     return path
 
 
@@ -138,7 +137,7 @@ def test_killed_two_process_run_resumes_on_any_number_of_processes(dataset, tmp_
     ds = data.load(dataset)
     full = train(ds, cfg, tmp_path / "full").model.state_dict()
     run = tmp_path / "run"
-    h = data.dataset_hash(dataset)
+    h = sha256_file(dataset)
     train(ds, cfg, run, stop_after=30, data_hash=h, data_path=str(dataset))
     args = ["train", "--data", str(dataset), "--preset", "debug", "--out", str(run), "--resume", "--nproc", "2"]
     for s in sets:
@@ -236,20 +235,20 @@ def test_collect_with_two_workers_writes_the_one_worker_dataset(tmp_path, source
 
 def test_a_part_of_a_dataset_equals_those_episodes_of_the_whole():
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    whole = collect_rooms(rooms, 100, 6, seed=4, obs="patch")
-    parts = [collect_rooms(rooms, 100, 6, seed=4, obs="patch", part=p) for p in parallel.split(100, 3)]
+    whole = collect.rooms(rooms, 100, 6, seed=4, obs="patch")
+    parts = [collect.rooms(rooms, 100, 6, seed=4, obs="patch", part=p) for p in collect.split(100, 3)]
     joined = parallel.concat(parts)
     for k in ("obs", "actions", "labels", "future_obs", "future_actions"):
         assert np.array_equal(getattr(joined, k), getattr(whole, k)), k
     assert np.array_equal(joined.extra["positions"], whole.extra["positions"])
-    assert parallel.split(10, 3) == [(0, 3), (3, 7), (7, 10)] and parallel.split(2, 5) == [(0, 1), (1, 2)]
+    assert collect.split(10, 3) == [(0, 3), (3, 7), (7, 10)] and collect.split(2, 5) == [(0, 1), (1, 2)]
 
 
 def test_gym_collection_with_retries_is_the_same_for_any_number_of_workers():
     """MiniGrid-Empty-5x5: random walks of 2 x 10 steps often reach the goal, so episodes are redrawn."""
     kwargs = {"env_ids": ["MiniGrid-Empty-5x5-v0"], "length": 10, "seed": 5}
-    one = parallel.collect(collect_gym, kwargs, 60, workers=1)
-    two = parallel.collect(collect_gym, kwargs, 60, workers=2, parts=3)
+    one = collect.in_parts(collect.gym, kwargs, 60, workers=1)
+    two = collect.in_parts(collect.gym, kwargs, 60, workers=2, parts=3)
     for k in ("obs", "actions", "labels", "future_obs", "future_actions"):
         assert np.array_equal(getattr(one, k), getattr(two, k)), k
     first_draws = np.random.default_rng(5)
@@ -272,6 +271,6 @@ def test_world_part_equals_the_whole(tmp_path):
     rooms_file.write_text("[a]\n.....\n.#.#.\n.....\n.#.#.\n.....\n\n[b]\n.....\n.....\n..#..\n.....\n.....\n")
     (tmp_path / "w.world").write_text("a b\nb a\n")
     world = load_world(tmp_path / "w.world", load_rooms(rooms_file))
-    whole = collect_world(world, 50, 4, seed=2)
-    part = collect_world(world, 50, 4, seed=2, part=(20, 37))
+    whole = collect.world(world, 50, 4, seed=2)
+    part = collect.world(world, 50, 4, seed=2, part=(20, 37))
     assert np.array_equal(part.obs, whole.obs[20:37]) and np.array_equal(part.labels, whole.labels[20:37])

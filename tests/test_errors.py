@@ -28,11 +28,12 @@ import numpy as np
 import pytest
 
 import apclab
-from apclab import data
+from apclab import collect, data
 from apclab.cli import build_parser, main
 from apclab.config import SECTIONS, InferenceConfig, TrainConfig, field_types, parse_set, preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.experiments import EXPERIMENTS
+from apclab.fileio import sha256_file
 
 ROOT = Path(__file__).parents[1]
 DOCS = ROOT / "docs" / "errors.md"
@@ -105,7 +106,7 @@ def trained_run(*edits: Callable[[Path], None]) -> Callable[[Path], None]:
 
 def other_dataset(cwd: Path) -> None:
     rooms = select_rooms(load_rooms(), ["kitchen", "hall"], "t")
-    data.save(data.collect_rooms(rooms, 20, 3, seed=5), cwd / "other.npz")
+    data.save(collect.rooms(rooms, 20, 3, seed=5), cwd / "other.npz")
 
 
 def edit_state(**changes) -> Callable[[Path], None]:
@@ -470,7 +471,7 @@ ROWS: list[Row] = [
         "notes.txt: not a readable .npz dataset (not a zip archive)", {"notes.txt": "hello\n"}, trained_run()),
     Row("evaluate", "--data of another observation size", "evaluate --run run --data p.npz",
         "p.npz: episodes of 34 values per observation and 4 actions; the run run was trained on 25 and 4",
-        setup=trained_run(lambda d: data.save(data.collect_rooms(
+        setup=trained_run(lambda d: data.save(collect.rooms(
             [load_rooms()["kitchen"]], 5, 3, obs="position+patch"), d / "p.npz"))),
     Row("evaluate", "the run's training dataset is gone", "evaluate --run run --data other.npz",
         "run: its training dataset {cwd}/d.npz is gone; room_accuracy needs it",
@@ -581,9 +582,9 @@ def trained(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("trained")
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    data.save(data.collect_rooms(rooms, 20, 4, seed=1), root / "d.npz")
+    data.save(collect.rooms(rooms, 20, 4, seed=1), root / "d.npz")
     cfg = parse_set(["train.episodes=64", "train.checkpoint_every=1"], preset("debug"))
-    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=data.dataset_hash(root / "d.npz"),
+    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=sha256_file(root / "d.npz"),
           data_path=str(root / "d.npz"))
     TRAINED.update(data=root / "d.npz", run=root / "run")
     yield

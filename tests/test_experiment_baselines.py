@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from apclab import collect
 from apclab.config import ModelConfig, preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, parse_rooms, select_rooms
 from apclab.errors import ApclabError
 from apclab.experiments import run_experiment
@@ -97,7 +97,7 @@ def test_adapt_k():
 @pytest.fixture(scope="module")
 def walks():
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    return collect_rooms(rooms, 12, 6, seed=4)
+    return collect.rooms(rooms, 12, 6, seed=4)
 
 
 @pytest.mark.parametrize("kind", ["gru", "encoder"])

@@ -11,7 +11,7 @@ from apclab.config import preset
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import load_rooms
 from apclab.experiments import names, run_experiment
-from apclab.experiments.transfer import reconstruct
+from apclab.experiments.zero_shot_transfer import reconstruct
 from apclab.models.apc import APC
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")

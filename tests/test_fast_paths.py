@@ -7,9 +7,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from apclab import kernels
+from apclab import collect, kernels
 from apclab.config import preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.inference import S2Inference, infer
 from apclab.models.apc import APC
@@ -21,7 +20,7 @@ onednn = pytest.mark.skipif(not kernels.HAVE_ONEDNN, reason="torch built without
 
 
 def _data(episodes: int = 40, tau: int = 15):
-    ds = collect_rooms(select_rooms(load_rooms(), INFERENCE_ROOMS, "t"), episodes, tau, seed=3)
+    ds = collect.rooms(select_rooms(load_rooms(), INFERENCE_ROOMS, "t"), episodes, tau, seed=3)
     return ds, *to_tensors(ds)
 
 

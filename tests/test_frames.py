@@ -10,10 +10,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from apclab import collect
+from apclab.collect import home_episode as episode
 from apclab.envs.egocentric import make_home_env, render_available
 from apclab.errors import ApclabError
-from apclab.frames import ARRAYS, FramesError, chunk_name, frames_hash, open_frames
-from apclab.frames_collect import collect_home, episode
+from apclab.vision.frames import ARRAYS, FramesError, chunk_name, frames_hash, open_frames
 
 OK, WHY = render_available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"no headless OpenGL (EGL/Mesa): {WHY}")
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.skipif(not OK, reason=f"no headless OpenGL (EGL/Mesa): 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     path = tmp_path_factory.mktemp("frames") / "d.frames"
-    collect_home(None, 12, 3, path, seed=3, chunk_size=5)
+    collect.home(None, 12, 3, path, seed=3, chunk_size=5)
     return path
 
 
@@ -49,9 +50,9 @@ def test_chunked_round_trip_equals_the_episodes(small):
 
 
 def test_same_seed_same_dataset_for_any_number_of_workers(small, tmp_path):
-    collect_home(None, 12, 3, tmp_path / "w2.frames", seed=3, chunk_size=5, workers=2)
+    collect.home(None, 12, 3, tmp_path / "w2.frames", seed=3, chunk_size=5, workers=2)
     assert frames_hash(tmp_path / "w2.frames") == frames_hash(small)
-    collect_home(None, 12, 3, tmp_path / "s4.frames", seed=4, chunk_size=5)
+    collect.home(None, 12, 3, tmp_path / "s4.frames", seed=4, chunk_size=5)
     assert frames_hash(tmp_path / "s4.frames") != frames_hash(small)
 
 
@@ -92,7 +93,7 @@ def test_damaged_datasets_are_refused(small, tmp_path):
         open_frames(tmp_path / "nothing")
     with pytest.raises(ApclabError, match="exists and is a file that is not a frames dataset"):
         (tmp_path / "f").write_text("x")
-        collect_home(None, 2, 2, tmp_path / "f")
+        collect.home(None, 2, 2, tmp_path / "f")
 
 
 def test_cli_collect_reports_frames_per_second(tmp_path):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from apclab import collect
 from apclab.config import preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.inference import OnlineInference, infer
 from apclab.models.apc import APC
@@ -19,7 +19,7 @@ def _setup(variant: str, window: str = "current", steps: int = 1, episodes: int 
     cfg = preset("debug")
     cfg = replace(cfg, model=replace(cfg.model, variant=variant),
                   inference=replace(cfg.inference, window=window, steps_per_transition=steps))
-    ds = collect_rooms(select_rooms(load_rooms(), INFERENCE_ROOMS, "t"), episodes, tau, seed=3)
+    ds = collect.rooms(select_rooms(load_rooms(), INFERENCE_ROOMS, "t"), episodes, tau, seed=3)
     torch.manual_seed(0)
     model = APC(cfg.model, ds.obs_dim, 4)
     return cfg, ds, model

@@ -7,15 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from apclab.cli import main
-from apclab.config import preset
-from apclab.envs.gridworld import Layout
-from apclab.envs.layouts import load_rooms, load_world
-from apclab.experiments import run_experiment
-from apclab.models.abstract import reachable, subgoal_cells, value_iteration
-from apclab.planning.actor_critic import A2CAgent, A2CConfig
-from apclab.planning.learn import true_subgoals
-from apclab.planning.search import (
+from apclab.agents.actor_critic import A2CAgent, A2CConfig
+from apclab.agents.learn import true_subgoals
+from apclab.agents.search import (
     distances_to,
     graph_search,
     state_id,
@@ -23,6 +17,12 @@ from apclab.planning.search import (
     tree_search_cost,
     world_table,
 )
+from apclab.cli import main
+from apclab.config import preset
+from apclab.envs.gridworld import Layout
+from apclab.envs.layouts import load_rooms, load_world
+from apclab.experiments import run_experiment
+from apclab.models.abstract import reachable, subgoal_cells, value_iteration
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 ROOMS = load_rooms()

@@ -26,13 +26,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from apclab import data, training
+from apclab import collect, data, training
 from apclab.checkpoint import latest_checkpoint, list_checkpoints
 from apclab.cli import main
 from apclab.config import parse_set, preset
 from apclab.data import DatasetError
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
+from apclab.fileio import sha256_file
 from apclab.training import load_run, train
 
 ROOT = Path(__file__).parents[1]
@@ -93,12 +94,12 @@ def test_sigkilled_collect_leaves_no_dataset_that_looks_complete(tmp_path):
         killed(1, while_writing=True)
         assert _sha(out) == good
         no_complete_stray()
-    np.testing.assert_array_equal(data.load(out).obs, data.collect_rooms(FIVE, 40000, 15, seed=0).obs)
+    np.testing.assert_array_equal(data.load(out).obs, collect.rooms(FIVE, 40000, 15, seed=0).obs)
 
 
 def test_dataset_file_gets_the_usual_mode(tmp_path):
     """Written through a temporary file, a dataset still gets the mode `open` gives (not mkstemp's 0600)."""
-    data.save(data.collect_rooms(FIVE, 5, 2), tmp_path / "d.npz")
+    data.save(collect.rooms(FIVE, 5, 2), tmp_path / "d.npz")
     (tmp_path / "plain").write_bytes(b"")
     assert (tmp_path / "d.npz").stat().st_mode == (tmp_path / "plain").stat().st_mode
 
@@ -128,7 +129,7 @@ def test_experiment_twice_gives_bitwise_identical_metrics(tmp_path, capsys):
 @pytest.mark.parametrize("variant", ["basis", "rnn"])
 def test_one_and_two_threads_train_bitwise_identical(variant, tmp_path):
     """The paper's model size (its matrix products are large enough for torch to split them over threads)."""
-    ds, ev = data.collect_rooms(FIVE, 500, 5, seed=1), data.collect_rooms(FIVE, 100, 5, seed=2)
+    ds, ev = collect.rooms(FIVE, 500, 5, seed=1), collect.rooms(FIVE, 100, 5, seed=2)
     before = torch.get_num_threads()
     results = {}
     try:
@@ -156,7 +157,7 @@ def test_one_and_two_threads_train_bitwise_identical(variant, tmp_path):
 @pytest.fixture()
 def run_dir(tmp_path, monkeypatch):
     """A dataset `d.npz` in the working directory; runs go to `run` (relative, so messages are exact)."""
-    data.save(data.collect_rooms(FIVE, 400, 5, seed=1), tmp_path / "d.npz")
+    data.save(collect.rooms(FIVE, 400, 5, seed=1), tmp_path / "d.npz")
     monkeypatch.chdir(tmp_path)
     return tmp_path
 
@@ -258,7 +259,7 @@ def test_non_finite_weights_never_reach_a_checkpoint(run_dir, monkeypatch, capsy
 def test_overflowing_dataset_stops_a_real_process_with_exit_status_2(tmp_path):
     """No mock: observations of 1e20 (finite) overflow float32 in the squared errors; `apclab train` stops at
     update 1 with one line and exit status 2."""
-    ds = data.collect_rooms(FIVE, 100, 4, seed=1)
+    ds = collect.rooms(FIVE, 100, 4, seed=1)
     ds.obs = ds.obs.astype(np.float32) * np.float32(1e20)
     ds.future_obs = None
     ds.future_actions = None
@@ -313,9 +314,9 @@ class Boom:
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("run")
-    data.save(data.collect_rooms(FIVE, 100, 4, seed=1), root / "d.npz")
+    data.save(collect.rooms(FIVE, 100, 4, seed=1), root / "d.npz")
     cfg = parse_set(["train.episodes=64"], preset("debug"))
-    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=data.dataset_hash(root / "d.npz"),
+    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=sha256_file(root / "d.npz"),
           data_path=str(root / "d.npz"))
     return root
 

@@ -20,7 +20,7 @@ import pytest
 
 from apclab import reproduce as rep
 from apclab.experiments import EXPERIMENTS
-from apclab.report import figure_files
+from apclab.reproduce.report import figure_files
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 

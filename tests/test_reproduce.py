@@ -7,6 +7,7 @@ that changes something, so every test starts from the same finished run.
 from __future__ import annotations
 
 import base64
+import importlib
 import json
 import re
 import shutil
@@ -20,9 +21,9 @@ from apclab import reproduce as rep
 from apclab.cli import main
 from apclab.config import preset
 from apclab.errors import ApclabError
-from apclab.experiments import EXPERIMENTS
+from apclab.experiments import EXPERIMENTS, module_name
 from apclab.experiments import sweep_length as sweep_length_module
-from apclab.report import figure_files, format_value
+from apclab.reproduce.report import figure_files, format_value
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
@@ -210,7 +211,7 @@ def test_report_has_one_section_per_experiment_and_is_self_contained(first):
     assert "<script" not in page and "<link" not in page and "http://" not in page and "https://" not in page
     for name in QUICK:
         assert f"apclab experiment {name} --out {out / name} --preset debug" in page
-        module = __import__(f"apclab.experiments.{EXPERIMENTS[name][0]}", fromlist=["CLAIM"])
+        module = importlib.import_module(module_name(name))
         assert module.CLAIM.replace("'", "&#x27;") in page
     assert "novel_valid_rooms" in page  # a metric of zero-shot-transfer
     assert not list(out.glob(".index.html.*"))  # the atomic write left no temporary file

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apclab import collect
 from apclab.config import parse_set, preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.training import train
 
@@ -47,7 +47,7 @@ def rss_mib() -> float:
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads RSS from Linux /proc")
 def test_million_episodes_of_training_memory_stays_flat(tmp_path):
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "builtin")
-    ds = collect_rooms(rooms, 20_000, 15, seed=1)
+    ds = collect.rooms(rooms, 20_000, 15, seed=1)
     cfg = parse_set([f"train.episodes={EPISODES}", f"train.batch_size={BATCH}", "train.threads=1",
                      "train.checkpoint_every=1000", "train.log_every=100"], preset("debug"))
     samples: list[tuple[int, float, float]] = [(0, rss_mib(), 0.0)]  # (episodes, RSS MiB, seconds)

@@ -16,10 +16,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from apclab import data
+from apclab import collect, data
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.errors import ApclabError
 from apclab.evaluation import evaluate
@@ -29,7 +28,7 @@ from apclab.training import load_run, to_tensors, train
 @pytest.fixture(scope="module")
 def five_rooms():
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    return collect_rooms(rooms, 2000, 5, seed=1), collect_rooms(rooms, 400, 5, seed=2)
+    return collect.rooms(rooms, 2000, 5, seed=1), collect.rooms(rooms, 400, 5, seed=2)
 
 
 def test_debug_training_lowers_the_loss_threefold(five_rooms, tmp_path):
@@ -40,7 +39,7 @@ def test_debug_training_lowers_the_loss_threefold(five_rooms, tmp_path):
 
 def test_learns_two_small_rooms_to_threshold(tmp_path):
     rooms = select_rooms(load_rooms(), ["ring", "cross"], "t")
-    ds, ev = collect_rooms(rooms, 2000, 8, seed=1), collect_rooms(rooms, 400, 8, seed=2)
+    ds, ev = collect.rooms(rooms, 2000, 8, seed=1), collect.rooms(rooms, 400, 8, seed=2)
     cfg = parse_set(["model.hyper_hidden=64"], preset("debug"))
     m = evaluate(train(ds, cfg, tmp_path / "run").model, cfg, ds, ev)
     assert m["bayes_room_accuracy"] == 1.0
@@ -105,7 +104,7 @@ def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
     """Kill `apclab train` with SIGKILL at random moments, resume each time: same weights, no step twice."""
     path = tmp_path / "d.npz"
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    data.save(collect_rooms(rooms, 1000, 5, seed=1), path)
+    data.save(collect.rooms(rooms, 1000, 5, seed=1), path)
     args = ["train", "--data", str(path), "--preset", "debug", "--set", "train.episodes=32000",
             "--set", "train.checkpoint_every=7", "--set", "train.log_every=5", "--set", "train.threads=1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -13,10 +13,10 @@ import torch
 
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
-from apclab.frames import FramesWriter, base_meta, open_frames, write_chunk
-from apclab.models.vision import VisionAPC, frames_to_input, low_res
-from apclab.vision_eval import infer_s2_by_errors
-from apclab.vision_training import load_batch, losses, train_vision
+from apclab.vision.evaluation import infer_s2_by_errors
+from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
+from apclab.vision.model import VisionAPC, frames_to_input, low_res
+from apclab.vision.training import load_batch, losses, train_vision
 
 DEBUG = preset("debug")
 
@@ -131,9 +131,9 @@ def test_learns_rendered_frames_past_the_mean_frame(tmp_path):
     ok, why = render_available()
     if not ok:
         pytest.skip(f"no headless OpenGL (EGL/Mesa): {why}")
-    from apclab.frames_collect import collect_home
+    from apclab import collect
 
-    collect_home(None, 8, 3, tmp_path / "d.frames", seed=0)
+    collect.home(None, 8, 3, tmp_path / "d.frames", seed=0)
     ds = open_frames(tmp_path / "d.frames")
     torch.manual_seed(0)
     model = VisionAPC(DEBUG, ds.size, ds.n_actions)

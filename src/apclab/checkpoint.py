@@ -9,10 +9,8 @@ name and renamed into place, so a directory with the final name is always comple
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 import apclab
 from apclab.errors import ApclabError
+from apclab.fileio import AtomicDir
 
 STEP_DIR = re.compile(r"^step-(\d{8})$")
 KEEP = 2
@@ -50,22 +49,13 @@ def save_checkpoint(
     names = [n for n, _ in model.named_parameters()]
     opt_tensors, opt_meta = _optimizer_tensors(opt, names)
     opt_tensors["rng/torch"] = torch.get_rng_state()
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=ckpt_root))
-    try:
+    with AtomicDir(final) as d:
         save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
-                  str(tmp / "model.safetensors"))
-        save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
+                  str(d.path / "model.safetensors"))
+        save_file(opt_tensors, str(d.path / "optimizer.safetensors"))
         meta = {"step": step, "apclab_version": apclab.__version__, "optimizer": opt_meta, **state}
-        (tmp / "state.json").write_text(json.dumps(meta, indent=1))
-        for f in tmp.iterdir():
-            with open(f, "rb") as fh:
-                os.fsync(fh.fileno())
-        if final.exists():
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        (d.path / "state.json").write_text(json.dumps(meta, indent=1))
+        d.commit()
     for old in list_checkpoints(run_dir)[:-KEEP]:
         shutil.rmtree(old)
     return final

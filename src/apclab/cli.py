@@ -94,12 +94,20 @@ def _remove_empty(dirs: list[Path]) -> None:
             d.rmdir()
 
 
+def _check_counts(args: argparse.Namespace) -> None:
+    """collect's counts, by flag (the library checks them again by argument name)."""
+    for flag, value in (("--episodes", args.episodes), ("--length", args.length), ("--workers", args.workers)):
+        if value < 1:
+            raise ApclabError(f"{flag}: must be >= 1, got {value}")
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
-    from apclab import data, parallel
+    from apclab import collect, data
     from apclab.envs.layouts import load_rooms, load_world, select_rooms
 
-    if args.home:  # the egocentric 3D home: a chunked frames dataset (cli_frames.py)
-        from apclab.cli_frames import collect_home_cmd
+    _check_counts(args)
+    if args.home:  # the egocentric 3D home: a chunked frames dataset (vision/cli.py)
+        from apclab.vision.cli import collect_home_cmd
 
         return collect_home_cmd(args, _bar)
     out = _writable_target(args.out)
@@ -108,19 +116,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env")
     if "patch" in args.obs and (args.patch < 1 or args.patch % 2 == 0):
         raise ApclabError(f"--patch: must be odd and >= 1, got {args.patch}")
-    if args.workers < 1:
-        raise ApclabError(f"--workers: must be >= 1, got {args.workers}")
     w = args.workers
     t0 = time.perf_counter()
     if args.gym_env:
-        from apclab.envs.gym_adapter import collect_gym
-
-        ds = parallel.collect(collect_gym, {"env_ids": args.gym_env, "length": args.length, "seed": args.seed},
+        ds = collect.in_parts(collect.gym, {"env_ids": args.gym_env, "length": args.length, "seed": args.seed},
                               args.episodes, w, parts=4 * w, progress=_bar("episodes"))
     elif args.world:
         rooms = load_rooms(args.rooms)
-        ds = parallel.collect(data.collect_world, {"world": load_world(args.world, rooms), "length": args.length,
-                                                   "seed": args.seed, "obs": args.obs, "patch": args.patch},
+        ds = collect.in_parts(collect.world, {"world": load_world(args.world, rooms), "length": args.length,
+                                              "seed": args.seed, "obs": args.obs, "patch": args.patch},
                               args.episodes, w)
     else:
         from apclab.envs.layouts import INFERENCE_ROOMS
@@ -133,8 +137,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
             listing = ", ".join(f"[{r.name}] {r.shape[0]}x{r.shape[1]}" for r in rooms)
             raise ApclabError(f"{source}: rooms collected together must have one size, got {listing}; "
                               f"choose rooms of one size with --room")
-        ds = parallel.collect(data.collect_rooms, {"rooms": rooms, "length": args.length, "seed": args.seed,
-                                                   "obs": args.obs, "patch": args.patch}, args.episodes, w)
+        ds = collect.in_parts(collect.rooms, {"rooms": rooms, "length": args.length, "seed": args.seed,
+                                              "obs": args.obs, "patch": args.patch}, args.episodes, w)
     data.save(ds, out)
     dt = time.perf_counter() - t0
     print(f"wrote {out}: {ds.n_episodes} episodes x {ds.tau} steps, {len(ds.label_names)} contexts "
@@ -171,26 +175,27 @@ def _bar(unit: str, scale: int = 1, leave: bool = True):
 def cmd_train(args: argparse.Namespace) -> int:
     from apclab import data, distributed
     from apclab.checkpoint import latest_checkpoint
-    from apclab.training import check_resume, train
+    from apclab.fileio import sha256_file
+    from apclab.runloop import check_resume
+    from apclab.training import train
+    from apclab.vision.frames import is_frames_dataset
 
     cfg = _config(args)
-    from apclab.frames import is_frames_dataset
+    if is_frames_dataset(args.data):  # the image model (vision/cli.py)
+        from apclab.vision.cli import train_frames_cmd
 
-    if is_frames_dataset(args.data):  # the image model (cli_frames.py)
-        from apclab.cli_frames import train_frames_cmd
-
-        return train_frames_cmd(args, cfg, _bar)
-    rank_of_torchrun = distributed.under_torchrun()
-    if rank_of_torchrun and args.nproc is not None and args.nproc != distributed.local_world_size():
+        return train_frames_cmd(args, cfg, _output_dir(args.out), _bar)
+    under_torchrun = distributed.under_torchrun()
+    if under_torchrun and args.nproc is not None and args.nproc != distributed.local_world_size():
         raise ApclabError(f"--nproc {args.nproc}: this process was started by torchrun with "
                           f"{distributed.local_world_size()} processes per node; leave --nproc out under torchrun")
-    nproc = distributed.world_size() if rank_of_torchrun else (1 if args.nproc is None else args.nproc)
+    nproc = distributed.world_size() if under_torchrun else (1 if args.nproc is None else args.nproc)
     distributed.check_processes(nproc, cfg.train.batch_size)
-    distributed.check_device(args.device, distributed.local_world_size() if rank_of_torchrun else nproc)
+    distributed.check_device(args.device, distributed.local_world_size() if under_torchrun else nproc)
     ds = data.load(args.data)
     out = _output_dir(args.out)
-    data_hash = data.dataset_hash(args.data)
-    if nproc > 1 and not rank_of_torchrun:  # refuse here what every rank would refuse, then start the ranks
+    data_hash = sha256_file(args.data)
+    if nproc > 1 and not under_torchrun:  # refuse here what every rank would refuse, then start the ranks
         check_resume(latest_checkpoint(out), out, cfg, args.resume, data_hash)
         return distributed.launch(nproc, args.argv)
     b = cfg.train.batch_size
@@ -199,7 +204,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     def progress(step: int, total: int, values: dict) -> None:
         bar(step, total, values)
 
-    ranks = distributed.init(args.device) if rank_of_torchrun else None
+    ranks = distributed.init(args.device) if under_torchrun else None
     try:
         result = train(ds, cfg, out, data_hash=data_hash, data_path=str(Path(args.data).resolve()),
                        resume=args.resume, progress=progress, device=args.device)
@@ -214,33 +219,35 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from apclab.vision.training import is_vision_run
+
+    if is_vision_run(args.run):  # the image model (vision/cli.py)
+        from apclab.vision.cli import evaluate_frames
+
+        _print_metrics(evaluate_frames(args), args.json, 36)
+        return 0
     from apclab import data
     from apclab.evaluation import evaluate
+    from apclab.fileio import sha256_file
+    from apclab.runloop import training_dataset
     from apclab.training import load_run
-    from apclab.vision_training import is_vision_run
 
-    if is_vision_run(args.run):  # the image model (cli_frames.py)
-        from apclab.cli_frames import evaluate_frames_cmd
-
-        return evaluate_frames_cmd(args)
     model, cfg, state = load_run(args.run)
     ds = data.load(args.data)
     if ds.obs_dim != model.obs_dim or ds.n_actions > model.n_actions:
         raise ApclabError(f"{args.data}: episodes of {ds.obs_dim} values per observation and {ds.n_actions} "
                           f"actions; the run {args.run} was trained on {model.obs_dim} and {model.n_actions}")
-    train_path = Path(state.get("dataset_path", ""))
-    if not train_path.is_file():
-        raise ApclabError(f"{args.run}: its training dataset {train_path} is gone; room_accuracy needs it")
-    if state.get("dataset_hash") and data.dataset_hash(train_path) != state["dataset_hash"]:
-        raise ApclabError(f"{args.run}: its training dataset {train_path} has changed since training "
-                          f"(hash {data.dataset_hash(train_path)[:12]}, trained on {state['dataset_hash'][:12]})")
-    metrics = evaluate(model, cfg, data.load(train_path), ds)
-    if args.json:
+    train_path = training_dataset(args.run, state, Path.is_file, sha256_file)
+    _print_metrics(evaluate(model, cfg, data.load(train_path), ds), args.json, 28)
+    return 0
+
+
+def _print_metrics(metrics: dict, as_json: bool, width: int) -> None:
+    if as_json:
         print(json.dumps(metrics))
     else:
         for k, v in metrics.items():
-            print(f"{k:28s} {v:.4f}" if isinstance(v, float) else f"{k:28s} {v}")
-    return 0
+            print(f"{k:{width}s} {v:.4f}" if isinstance(v, float) else f"{k:{width}s} {v}")
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -248,7 +255,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from apclab.config import parse_set, parse_value, preset
 
     if args.list or not args.name:
-        for name, (_, what) in experiments.EXPERIMENTS.items():
+        for name, what in experiments.EXPERIMENTS.items():
             print(f"{name:24s} {what}")
         return 0
     if not args.out:

@@ -1,6 +1,6 @@
-"""Random-trajectory datasets: collection from rooms, worlds and Gymnasium envs; the `*.npz` file format.
+"""The dataset of random trajectories and its `*.npz` file format (collection: collect.py).
 
-File format (DESIGN.md): `obs` (N, T+1, D), `actions` (N, T) int64, `labels` (N,) int64, `label_names` (n,),
+File format (docs/formats.md): `obs` (N, T+1, D), `actions` (N, T) int64, `labels` (N,) int64, `label_names` (n,),
 `meta` (JSON string). apclab adds `future_obs` (N, T, D) and `future_actions` (N, T): the same walk continued
 for T more steps (for `future_next_state_accuracy`), and for gridworlds `positions` (N, T+1, 2) and
 `slots` (N, T+1).
@@ -8,11 +8,7 @@ for T more steps (for `future_next_state_accuracy`), and for gridworlds `positio
 
 from __future__ import annotations
 
-import glob
-import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +16,8 @@ from typing import Any
 
 import numpy as np
 
-import apclab
-from apclab.envs.gridworld import Layout, obs_spec, observe, random_walks
-from apclab.envs.layouts import Room, World, rooms_to_text
 from apclab.errors import ApclabError
+from apclab.fileio import atomic_write
 
 
 class DatasetError(ApclabError):
@@ -66,127 +60,6 @@ class Dataset:
                                                              ("future_actions", self.future_actions))}
         return Dataset(self.obs[idx], self.actions[idx], self.labels[idx], self.label_names, self.meta,
                        extra={k: v[idx] for k, v in self.extra.items()}, **opt)
-
-
-def _balanced_labels(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
-    return rng.permutation(np.arange(n) % k)
-
-
-def _walks(layout: Layout, rng: np.random.Generator, slot: np.ndarray, length: int, obs: str, patch: int,
-           cut: slice = slice(None)):
-    """The walks `cut` of a dataset: the draws of all of them are made (cheap), only those in `cut` are walked,
-    so a part of a dataset equals the same episodes of the whole (parallel.py)."""
-    pos = layout.random_starts(rng, slot)
-    actions = rng.integers(0, 4, size=(len(slot), 2 * length))  # the walk and its continuation
-    slot, pos, actions = slot[cut], pos[cut], actions[cut]
-    slots, positions = random_walks(layout, slot, pos, actions)
-    o = np.stack([observe(layout, slots[:, t], positions[:, t], obs, patch) for t in range(2 * length + 1)], 1)
-    return o, actions, slots, positions
-
-
-def collect_rooms(
-    rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3,
-    part: tuple[int, int] | None = None,
-) -> Dataset:
-    """`episodes` random walks of `length` steps, an equal share in each room (labels = room index).
-
-    With `part=(a, b)`, only episodes a..b-1 of that dataset (for workers: parallel.py)."""
-    _check_counts(episodes, length)
-    cut = part_slice(part, episodes)
-    layout = Layout.from_rooms(rooms)
-    rng = np.random.default_rng(seed)
-    labels = _balanced_labels(rng, episodes, len(rooms))
-    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch, cut)
-    labels = labels[cut]
-    meta = {
-        "generator": "rooms", "rooms": rooms_to_text({r.name: r for r in rooms}), "obs_mode": obs,
-        "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
-        "apclab_version": apclab.__version__,
-    }
-    return Dataset(o[:, : length + 1], actions[:, :length], labels.astype(np.int64), [r.name for r in rooms],
-                   meta, o[:, length + 1 :], actions[:, length:],
-                   {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
-
-
-def collect_world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "position",
-                  patch: int = 3, part: tuple[int, int] | None = None) -> Dataset:
-    """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room.
-
-    With `part=(a, b)`, only episodes a..b-1 of that dataset (for workers: parallel.py)."""
-    _check_counts(episodes, length)
-    cut = part_slice(part, episodes)
-    layout = Layout.from_world(world)
-    rng = np.random.default_rng(seed)
-    slot0 = _balanced_labels(rng, episodes, layout.n_slots)
-    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch, cut)
-    slot0 = slot0[cut]
-    meta = {
-        "generator": "world", "rooms": rooms_to_text(world.rooms), "world": world.to_text(), "obs_mode": obs,
-        "patch": patch, "seed": seed, "n_actions": 4, "obs_spec": obs_spec(obs, layout.room_shape, patch),
-        "apclab_version": apclab.__version__,
-    }
-    return Dataset(o[:, : length + 1], actions[:, :length], layout.slot_room[slot0], list(layout.room_names),
-                   meta, o[:, length + 1 :], actions[:, length:],
-                   {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
-
-
-def part_slice(part: tuple[int, int] | None, episodes: int) -> slice:
-    """The episodes a..b-1 of a dataset of `episodes` (all of them for None)."""
-    if part is None:
-        return slice(0, episodes)
-    a, b = part
-    if not 0 <= a < b <= episodes:
-        raise ApclabError(f"part {part}: must be (a, b) with 0 <= a < b <= {episodes} episodes")
-    return slice(a, b)
-
-
-def _check_counts(episodes: int, length: int) -> None:
-    if episodes < 1:
-        raise ApclabError(f"--episodes: must be >= 1, got {episodes}")
-    if length < 1:
-        raise ApclabError(f"--length: must be >= 1, got {length}")
-
-
-def dataset_hash(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | Path, write) -> None:
-    """Call `write(tmp_path)`, fsync, then rename over `path`: a crash leaves the old file or none.
-
-    The temporary file is `.NAME.XXXX.tmp` beside `path`. A crash (SIGKILL) leaves it behind, partly written
-    (the zip directory of an .npz comes last, so `load` refuses it); the next write to `path` removes it.
-    One writer per `path` at a time.
-    """
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise ApclabError(f"{path}: directory {path.parent} does not exist")
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.fchmod(fd, 0o666 & ~_umask())  # the mode open() would give, not mkstemp's private 0600
-        os.close(fd)
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):  # left by a killed writer
-            stale.unlink(missing_ok=True)
-    except OSError as e:
-        raise ApclabError(f"{path}: cannot write ({e.strerror or e})") from None
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def save(ds: Dataset, path: str | Path) -> None:

@@ -10,10 +10,11 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-from apclab import data
+from apclab import collect, data
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
+from apclab.fileio import sha256_file
 from apclab.plots import scatter_by_label
 from apclab.training import train
 
@@ -26,15 +27,15 @@ def run_demo(out: Path, progress: Callable | None = None, log: Callable[[str], N
              preset_name: str = "small") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    train_ds = data.collect_rooms(rooms, TRAIN_EPISODES, TAU, seed=1)
-    eval_ds = data.collect_rooms(rooms, EVAL_EPISODES, TAU, seed=2)
+    train_ds = collect.rooms(rooms, TRAIN_EPISODES, TAU, seed=1)
+    eval_ds = collect.rooms(rooms, EVAL_EPISODES, TAU, seed=2)
     data.save(train_ds, out / "train.npz")
     data.save(eval_ds, out / "heldout.npz")
     log(f"collected {TRAIN_EPISODES} training and {EVAL_EPISODES} held-out walks of tau = {TAU} in "
         f"{', '.join(r.name for r in rooms)}")
     cfg = preset(preset_name)
     run = out / "run"
-    result = train(train_ds, cfg, run, data_hash=data.dataset_hash(out / "train.npz"),
+    result = train(train_ds, cfg, run, data_hash=sha256_file(out / "train.npz"),
                    data_path=str((out / "train.npz").resolve()), resume=(run / "checkpoints").is_dir(),
                    progress=progress)
     metrics = evaluate(result.model, cfg, train_ds, eval_ds)

@@ -193,11 +193,12 @@ def _read(path: str | Path) -> str:
         raise LayoutError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
 
 
-def load_rooms(path: str | Path | None = None) -> dict[str, Room]:
-    """Rooms from a file, or the built-in rooms when `path` is None."""
+def load_rooms(path: str | Path | None = None, builtin: str = BUILTIN_ROOMS) -> dict[str, Room]:
+    """Rooms from a file, or with no path the built-in rooms file named `builtin` (`builtin.rooms`,
+    `office.rooms`: the package's copy of examples/office.rooms)."""
     if path is None:
-        text = resources.files("apclab.assets").joinpath(BUILTIN_ROOMS).read_text(encoding="utf-8")
-        return parse_rooms(text, f"<builtin>/{BUILTIN_ROOMS}")
+        text = resources.files("apclab.assets").joinpath(builtin).read_text(encoding="utf-8")
+        return parse_rooms(text, f"<builtin>/{builtin}")
     return parse_rooms(_read(path), str(path))
 
 

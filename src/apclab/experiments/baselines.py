@@ -1,12 +1,13 @@
 """`baselines` (not a paper figure): APC against a monolithic GRU world model and an amortized context encoder.
 
 All three models learn from the same walks of tau = 15 in the five built-in rooms, with the same number of
-updates, batch size, learning rate and minibatches (`training.batch_indices`), and about the same number of
+updates, batch size, learning rate and minibatches (`runloop.batch_indices`), and about the same number of
 parameters. Each is scored by `future_next_state_accuracy`: the context from the first k transitions of a
 held-out walk, then teacher-forced predictions of the next tau transitions of the same walk, on
 
 - `seen`: new walks in the five training rooms, and
-- `unseen`: walks in five office rooms never seen in training (`OFFICE_ROOMS`, a copy of examples/office.rooms).
+- `unseen`: walks in five office rooms never seen in training (examples/office.rooms, shipped as the asset
+  `office.rooms`).
 
 The context is, per model: APC, s2 inferred by gradient steps on the k transitions' prediction errors (eq. 1-2);
 GRU, its hidden state after reading them; encoder, the mean-pooled code of the k transitions. For k = tau the
@@ -33,64 +34,30 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from safetensors.torch import save_file
 
-from apclab import plots  # noqa: F401  (selects the Agg backend)
+from apclab import (
+    collect,
+    plots,  # noqa: F401  (selects the Agg backend)
+)
 from apclab.analysis import state_matches
-from apclab.config import Config, ConfigError
-from apclab.data import Dataset, collect_rooms
+from apclab.config import Config, ConfigError, to_dict
+from apclab.data import Dataset
 from apclab.envs.gridworld import MOVES, N_ACTIONS
-from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, parse_rooms, select_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import infer_dataset, prediction_scores
 from apclab.experiments.common import Context, train_rooms, write_results
 from apclab.inference import infer
 from apclab.models.apc import APC
 from apclab.models.baselines import ContextEncoderModel, GRUWorldModel, gru_hidden_for_budget, n_params
-from apclab.training import MetricsLog, batch_indices, to_tensors
+from apclab.runloop import StepResult, Trainer, batch_indices
+from apclab.runloop import run as run_loop
+from apclab.training import to_tensors
 
 NAME = "baselines"
 CLAIM = ("Not a paper figure: APC's hierarchy (s2 generating the transition function, inferred by prediction "
          "errors) against a monolithic GRU world model and an amortized context encoder of about the same size, "
          "trained on the same walks; next-state accuracy on the continuation of held-out walks, in the training "
          "rooms and in five rooms never seen, as a function of the transitions observed first.")
-
-# A copy of examples/office.rooms: five 5x5 rooms written by hand, none of them in the built-in set.
-OFFICE_ROOMS = """\
-[lobby]
-.....
-.#.#.
-.....
-.#.#.
-.....
-
-[corridor]
-.....
-####.
-.....
-.####
-.....
-
-[meeting]
-.....
-.###.
-.....
-.....
-#...#
-
-[kitchenette]
-##...
-##...
-.....
-...##
-...##
-
-[storage]
-.#...
-.#.#.
-.#.#.
-.#.#.
-...#.
-"""
 
 MODELS = ("apc", "gru", "encoder")
 LABELS = {"apc": "APC (s2 by gradient inference)", "gru": "GRU world model (monolithic)",
@@ -176,32 +143,34 @@ def adapt_k(curve: list[float], ks: tuple[int, ...], full: float, fraction: floa
     return next((k for k, acc in zip(ks, curve, strict=True) if acc >= fraction * full), None)
 
 
+class WorldModelTrainer(Trainer):
+    """A baseline world model on a `Dataset`: Adam at train.lr on the model's own loss, over APC's minibatches
+    (`runloop.batch_indices`), for as many updates as APC gets."""
+
+    kind = "baseline"
+
+    def __init__(self, model: torch.nn.Module, ds: Dataset, cfg: Config):
+        self.model, self.ds, self.cfg = model, ds, cfg
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+        self.updates, self.batch_size = cfg.train.updates, cfg.train.batch_size
+        self.run_state = {"config": to_dict(cfg), "model": type(model).__name__, "tau": ds.tau,
+                          "label_names": ds.label_names}
+
+    def step(self, step: int) -> StepResult:
+        t = self.cfg.train
+        obs, actions = to_tensors(self.ds, batch_indices(t.seed, step, self.ds.n_episodes, t.batch_size))
+        loss = self.model.loss(obs, actions)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return StepResult({"loss": loss.item() / self.ds.tau})
+
+
 def fit(model: torch.nn.Module, ds: Dataset, cfg: Config, run: Path) -> tuple[float, float]:
-    """Adam at train.lr on the loss of `model`, over APC's own minibatches; -> (seconds, final loss per
-    transition). Writes run/metrics.jsonl and the final weights run/model.safetensors."""
-    t = cfg.train
-    opt = torch.optim.Adam(model.parameters(), lr=t.lr)
-    run.mkdir(parents=True, exist_ok=True)
-    log = MetricsLog(run / "metrics.jsonl", tensorboard=False, resume_step=0)
-    t0 = time.perf_counter()
-    loss_sum, n_sum, value = 0.0, 0, float("nan")
-    try:
-        for step in range(t.updates):
-            obs, actions = to_tensors(ds, batch_indices(t.seed, step, ds.n_episodes, t.batch_size))
-            loss = model.loss(obs, actions)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            value = loss.item() / ds.tau
-            loss_sum, n_sum = loss_sum + value, n_sum + 1
-            if (step + 1) % t.log_every == 0 or step + 1 == t.updates:
-                log.log(step + 1, {"episodes": (step + 1) * t.batch_size, "train/loss": loss_sum / n_sum})
-                loss_sum, n_sum = 0.0, 0
-    finally:
-        log.close()
-    seconds = time.perf_counter() - t0
-    save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(run / "model.safetensors"))
-    return seconds, value
+    """Train `model` into the run directory `run` (metrics.jsonl, checkpoints; resumed where it holds one);
+    -> (seconds, final loss per transition)."""
+    result = run_loop(WorldModelTrainer(model, ds, cfg), run, resume=(run / "checkpoints").is_dir())
+    return result.seconds, result.final_loss
 
 
 def no_context_accuracy(train_ds: Dataset, ev: Dataset, shape: tuple[int, int]) -> float:
@@ -226,7 +195,7 @@ def run(ctx: Context) -> dict:
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    office = list(parse_rooms(OFFICE_ROOMS, "experiments/baselines.py:OFFICE_ROOMS").values())
+    office = list(load_rooms(None, builtin="office.rooms").values())
     n, n_act = rooms[0].shape[0] * rooms[0].shape[1], N_ACTIONS  # one-hot positions, four moves
     counts = {"apc": n_params(APC(cfg.model, n, n_act))}  # checked before anything is trained
 
@@ -252,8 +221,8 @@ def run(ctx: Context) -> dict:
         model.eval()
 
     t0 = time.perf_counter()
-    sets = {"seen": collect_rooms(rooms, p.eval_episodes, p.tau, seed=2),
-            "unseen": collect_rooms(office, p.eval_episodes, p.tau, seed=3)}
+    sets = {"seen": collect.rooms(rooms, p.eval_episodes, p.tau, seed=2),
+            "unseen": collect.rooms(office, p.eval_episodes, p.tau, seed=3)}
     gru_predict, enc_predict = _no_grad(gru.predict_after), _no_grad(encoder.predict_after)
     predictors = {"apc": apc_predictor(apc, cfg), "gru": gru_predict, "encoder": enc_predict}
     online = {"apc": apc_online(apc, cfg), "gru": _no_grad(gru.predict_online),

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import matplotlib.pyplot as plt
 import numpy as np
 
+from apclab.agents.actor_critic import A2CAgent, A2CConfig
+from apclab.agents.agent import GoalSeeker
+from apclab.agents.search import distances_to, state_id, world_table
 from apclab.experiments.common import Context, write_results
 from apclab.experiments.hierarchy_common import (
     HierarchyParams,
@@ -24,9 +27,6 @@ from apclab.experiments.hierarchy_common import (
     room_distances,
     start_of,
 )
-from apclab.planning.actor_critic import A2CAgent, A2CConfig
-from apclab.planning.agent import GoalSeeker
-from apclab.planning.search import distances_to, state_id, world_table
 
 NAME = "changing-goals"
 CLAIM = ("Paper Fig. 6 (left): when the goal moves, the APC agent, planning over abstract actions with its "

@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from apclab.data import collect_rooms
+from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -33,7 +33,7 @@ def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, train_ds, _ = train_rooms(ctx, "tau10", rooms, p.tau, p.train_episodes)
-    ev = collect_rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
+    ev = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
     # Scored after `final_steps` more Adam steps on the whole walk: with inference stopped at the last step, s2
     # lies on a band from the prior outwards whose length is the evidence seen, and KMeans cuts bands poorly.
     cfg = replace(ctx.cfg, inference=replace(ctx.cfg.inference, final_steps=p.final_steps))

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from apclab import data
+from apclab import collect
 from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
@@ -88,7 +88,7 @@ def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: i
                 seed: int = 1, obs: str = "position") -> tuple[APC, Dataset, float]:
     """Collect `episodes` walks in `rooms` and train a model on them into `out/runs/<tag>`."""
     cfg = cfg or ctx.cfg
-    ds = data.collect_rooms(rooms, episodes, tau, seed=seed, obs=obs)
+    ds = collect.rooms(rooms, episodes, tau, seed=seed, obs=obs)
     run = ctx.out / "runs" / tag
     run.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{tag}] training on {episodes} walks of tau = {tau} in {', '.join(r.name for r in rooms)}")

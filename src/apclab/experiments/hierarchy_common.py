@@ -7,13 +7,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from apclab.agents.hierarchy import Exploration, Lower, Planner, explore
+from apclab.agents.learn import learn_policy, score_policy, true_subgoals
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import World, load_rooms, load_world
 from apclab.errors import ApclabError
 from apclab.experiments.common import Context, train_rooms
 from apclab.models.abstract import fit_f2
-from apclab.planning.hierarchy import Exploration, Lower, Planner, explore
-from apclab.planning.learn import learn_policy, score_policy, true_subgoals
 
 
 @dataclass(frozen=True)

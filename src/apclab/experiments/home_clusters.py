@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from apclab import collect
 from apclab.experiments.common import Context, write_results
-from apclab.frames import FramesDataset, is_frames_dataset, open_frames
-from apclab.frames_collect import collect_home
-from apclab.vision_eval import evaluate_vision, predict_frames
-from apclab.vision_training import load_batch, train_vision
+from apclab.vision.evaluation import evaluate_vision, predict_frames
+from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
+from apclab.vision.training import load_batch, train_vision
 
 NAME = "home-clusters"
 CLAIM = ("Paper Fig. 4: trained on next-frame prediction alone, the scaled APC model's amortized s2 forms one "
@@ -59,7 +59,7 @@ def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> Fr
             return ds
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{NAME}] collecting {episodes} episodes of tau = {p.tau} in {p.home} ({p.workers} workers)")
-    r = collect_home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
+    r = collect.home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
     ctx.timings[f"collect_{name}_seconds"] = r.seconds
     ctx.timings[f"collect_{name}_frames_per_s"] = r.frames_per_s
     return open_frames(path)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import matplotlib.pyplot as plt
 import numpy as np
 
+from apclab.agents.search import state_id
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import load_rooms, load_world
 from apclab.errors import ApclabError
@@ -28,7 +29,6 @@ from apclab.experiments.hierarchy_common import (
     place_of,
     room_distances,
 )
-from apclab.planning.search import state_id
 
 NAME = "new-world"
 CLAIM = ("Paper Sec. VIII / Fig. 10: when rooms are composed into a new world, only the transitions at the "

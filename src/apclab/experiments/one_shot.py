@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import matplotlib.pyplot as plt
 import numpy as np
 
+from apclab import collect
 from apclab.analysis import pca_2d
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import bayes_ceiling, infer_dataset
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -36,8 +36,8 @@ def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, _, _ = train_rooms(ctx, "tau5", rooms, p.tau, p.train_episodes)
-    background = collect_rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
-    shots = collect_rooms(rooms, p.one_shot_trials, p.tau, seed=3)
+    background = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
+    shots = collect.rooms(rooms, p.one_shot_trials, p.tau, seed=3)
     bg = infer_dataset(model, background, ctx.cfg)
     centroids = np.stack([bg[background.labels == i].mean(0) for i in range(len(rooms))])
     s2 = infer_dataset(model, shots, ctx.cfg)  # each episode inferred on its own (batching changes nothing)

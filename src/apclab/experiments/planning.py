@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import matplotlib.pyplot as plt
 import numpy as np
 
+from apclab.agents.search import graph_search, state_id, tree_search_cost, world_table
 from apclab.experiments.common import Context, write_results
 from apclab.experiments.hierarchy_common import (
     HierarchyParams,
@@ -25,7 +26,6 @@ from apclab.experiments.hierarchy_common import (
     place_of,
     room_distances,
 )
-from apclab.planning.search import graph_search, state_id, tree_search_cost, world_table
 
 NAME = "planning"
 CLAIM = ("Paper Fig. 6 (right): with abstract actions, APC plans over a few room-to-room steps, so its planning "

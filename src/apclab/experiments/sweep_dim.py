@@ -13,7 +13,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from apclab.data import Dataset, collect_rooms
+from apclab import collect
+from apclab.data import Dataset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -53,7 +54,7 @@ def state_action_dependence(model: APC, ds: Dataset, s2: np.ndarray, seed: int =
 def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    ev = collect_rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    ev = collect.rooms(rooms, p.eval_episodes, p.tau, seed=2)
     rows = []
     for d in [int(x) for x in p.dims.split(",")]:
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, d=d),

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import matplotlib.pyplot as plt
 
-from apclab.data import collect_rooms
+from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -39,7 +39,7 @@ def run(ctx: Context) -> dict:
         cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=max(1, p.train_transitions // tau)))
         model, train_ds, seconds = train_rooms(ctx, f"tau{tau}", rooms, tau, max(50, p.data_transitions // tau),
                                                cfg=cfg)
-        ev = collect_rooms(rooms, p.eval_episodes, tau, seed=2)
+        ev = collect.rooms(rooms, p.eval_episodes, tau, seed=2)
         m = evaluate(model, cfg, train_ds, ev)
         rows.append({"tau": tau, **{k: m[k] for k in ("room_accuracy", "bayes_room_accuracy", "room_accuracy_ratio",
                                                      "next_state_accuracy", "future_next_state_accuracy", "ari")},

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 import matplotlib.pyplot as plt
 import numpy as np
 
-from apclab.data import collect_rooms
+from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -33,7 +33,7 @@ def params_for(preset: str) -> Params:
 def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    ev = collect_rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    ev = collect.rooms(rooms, p.eval_episodes, p.tau, seed=2)
     metrics: dict = {}
     for variant in ("basis", "rnn"):
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, variant=variant))

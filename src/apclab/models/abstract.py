@@ -32,10 +32,6 @@ N_SUBGOALS = len(EXITS) + N_GOALS  # 8, as in the paper
 UNREACHABLE = 10**6
 
 
-def subgoal_names() -> list[str]:
-    return list(EXITS) + [f"goal-{k}" for k in range(N_GOALS)]
-
-
 def door_cells(shape: tuple[int, int]) -> np.ndarray:
     """(4, 2) the door cell of each edge (up, down, left, right): the middle cell, where worlds join rooms."""
     h, w = shape

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from apclab.data import collect_rooms
+from apclab import collect
 from apclab.envs.gridworld import MOVES
 from apclab.envs.layouts import HALLWAYS, _connected, load_rooms, select_rooms
 from apclab.evaluation import infer_dataset
@@ -90,7 +90,7 @@ def run(ctx: Context) -> dict:
     prm = ctx.params
     rooms = select_rooms(load_rooms(), HALLWAYS, "<builtin>")
     model, _, _ = train_rooms(ctx, "hallways", rooms, prm.tau, prm.train_episodes)
-    ev = collect_rooms(rooms, prm.per_room * 2, prm.tau, seed=2)
+    ev = collect.rooms(rooms, prm.per_room * 2, prm.tau, seed=2)
     s2 = infer_dataset(model, ev, ctx.cfg)
     centres = np.stack([s2[ev.labels == i].mean(0) for i in range(2)])
     alphas = np.linspace(prm.low, prm.high, prm.points)

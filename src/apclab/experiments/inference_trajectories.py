@@ -12,9 +12,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from sklearn.manifold import TSNE
 
-from apclab import plots  # noqa: F401  (selects the Agg backend)
+from apclab import (
+    collect,
+    plots,  # noqa: F401  (selects the Agg backend)
+)
 from apclab.analysis import knn_accuracy, pca_2d
-from apclab.data import collect_rooms
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import bayes_ceiling, infer_dataset
 from apclab.experiments.common import Context, train_rooms, write_results
@@ -43,7 +45,7 @@ def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, train_ds, _ = train_rooms(ctx, "tau15", rooms, p.tau, p.train_episodes)
-    ev = collect_rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    ev = collect.rooms(rooms, p.eval_episodes, p.tau, seed=2)
     ref = train_ds.subset(np.arange(min(p.reference_episodes, train_ds.n_episodes)))
     paths = infer_dataset(model, ev, ctx.cfg, trajectory=True)  # (N, T+1, d)
     ref_paths = infer_dataset(model, ref, ctx.cfg, trajectory=True)

@@ -15,9 +15,9 @@ import torch
 from apclab.analysis import cluster_scores, knn_accuracy
 from apclab.config import Config
 from apclab.errors import ApclabError
-from apclab.frames import FramesDataset
-from apclab.models.vision import VisionAPC
-from apclab.vision_training import frame_sse, load_batch
+from apclab.vision.frames import FramesDataset
+from apclab.vision.model import VisionAPC
+from apclab.vision.training import frame_sse, load_batch
 
 CHUNK = 32  # episodes evaluated at once: bounds memory
 

@@ -20,9 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +28,7 @@ import numpy as np
 
 import apclab
 from apclab.errors import ApclabError
+from apclab.fileio import AtomicDir, sha256_file
 
 FORMAT = "apclab-frames"
 VERSION = 1
@@ -55,14 +53,6 @@ def is_frames_dataset(path: str | Path) -> bool:
 
 def chunk_name(c: int, array: str) -> str:
     return f"chunk-{c:05d}.{array}.npy"
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -163,7 +153,7 @@ def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
             if mm.shape != want or mm.dtype != np.dtype(dtype):
                 raise FramesError(f"{f}: {mm.dtype} {mm.shape}, expected {dtype} {want}")
             del mm
-            if verify and file_sha256(f) != c["sha256"][a]:
+            if verify and sha256_file(f) != c["sha256"][a]:
                 raise FramesError(f"{f}: sha256 differs from {META} (the file was changed or damaged)")
     return ds
 
@@ -174,33 +164,25 @@ def frames_hash(path: str | Path) -> str:
 
 
 class FramesWriter:
-    """Writes chunks into a temporary directory beside `out`; `commit(meta)` renames it into place."""
+    """Writes chunks into a temporary directory beside `out` (`.tmp`); `commit(meta)` renames it into place."""
 
     def __init__(self, out: str | Path):
         self.out = Path(out)
         if self.out.exists() and not is_frames_dataset(self.out):
             kind = "directory" if self.out.is_dir() else "file"
-            raise ApclabError(f"--out {self.out}: exists and is a {kind} that is not a frames dataset; "
+            raise ApclabError(f"out {self.out}: exists and is a {kind} that is not a frames dataset; "
                               f"choose a new path")
         if not self.out.parent.is_dir():
-            raise ApclabError(f"--out {self.out}: directory {self.out.parent} does not exist")
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent))
+            raise ApclabError(f"out {self.out}: directory {self.out.parent} does not exist")
+        self._dir = AtomicDir(self.out, suffix=".tmp")
+        self.tmp = self._dir.path
 
     def commit(self, meta: dict) -> None:
         (self.tmp / META).write_text(json.dumps(meta, indent=1))
-        for f in self.tmp.iterdir():
-            with open(f, "rb") as fh:
-                os.fsync(fh.fileno())
-        if self.out.exists():  # replace an older frames dataset: move it aside first, then drop it
-            old = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".old", dir=self.out.parent))
-            os.rename(self.out, old / "d")
-            os.rename(self.tmp, self.out)
-            shutil.rmtree(old)
-        else:
-            os.rename(self.tmp, self.out)
+        self._dir.commit()
 
     def abort(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        self._dir.abort()
 
 
 def write_chunk(folder: Path, c: int, arrays: dict[str, np.ndarray]) -> dict[str, str]:
@@ -209,7 +191,7 @@ def write_chunk(folder: Path, c: int, arrays: dict[str, np.ndarray]) -> dict[str
     for a, (dtype, _) in ARRAYS.items():
         f = folder / chunk_name(c, a)
         np.save(f, np.ascontiguousarray(arrays[a], dtype=dtype))
-        hashes[a] = file_sha256(f)
+        hashes[a] = sha256_file(f)
     return hashes
 
 

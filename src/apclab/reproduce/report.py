@@ -17,13 +17,11 @@ import math
 import re
 from importlib import import_module
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from apclab.data import atomic_write
-from apclab.experiments import EXPERIMENTS
-
-if TYPE_CHECKING:
-    from apclab.reproduce import Outcome, Reproduction
+from apclab.experiments import EXPERIMENTS, module_name
+from apclab.fileio import atomic_write_text
+from apclab.reproduce.records import Outcome, Reproduction, command
 
 TITLE = ("apclab: reproduction of Rao et al., <i>Learning Hierarchical Abstractions of Complex Dynamics using "
          "Active Predictive Coding</i>")
@@ -57,7 +55,7 @@ def write_report(result: Reproduction) -> Path:
     """Write `result.out/index.html` (atomically) and return its path."""
     path = result.out / "index.html"
     text = render(result)
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    atomic_write_text(path, text)
     return path
 
 
@@ -80,7 +78,7 @@ def _header(r: Reproduction) -> str:
     interrupted = ' <span class="status status-failed">interrupted</span>' if r.interrupted else ""
     rows = []
     for o in r.outcomes:
-        what = EXPERIMENTS[o.name][1]
+        what = EXPERIMENTS[o.name]
         rows.append(f'<tr><td><a href="#{_anchor(o.name)}">{_e(o.name)}</a></td><td>{_e(what)}</td>'
                     f"<td>{_status(o.status)}</td><td class=\"num\">{_seconds(o.seconds)}</td></tr>")
     total = sum(o.seconds or 0.0 for o in r.outcomes if o.status in ("ok", "skipped", "failed"))
@@ -114,10 +112,8 @@ def _machine(m: dict | None) -> str:
 
 
 def _section(r: Reproduction, o: Outcome) -> str:
-    from apclab.reproduce import command
-
     d = r.out / o.name
-    what = EXPERIMENTS[o.name][1]
+    what = EXPERIMENTS[o.name]
     claim = _claim(o.name)
     head = (f'<section id="{_anchor(o.name)}" class="experiment" data-experiment="{_e(o.name)}" '
             f'data-status="{_e(o.status)}">\n<h2>{_e(o.name)} {_status(o.status)}</h2>\n'
@@ -161,7 +157,7 @@ def _section(r: Reproduction, o: Outcome) -> str:
 
 def _claim(name: str) -> str:
     try:
-        return import_module(f"apclab.experiments.{EXPERIMENTS[name][0]}").CLAIM
+        return import_module(module_name(name)).CLAIM
     except Exception as e:  # noqa: BLE001 - a module that does not import still gets its section
         return f"(the claim could not be read: {type(e).__name__}: {e})"
 

@@ -4,7 +4,6 @@ dataset. cli.py dispatches here; like it, this module parses and prints and leav
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,16 +12,23 @@ from apclab.errors import ApclabError
 
 
 def collect_home_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -> int:
-    from apclab.frames_collect import collect_home
+    from apclab import collect
+    from apclab.vision.frames import is_frames_dataset
 
     for flag, given in (("--rooms", args.rooms), ("--room", args.room), ("--world", args.world),
                         ("--gym-env", args.gym_env)):
         if given:
             raise ApclabError(f"collect: --home and {flag} are different sources; give one")
+    out = Path(args.out)
+    if out.exists() and not is_frames_dataset(out):
+        kind = "directory" if out.is_dir() else "file"
+        raise ApclabError(f"--out {out}: exists and is a {kind} that is not a frames dataset; choose a new path")
+    if not out.parent.is_dir():
+        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
     progress = bar("episodes")
     try:
         home = None if args.home == "builtin" else args.home
-        r = collect_home(home, args.episodes, args.length, args.out, seed=args.seed, workers=args.workers,
+        r = collect.home(home, args.episodes, args.length, out, seed=args.seed, workers=args.workers,
                          progress=progress)
     finally:
         if hasattr(progress, "close"):
@@ -33,22 +39,13 @@ def collect_home_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -
     return 0
 
 
-def _check_nproc(args: argparse.Namespace) -> None:
+def train_frames_cmd(args: argparse.Namespace, cfg, out: Path, bar: Callable[..., Callable]) -> int:
+    from apclab.vision.frames import frames_hash, open_frames
+    from apclab.vision.training import train_vision
+
     if getattr(args, "nproc", None) not in (None, 1):
         raise ApclabError(f"--nproc {args.nproc}: the image model trains in one process; leave --nproc out")
-
-
-def train_frames_cmd(args: argparse.Namespace, cfg, bar: Callable[..., Callable]) -> int:
-    from apclab.frames import frames_hash, open_frames
-    from apclab.vision_training import train_vision
-
-    _check_nproc(args)
     ds = open_frames(args.data)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ApclabError(f"--out {out}: exists and is not a directory")
-    if not out.parent.is_dir():
-        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
     b = cfg.vision.batch_size
     progress = bar("episodes", scale=b)
     try:
@@ -63,25 +60,18 @@ def train_frames_cmd(args: argparse.Namespace, cfg, bar: Callable[..., Callable]
     return 0
 
 
-def evaluate_frames_cmd(args: argparse.Namespace) -> int:
-    from apclab.frames import frames_hash, open_frames
-    from apclab.vision_eval import evaluate_vision
-    from apclab.vision_training import load_vision_run
+def evaluate_frames(args: argparse.Namespace) -> dict:
+    """The metrics of `apclab evaluate` for a run of the image model."""
+    from apclab.runloop import training_dataset
+    from apclab.vision.evaluation import evaluate_vision
+    from apclab.vision.frames import frames_hash, is_frames_dataset, open_frames
+    from apclab.vision.training import load_vision_run
 
     device = getattr(args, "device", "cpu") or "cpu"
     model, cfg, state = load_vision_run(args.run, device)
     ds = open_frames(args.data)
-    train_path = Path(state.get("dataset_path", ""))
-    if not (train_path / "dataset.json").is_file():
-        raise ApclabError(f"{args.run}: its training dataset {train_path} is gone; room_accuracy needs it")
-    if state.get("dataset_hash") and frames_hash(train_path) != state["dataset_hash"]:
-        raise ApclabError(f"{args.run}: its training dataset {train_path} has changed since training")
+    train_path = training_dataset(args.run, state, is_frames_dataset, frames_hash)
     t0 = time.perf_counter()
     metrics = evaluate_vision(model, cfg, open_frames(train_path), ds, device=device)
     metrics["seconds"] = time.perf_counter() - t0
-    if args.json:
-        print(json.dumps(metrics))
-    else:
-        for k, v in metrics.items():
-            print(f"{k:36s} {v:.4f}" if isinstance(v, float) else f"{k:36s} {v}")
-    return 0
+    return metrics

@@ -10,13 +10,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from apclab.agents.hierarchy import Lower
+from apclab.agents.search import distances_to, world_table
 from apclab.config import InferenceConfig
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import Room
 from apclab.models.abstract import EXITS, N_GOALS, SubgoalPolicy, door_cells, fit_policy, policy_targets
 from apclab.models.apc import APC
-from apclab.planning.hierarchy import Lower
-from apclab.planning.search import distances_to, world_table
 
 
 def learn_policy(model: APC, inference: InferenceConfig, rooms: list[Room], walks_per_room: int, walk: int,

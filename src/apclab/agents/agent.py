@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from apclab.agents.hierarchy import Planner
 from apclab.envs.gridworld import MOVES, Layout
-from apclab.planning.hierarchy import Planner
 
 
 @dataclass

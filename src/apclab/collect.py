@@ -1,0 +1,348 @@
+"""Random-trajectory collection from every source apclab knows, with one worker pool.
+
+Sources: rooms (`rooms`), worlds of rooms (`world`), Gymnasium envs (`gym`) into a `Dataset` (data.py), and the
+egocentric 3D home (`home`) into a frames dataset on disk (vision/frames.py).
+
+Every dataset is the same whatever the number of workers. Each collector can make any contiguous part of its
+dataset on its own, and a part equals the same episodes of the whole:
+- rooms and worlds: every part makes the whole dataset's draws from the seed (labels, start cells, actions: a
+  few integers per step, cheap) and simulates only its own walks, so the one-worker dataset of a seed is the
+  one it always was;
+- Gymnasium envs: an episode that ends too early is redrawn from a stream of its own (`[seed, episode,
+  attempt]`), so no episode's draws depend on another's retries;
+- the home: episode `i` is a pure function of (seed, i) (its start room is `i % n_rooms`, its reset seed and
+  actions come from `default_rng([seed, i])`), written in chunks that any worker can make.
+Workers are `spawn`ed processes (no fork of a parent that may hold threads or a GL context), in one pool
+(`in_workers`). Errors name the argument (`episodes`); the CLI maps arguments to its flags.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import multiprocessing
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import apclab
+from apclab.data import Dataset
+from apclab.envs.gridworld import Layout, obs_spec, observe, random_walks
+from apclab.envs.layouts import Room, World, rooms_to_text
+from apclab.errors import ApclabError
+
+Progress = Callable[[int, int, dict | None], None]
+MAX_RETRIES = 20  # gym: episode attempts per wanted episode before giving up on an env that ends too early
+
+
+# --- arguments and parts ----------------------------------------------------------------------------------------
+
+
+def check_counts(episodes: int, length: int, workers: int = 1) -> None:
+    """The counts every collector takes, checked by argument name."""
+    for name, value in (("episodes", episodes), ("length", length), ("workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ApclabError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+def part_slice(part: tuple[int, int] | None, episodes: int) -> slice:
+    """The episodes a..b-1 of a dataset of `episodes` (all of them for None)."""
+    if part is None:
+        return slice(0, episodes)
+    a, b = part
+    if not 0 <= a < b <= episodes:
+        raise ApclabError(f"part {part}: must be (a, b) with 0 <= a < b <= {episodes} episodes")
+    return slice(a, b)
+
+
+def split(episodes: int, parts: int) -> list[tuple[int, int]]:
+    """`parts` contiguous (start, stop) ranges covering 0..episodes, sizes differing by at most one."""
+    edges = np.linspace(0, episodes, min(parts, episodes) + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def concat(parts: list[Dataset]) -> Dataset:
+    """The episodes of `parts`, in order, as one dataset (their label names and meta agree)."""
+    first = parts[0]
+
+    def cat(get: Callable[[Dataset], np.ndarray | None]) -> np.ndarray | None:
+        arrays = [get(p) for p in parts]
+        return None if arrays[0] is None else np.concatenate(arrays)
+
+    return Dataset(cat(lambda p: p.obs), cat(lambda p: p.actions), cat(lambda p: p.labels), first.label_names,
+                   first.meta, cat(lambda p: p.future_obs), cat(lambda p: p.future_actions),
+                   {k: cat(lambda p, k=k: p.extra[k]) for k in first.extra})
+
+
+# --- the worker pool --------------------------------------------------------------------------------------------
+
+
+def in_workers(calls: list[Callable[[], Any]], workers: int) -> Iterator[tuple[int, Any]]:
+    """Run zero-argument calls (partials of module-level functions, picklable) in `workers` spawned processes;
+    yield (index, result) as each finishes. The first error is raised here, as it would be in one process, once
+    the pending calls are cancelled."""
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(calls)), mp_context=ctx) as pool:
+        pending = {pool.submit(c): i for i, c in enumerate(calls)}
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_EXCEPTION)
+                for f in finished:
+                    yield pending.pop(f), f.result()
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
+def in_parts(fn: Callable[..., Dataset], kwargs: dict[str, Any], episodes: int, workers: int = 1,
+             parts: int | None = None, progress: Progress | None = None) -> Dataset:
+    """`fn(episodes=episodes, **kwargs)` made by `workers` processes, each `fn(..., part=(a, b))` for its parts.
+    `parts` (default: one per worker) only sets how often `progress(done, total, None)` is called; the output
+    does not depend on it. With one worker, `fn` runs in this process and gets `progress` itself, if it takes one.
+    """
+    check_counts(episodes, 1, workers)
+    if workers == 1:
+        takes_progress = "progress" in inspect.signature(fn).parameters
+        return fn(episodes=episodes, **kwargs, **({"progress": progress} if takes_progress else {}))
+    ranges = split(episodes, parts or workers)
+    results: dict[int, Dataset] = {}
+    done = 0
+    calls = [functools.partial(fn, episodes=episodes, part=r, **kwargs) for r in ranges]
+    for i, ds in in_workers(calls, workers):
+        results[i] = ds
+        done += ranges[i][1] - ranges[i][0]
+        if progress is not None:
+            progress(done, episodes, None)
+    return concat([results[i] for i in range(len(ranges))])
+
+
+# --- rooms and worlds -------------------------------------------------------------------------------------------
+
+
+def _balanced_labels(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    return rng.permutation(np.arange(n) % k)
+
+
+def _walks(layout: Layout, rng: np.random.Generator, slot: np.ndarray, length: int, obs: str, patch: int,
+           cut: slice = slice(None)):
+    """The walks `cut` of a dataset: the draws of all of them are made (cheap), only those in `cut` are walked,
+    so a part of a dataset equals the same episodes of the whole."""
+    pos = layout.random_starts(rng, slot)
+    actions = rng.integers(0, 4, size=(len(slot), 2 * length))  # the walk and its continuation
+    slot, pos, actions = slot[cut], pos[cut], actions[cut]
+    slots, positions = random_walks(layout, slot, pos, actions)
+    o = np.stack([observe(layout, slots[:, t], positions[:, t], obs, patch) for t in range(2 * length + 1)], 1)
+    return o, actions, slots, positions
+
+
+def _grid_dataset(layout: Layout, o, actions, slots, positions, labels, names: list[str], length: int,
+                  meta: dict) -> Dataset:
+    return Dataset(o[:, : length + 1], actions[:, :length], labels.astype(np.int64), names, meta,
+                   o[:, length + 1 :], actions[:, length:],
+                   {"positions": positions[:, : length + 1], "slots": slots[:, : length + 1]})
+
+
+def _grid_meta(generator: str, layout: Layout, obs: str, patch: int, seed: int, **extra: str) -> dict:
+    return {"generator": generator, **extra, "obs_mode": obs, "patch": patch, "seed": seed, "n_actions": 4,
+            "obs_spec": obs_spec(obs, layout.room_shape, patch), "apclab_version": apclab.__version__}
+
+
+def rooms(rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3,
+          part: tuple[int, int] | None = None) -> Dataset:
+    """`episodes` random walks of `length` steps, an equal share in each room (labels = room index).
+    With `part=(a, b)`, only episodes a..b-1 of that dataset."""
+    check_counts(episodes, length)
+    cut = part_slice(part, episodes)
+    layout = Layout.from_rooms(rooms)
+    rng = np.random.default_rng(seed)
+    labels = _balanced_labels(rng, episodes, len(rooms))
+    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch, cut)
+    meta = _grid_meta("rooms", layout, obs, patch, seed, rooms=rooms_to_text({r.name: r for r in rooms}))
+    return _grid_dataset(layout, o, actions, slots, positions, labels[cut], [r.name for r in rooms], length, meta)
+
+
+def world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3,
+          part: tuple[int, int] | None = None) -> Dataset:
+    """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room.
+    With `part=(a, b)`, only episodes a..b-1 of that dataset."""
+    check_counts(episodes, length)
+    cut = part_slice(part, episodes)
+    layout = Layout.from_world(world)
+    rng = np.random.default_rng(seed)
+    slot0 = _balanced_labels(rng, episodes, layout.n_slots)
+    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch, cut)
+    meta = _grid_meta("world", layout, obs, patch, seed, rooms=rooms_to_text(world.rooms), world=world.to_text())
+    return _grid_dataset(layout, o, actions, slots, positions, layout.slot_room[slot0[cut]],
+                         list(layout.room_names), length, meta)
+
+
+# --- Gymnasium envs ---------------------------------------------------------------------------------------------
+
+
+def gym(env_ids: list[str], episodes: int, length: int, seed: int = 0, progress: Progress | None = None,
+        part: tuple[int, int] | None = None) -> Dataset:
+    """Random-policy episodes of `length` steps (plus a continuation of `length`), an equal share per env id
+    (envs/gym_adapter.py makes and checks them). An episode that terminates or truncates before 2 * length steps
+    is dropped and a new one drawn from a stream of its own, `default_rng([seed, episode, attempt])`."""
+    from apclab.envs.gym_adapter import check_envs, make
+
+    check_counts(episodes, length)
+    cut = part_slice(part, episodes)
+    envs = [make(e) for e in env_ids]
+    obs_size, n_actions = check_envs(env_ids, envs)
+    rng = np.random.default_rng(seed)
+    # The whole dataset's first draws (cheap), then this part's: the draws of episode i do not depend on the part.
+    labels = rng.permutation(np.arange(episodes) % len(env_ids))[cut]
+    actions = rng.integers(0, n_actions, size=(episodes, 2 * length))[cut]
+    reset_seeds = rng.integers(2**31, size=episodes)[cut]
+    n = len(labels)
+    obs = np.zeros((n, 2 * length + 1, obs_size), dtype=np.float32)
+    for i in range(n):  # external envs step one at a time; this is collection, not a training hot path
+        env = envs[labels[i]]
+        reset_seed = int(reset_seeds[i])
+        for attempt in range(MAX_RETRIES):
+            o, _ = env.reset(seed=reset_seed)
+            frames = [np.asarray(o, dtype=np.float32).reshape(-1)]
+            for t in range(2 * length):
+                o, _, term, trunc, _ = env.step(int(actions[i, t]))
+                frames.append(np.asarray(o, dtype=np.float32).reshape(-1))
+                if (term or trunc) and t < 2 * length - 1:
+                    break
+            if len(frames) == 2 * length + 1:
+                obs[i] = np.stack(frames)
+                break
+            retry = np.random.default_rng([seed, cut.start + i, attempt + 1])
+            actions[i] = retry.integers(0, n_actions, size=2 * length)
+            reset_seed = int(retry.integers(2**31))
+            if attempt == MAX_RETRIES - 1:
+                raise ApclabError(f"gym env {env_ids[labels[i]]}: episodes end before {2 * length} steps "
+                                  f"{MAX_RETRIES} times in a row; use a shorter length")
+        if progress is not None:
+            progress(i + 1, n, None)
+    box = envs[0].observation_space
+    kind = "integer" if np.issubdtype(box.dtype, np.integer) else "real"
+    meta = {"generator": "gym", "env_ids": list(env_ids), "seed": seed, "n_actions": n_actions,
+            "obs_spec": [{"name": "obs", "kind": kind, "size": obs.shape[2]}], "apclab_version": apclab.__version__}
+    for env in envs:
+        env.close()
+    return Dataset(obs[:, : length + 1], actions[:, :length], labels.astype(np.int64), list(env_ids), meta,
+                   obs[:, length + 1 :], actions[:, length:])
+
+
+# --- the egocentric home ----------------------------------------------------------------------------------------
+
+_ENV = None  # one home env (one headless OpenGL context) per worker process, made once
+
+
+@dataclass(frozen=True)
+class HomeJob:
+    """What a worker needs to make any chunk of a home dataset (picklable: the home as its text)."""
+
+    home_text: str
+    home_source: str
+    home_fmt: str
+    episodes: int
+    tau: int
+    seed: int
+    size: int
+    chunk_size: int
+    folder: str
+
+
+def home_episode(env, i: int, n_rooms: int, tau: int, seed: int) -> dict[str, np.ndarray]:
+    """Episode i: reset in room i % n_rooms, then tau random actions. Arrays as in frames.ARRAYS, without n."""
+    from apclab.envs.egocentric import ACTION_NAMES
+
+    rng = np.random.default_rng([seed, i])
+    obs, info = env.reset(seed=int(rng.integers(2**31)), options={"room": i % n_rooms})
+    actions = rng.integers(0, len(ACTION_NAMES), size=tau)
+    rgb, depth, rooms_, pose = [obs["rgb"]], [obs["depth"]], [info["room"]], [(*info["pos"], info["dir"])]
+    for a in actions:
+        obs, _, _, _, info = env.step(int(a))
+        rgb.append(obs["rgb"])
+        depth.append(obs["depth"])
+        rooms_.append(info["room"])
+        pose.append((*info["pos"], info["dir"]))
+    mm = np.rint(np.clip(np.stack(depth)[..., 0], 0.0, 65.535) * 1000.0).astype(np.uint16)  # millimetres
+    return {"rgb": np.stack(rgb), "depth": mm, "actions": actions.astype(np.int64),
+            "rooms": np.array(rooms_, dtype=np.int64), "pose": np.array(pose, dtype=np.float32)}
+
+
+def home_chunk(job: HomeJob, c: int) -> tuple[int, dict[str, str]]:
+    """Collect and save chunk c; returns (episodes in it, sha256 of its files)."""
+    global _ENV
+    from apclab.envs.egocentric import make_home_env
+    from apclab.envs.homes import parse_home
+    from apclab.vision.frames import write_chunk
+
+    home = parse_home(job.home_text, job.home_source, job.home_fmt)
+    if _ENV is None:
+        _ENV = make_home_env(home, size=job.size, max_episode_steps=job.tau + 1)
+    lo, hi = c * job.chunk_size, min((c + 1) * job.chunk_size, job.episodes)
+    eps = [home_episode(_ENV, i, len(home.rooms), job.tau, job.seed) for i in range(lo, hi)]
+    arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+    return hi - lo, write_chunk(Path(job.folder), c, arrays)
+
+
+@dataclass
+class HomeResult:
+    path: Path
+    episodes: int
+    frames: int
+    seconds: float
+    label_names: list[str]
+    nbytes: int
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / max(self.seconds, 1e-9)
+
+
+def home(home, episodes: int, tau: int, out: str | Path, seed: int = 0, workers: int = 1, chunk_size: int = 64,
+         size: int = 64, progress: Progress | None = None) -> HomeResult:
+    """Collect `episodes` random walks of `tau` steps in `home` (a `Home`, a home file, or None for the built-in
+    one) into the frames dataset `out`, with `workers` processes; `out` appears whole or not at all."""
+    from apclab.envs.egocentric import ACTION_NAMES
+    from apclab.envs.homes import Home, load_home
+    from apclab.vision.frames import FramesWriter, base_meta
+
+    check_counts(episodes, tau, workers)
+    if chunk_size < 1:
+        raise ApclabError(f"chunk_size: must be >= 1, got {chunk_size}")
+    if not isinstance(home, Home):
+        home = load_home(home)
+    fmt = "json" if home.source.lower().endswith(".json") else "toml"
+    writer = FramesWriter(out)
+    job = HomeJob(home.text, home.source, fmt, episodes, tau, seed, size, chunk_size, str(writer.tmp))
+    n_chunks = -(-episodes // chunk_size)
+    hashes: dict[int, dict[str, str]] = {}
+    counts: dict[int, int] = {}
+    t0 = time.perf_counter()
+    done = 0
+    try:
+        if workers == 1:
+            results = ((c, home_chunk(job, c)) for c in range(n_chunks))
+        else:  # each worker starts clean and makes its own OpenGL context
+            results = in_workers([functools.partial(home_chunk, job, c) for c in range(n_chunks)], workers)
+        for c, (n, h) in results:
+            hashes[c], counts[c] = h, n
+            done += n
+            if progress is not None:
+                progress(done, episodes, None)
+        seconds = time.perf_counter() - t0
+        chunks = [{"index": c, "episodes": counts[c], "sha256": hashes[c]} for c in range(n_chunks)]
+        meta = base_meta(episodes, tau, size, chunk_size, home.room_names, n_actions=len(ACTION_NAMES),
+                         action_names=list(ACTION_NAMES), generator="home", home=home.text, home_file=home.source,
+                         seed=seed, chunks=chunks)
+        writer.commit(meta)
+    except BaseException:
+        writer.abort()
+        raise
+    frames = episodes * (tau + 1)
+    return HomeResult(Path(out), episodes, frames, seconds, home.room_names,
+                      sum(f.stat().st_size for f in Path(out).iterdir()))

@@ -1,0 +1,23 @@
+"""`apclab reproduce`: every experiment into `OUT/<name>/`, then the report `OUT/index.html`.
+
+Three modules, imported in this order and never back: `records` (outcomes, stamps, the key that makes results
+current, the machine), `report` (the HTML page of a `Reproduction`), `runner` (running the experiments).
+"""
+
+from apclab.reproduce.records import (
+    RUN_RECORD,
+    STAMP,
+    Outcome,
+    Reproduction,
+    check_out,
+    code_version,
+    command,
+    experiment_key,
+    is_current,
+    machine,
+    select,
+)
+from apclab.reproduce.runner import reproduce
+
+__all__ = ["RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_out", "code_version", "command",
+           "experiment_key", "is_current", "machine", "reproduce", "select"]

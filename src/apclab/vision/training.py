@@ -1,0 +1,128 @@
+"""Training the scaled APC image model (models/vision.py) on a frames dataset, single-step next-frame prediction.
+
+Each update reads a minibatch of episodes from disk (frames.py streams them), infers s2 with the amortized
+encoder from the episode's 24x24 frames, and descends
+
+    L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2
+
+(squared errors summed over each frame's pixels, averaged over frames and episodes: the first term is eq. 3 in
+pixel space, through the decoder; the prior is eq. 1's, which keeps s2 near 0, where prediction-error
+inference starts; with a per-pixel mean instead it would outweigh the errors and crush s2 to 0). Everything is
+trained together by backpropagation: encoder, decoder, the s2 encoder, H and the RNN. The minibatch of update k
+is drawn by `default_rng([seed, k])`, so a resumed run reads what the uninterrupted one would have read.
+`VisionTrainer.step` is one update; the run loop (runloop.py) does the rest, as for grid APC.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from apclab.config import Config, to_dict
+from apclab.errors import ApclabError
+from apclab.runloop import RunResult, StepResult, Trainer, batch_indices, load_model, run, run_kind
+from apclab.vision.frames import FramesDataset
+from apclab.vision.model import VisionAPC, frames_to_input
+
+KIND = "frames"  # run.json's dataset kind: `apclab evaluate` dispatches on it
+
+
+def device_of(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ApclabError("--device cuda: no CUDA device is available to this torch build")
+    if name not in ("cpu", "cuda"):
+        raise ApclabError(f"--device: expected cpu or cuda, got {name!r}")
+    return torch.device(name)
+
+
+def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.device):
+    """Episodes idx from disk: x (B, T+1, 4, S, S) float in [0, 1], actions (B, T) int64, rooms (B, T+1)."""
+    b = ds.read(idx)
+    x = frames_to_input(torch.from_numpy(b["rgb"]), torch.from_numpy(b["depth"].astype(np.int32)),
+                        cfg.vision.depth_max)
+    return x.to(device), torch.from_numpy(b["actions"]).to(device), b["rooms"]
+
+
+def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T)."""
+    s2 = model.infer_s2(x)  # (B, d), amortized
+    pred = model.predict_frames(s2, x, a)  # (B, T, 4, S, S)
+    out = {"pred": frame_sse(pred, x[:, 1:]).mean(), "prior": cfg.inference.lam * (s2**2).sum(-1).mean()}
+    out["loss"] = out["pred"] + out["prior"]
+    return out
+
+
+def frame_sse(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """||x_hat - x||^2 of each frame, summed over its 4 x S x S values as eq. 1 and 3 sum over the state:
+    (..., 4, S, S) -> (...). Summed, not averaged, so that eq. 1's lam ||s2||^2 keeps the paper's weight."""
+    return ((pred - true) ** 2).sum((-3, -2, -1))
+
+
+def updates_for(cfg: Config, n_episodes: int) -> int:
+    """Updates of a run: epochs x episodes / batch size, rounded up (a derived value, never a field)."""
+    return max(1, math.ceil(cfg.vision.epochs * n_episodes / cfg.vision.batch_size))
+
+
+def build(cfg: Config, size: int, n_actions: int, device: torch.device):
+    torch.manual_seed(cfg.train.seed)
+    model = VisionAPC(cfg, size, n_actions).to(device)
+    return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+
+
+class VisionTrainer(Trainer):
+    """The image model on a `FramesDataset`: each update reads `vision.batch_size` episodes from disk and
+    descends the learning loss (`losses`)."""
+
+    kind = KIND
+
+    def __init__(self, ds: FramesDataset, cfg: Config, data_hash: str = "", data_path: str = "",
+                 device: torch.device | None = None):
+        self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
+        self.device = device or torch.device("cpu")
+        self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
+        self.updates, self.batch_size = updates_for(cfg, ds.n_episodes), cfg.vision.batch_size
+        self.run_state = {"config": to_dict(cfg), "dataset_hash": data_hash, "dataset_path": data_path,
+                          "size": ds.size, "n_actions": ds.n_actions, "tau": ds.tau, "label_names": ds.label_names}
+
+    def loaded(self) -> None:
+        self.model.train()
+
+    def finished(self) -> None:
+        self.model.eval()
+
+    def step(self, step: int) -> StepResult:
+        idx = batch_indices(self.cfg.train.seed, step, self.ds.n_episodes, self.batch_size)
+        x, a, _ = load_batch(self.ds, idx, self.cfg, self.device)
+        terms = losses(self.model, self.cfg, x, a)
+        self.opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        self.opt.step()
+        return StepResult({k: float(v.detach()) for k, v in terms.items()})
+
+
+def train_vision(
+    ds: FramesDataset, cfg: Config, run_dir: str | Path, *, data_hash: str = "", data_path: str = "",
+    resume: bool = False, device: str = "cpu", progress: Callable[[int, int, dict], None] | None = None,
+    stop_after: int | None = None,
+) -> RunResult:
+    """Train the image model on `ds` into `run_dir`; `progress(step, total, values)` after every update."""
+    dev = device_of(device)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    trainer = VisionTrainer(ds, cfg, data_hash, data_path, dev)
+    return run(trainer, run_dir, resume=resume, progress=progress, stop_after=stop_after)
+
+
+def load_vision_run(run_dir: str | Path, device: str = "cpu") -> tuple[VisionAPC, Config, dict]:
+    """The image model of a run's latest checkpoint, its config and its recorded state."""
+    dev = device_of(device)
+    return load_model(run_dir, KIND, lambda cfg, state: VisionAPC(cfg, int(state["size"]),
+                                                                  int(state["n_actions"])).to(dev))
+
+
+def is_vision_run(run_dir: str | Path) -> bool:
+    return run_kind(run_dir) == KIND
