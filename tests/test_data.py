@@ -110,9 +110,9 @@ def test_collect_world_walks_cross_doors():
     assert ds.meta["world"] == world.to_text()
 
 
-@pytest.mark.parametrize("episodes, length, field", [(0, 5, "--episodes"), (5, 0, "--length"), (-1, 5, "--episodes")])
+@pytest.mark.parametrize("episodes, length, field", [(0, 5, "episodes"), (5, 0, "length"), (-1, 5, "episodes")])
 def test_collect_counts_checked(episodes, length, field):
-    with pytest.raises(ApclabError, match=f"^{field}: must be >= 1"):
+    with pytest.raises(ApclabError, match=f"^{field}: must be an integer >= 1"):
         collect.rooms(FIVE, episodes, length)
 
 

@@ -241,23 +241,23 @@ ROWS: list[Row] = [
         "bad.rooms:3: row has 1 cells, expected 2", {"w.world": "a\n", "bad.rooms": "[a]\n..\n.\n"}),
     # collect: Gymnasium envs
     Row("collect", "--gym-env: unknown id", f"collect --gym-env Nope-v0 {C}",
-        "--gym-env Nope-v0: Environment `Nope` doesn't exist...."),
+        "gym env Nope-v0: Environment `Nope` doesn't exist...."),
     Row("collect", "--gym-env: actions not Discrete", f"collect --gym-env Pendulum-v1 {C}",
-        "--gym-env Pendulum-v1: action space Box(-2.0, 2.0, (1,), float32) is not Discrete"),
+        "gym env Pendulum-v1: action space Box(-2.0, 2.0, (1,), float32) is not Discrete"),
     Row("collect", "--gym-env: observation not an array", f"collect --gym-env Blackjack-v1 {C}",
-        "--gym-env Blackjack-v1: observation space Tuple(Discrete(32), Discrete(11), Discrete(2)) is not an "
+        "gym env Blackjack-v1: observation space Tuple(Discrete(32), Discrete(11), Discrete(2)) is not an "
         "array (Box)"),
     Row("collect", "--gym-env: envs of different sizes", f"collect --gym-env CartPole-v1 --gym-env MountainCar-v0 {C}",
-        "--gym-env: env ids disagree on observation size [2, 4] or number of actions [2, 3]; one dataset needs "
-        "one of each"),
+        "gym envs CartPole-v1, MountainCar-v0: disagree on observation size [2, 4] or number of actions [2, 3]; "
+        "one dataset needs one of each"),
     Row("collect", "--gym-env: episodes end too early", "collect --gym-env CartPole-v1 --episodes 2 --length 200 "
-        "--out d.npz", "--gym-env CartPole-v1: episodes end before 400 steps ..."),
+        "--out d.npz", "gym env CartPole-v1: episodes end before 400 steps ..."),
     # collect: counts, options, output
     Row("collect", "--episodes 0", "collect --episodes 0 --length 3 --out d.npz", "--episodes: must be >= 1, got 0"),
     Row("collect", "--length 0 (tau < 1)", "collect --episodes 5 --length 0 --out d.npz",
         "--length: must be >= 1, got 0"),
     Row("collect", "--gym-env with --length 0 (tau < 1)", "collect --gym-env CartPole-v1 --episodes 5 --length 0 "
-        "--out d.npz", "--episodes and --length must be >= 1, got 5 and 0"),
+        "--out d.npz", "--length: must be >= 1, got 0"),
     Row("collect", "--episodes not an integer", "collect --episodes many --length 3 --out d.npz",
         "argument --episodes: invalid int value: 'many' (see apclab collect --help)"),
     Row("collect", "--patch even", f"collect --obs patch --patch 2 {C}", "--patch: must be odd and >= 1, got 2"),
@@ -533,7 +533,7 @@ ROWS: list[Row] = [
         "argument --only: expected at least one argument (see apclab reproduce --help)"),
     Row("reproduce", "an experiment's directory holds files reproduce did not write",
         "reproduce --out x --only clusters", "--out x: x/clusters holds files not written by apclab reproduce "
-        "(no reproduce.json); move them away or choose another --out",
+        "(no stamp.json); move them away or choose another --out",
         setup=lambda d: ((d / "x" / "clusters").mkdir(parents=True), (d / "x" / "clusters" / "mine.txt").touch())),
     Row("reproduce", "an experiment's directory is a file", "reproduce --out x --only clusters",
         "--out x: x/clusters exists and is not a directory",

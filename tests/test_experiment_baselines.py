@@ -10,12 +10,11 @@ import torch
 
 from apclab import collect
 from apclab.config import ModelConfig, preset
-from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, parse_rooms, select_rooms
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.errors import ApclabError
 from apclab.experiments import run_experiment
 from apclab.experiments.baselines import (
     MODELS,
-    OFFICE_ROOMS,
     adapt_k,
     apc_online,
     apc_predictor,
@@ -75,9 +74,10 @@ def test_debug_run_every_model_beats_chance_on_seen_rooms(debug_run):
 
 
 def test_unseen_rooms_are_new():
-    office = parse_rooms(OFFICE_ROOMS, "t")
+    office = load_rooms(None, builtin="office.rooms")
     builtin = load_rooms()
     assert len(office) == 5 and all(r.shape == (5, 5) for r in office.values())
+    assert office == load_rooms("examples/office.rooms")  # the asset is the example file
     assert not {r.free.tobytes() for r in office.values()} & {r.free.tobytes() for r in builtin.values()}
 
 

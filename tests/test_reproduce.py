@@ -18,6 +18,7 @@ import pytest
 
 import apclab
 from apclab import reproduce as rep
+from apclab.reproduce import runner
 from apclab.cli import main
 from apclab.config import preset
 from apclab.errors import ApclabError
@@ -71,7 +72,7 @@ def test_first_run_runs_the_selection_and_stamps_each(first):
 
 def test_second_run_skips_everything(copy, monkeypatch):
     before = {n: (copy / n / "metrics.json").stat().st_mtime_ns for n in QUICK}
-    monkeypatch.setattr(rep, "run_experiment", lambda *a, **k: pytest.fail("a current experiment was run"))
+    monkeypatch.setattr(runner, "run_experiment", lambda *a, **k: pytest.fail("a current experiment was run"))
     result = rep.reproduce(copy, "debug", QUICK)
     assert [o.status for o in result.outcomes if o.name in QUICK] == ["skipped", "skipped"]
     assert {n: (copy / n / "metrics.json").stat().st_mtime_ns for n in QUICK} == before
@@ -102,8 +103,8 @@ def test_another_preset_or_code_version_reruns(copy, monkeypatch):
         ran.append(name)
         (d / "metrics.json").write_text("{}")
 
-    monkeypatch.setattr(rep, "run_experiment", fake)
-    monkeypatch.setattr(rep, "code_version", lambda: {"apclab_version": "9", "code_hash": "f" * 64, "files": 1})
+    monkeypatch.setattr(runner, "run_experiment", fake)
+    monkeypatch.setattr(runner, "code_version", lambda: {"apclab_version": "9", "code_hash": "f" * 64, "files": 1})
     result = rep.reproduce(out, "debug", QUICK)
     assert ran == QUICK and [o.status for o in result.outcomes if o.name in QUICK] == ["ok", "ok"]
 
@@ -155,14 +156,14 @@ def test_a_failed_experiment_is_shown_failed_and_the_others_still_run(copy, monk
 
 
 def test_an_experiment_that_does_not_import_is_failed(copy, monkeypatch):
-    monkeypatch.setitem(EXPERIMENTS, "home-clusters", ("no_such_module", "Fig. 4"))
-    result = rep.reproduce(copy, "debug", ["home-clusters", "sweep-length"])
-    home = next(o for o in result.outcomes if o.name == "home-clusters")
+    monkeypatch.setitem(EXPERIMENTS, "no-such-module", "Fig. 4")
+    result = rep.reproduce(copy, "debug", ["no-such-module", "sweep-length"])
+    home = next(o for o in result.outcomes if o.name == "no-such-module")
     assert home.status == "failed"
     assert home.error == "ModuleNotFoundError: No module named 'apclab.experiments.no_such_module'"
     assert _statuses(result)["sweep-length"] == "skipped"
     page = (copy / "index.html").read_text()
-    assert _sections(page)["home-clusters"] == "failed" and "no_such_module" in page
+    assert _sections(page)["no-such-module"] == "failed" and "no_such_module" in page
 
 
 def test_an_interrupted_experiment_continues_in_place_a_stale_one_starts_afresh(copy, monkeypatch):
@@ -173,7 +174,7 @@ def test_an_interrupted_experiment_continues_in_place_a_stale_one_starts_afresh(
         found[name] = (d / "sentinel").exists()
         (d / "metrics.json").write_text("{}")
 
-    monkeypatch.setattr(rep, "run_experiment", fake)
+    monkeypatch.setattr(runner, "run_experiment", fake)
     for name, key in (("one-shot", rep.experiment_key("one-shot", "debug", cfg, code)),
                       ("clusters", {"stale": True})):
         (copy / name).mkdir()
@@ -239,7 +240,7 @@ def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, m
         (d / "sentinel").write_text("")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(rep, "run_experiment", interrupted)
+    monkeypatch.setattr(runner, "run_experiment", interrupted)
     with pytest.raises(KeyboardInterrupt):
         rep.reproduce(copy, "debug", ["one-shot", "sweep-length"])
     page = (copy / "index.html").read_text()
@@ -248,7 +249,7 @@ def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, m
     record = json.loads((copy / rep.RUN_RECORD).read_text())
     assert record["interrupted"] is True
     assert json.loads((copy / "one-shot" / rep.STAMP).read_text())["status"] == "running"
-    monkeypatch.setattr(rep, "run_experiment", lambda name, d, *a, **k: (d / "metrics.json").write_text(
+    monkeypatch.setattr(runner, "run_experiment", lambda name, d, *a, **k: (d / "metrics.json").write_text(
         json.dumps({"sentinel_kept": (d / "sentinel").exists()})))
     result = rep.reproduce(copy, "debug", ["one-shot"])
     assert _statuses(result)["one-shot"] == "ok"

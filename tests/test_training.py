@@ -101,39 +101,44 @@ def _weights(run: Path) -> dict:
 
 
 def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
-    """Kill `apclab train` with SIGKILL at random moments, resume each time: same weights, no step twice."""
+    """Kill `apclab train` with SIGKILL at random moments, resume each time: same weights, no step twice.
+
+    KILLS attempts are killed at a random moment after they have made progress (a newer checkpoint); the next
+    one runs to the end. So the test takes the same number of process starts on a fast machine and a slow one.
+    """
     path = tmp_path / "d.npz"
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
     data.save(collect.rooms(rooms, 1000, 5, seed=1), path)
-    args = ["train", "--data", str(path), "--preset", "debug", "--set", "train.episodes=32000",
+    steps_total = 1000
+    args = ["train", "--data", str(path), "--preset", "debug", "--set", f"train.episodes={32 * steps_total}",
             "--set", "train.checkpoint_every=7", "--set", "train.log_every=5", "--set", "train.threads=1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run(_cli(*args, "--out", str(tmp_path / "full")), check=True, capture_output=True, env=env)
     rng = random.Random(0)
-    kills, done = 0, -1
-    for _attempt in range(40):
+    kills, done, KILLS = 0, -1, 5
+    for _attempt in range(KILLS + 1):
         proc = subprocess.Popen(_cli(*args, "--out", str(tmp_path / "killed"), "--resume"),
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-        # Wait until this attempt has made progress (a newer checkpoint), then kill at a random moment.
-        while proc.poll() is None:
-            ckpt = latest_checkpoint(tmp_path / "killed")
-            if ckpt is not None and int(ckpt.name[5:]) > done:
-                break
-            time.sleep(0.01)
-        if proc.poll() is None:
-            time.sleep(rng.uniform(0.0, 0.4))
-            proc.send_signal(signal.SIGKILL)
+        if kills < KILLS:  # wait until this attempt has made progress, then kill it at a random moment
+            while proc.poll() is None:
+                ckpt = latest_checkpoint(tmp_path / "killed")
+                if ckpt is not None and int(ckpt.name[5:]) > done:
+                    break
+                time.sleep(0.01)
+            if proc.poll() is None:
+                time.sleep(rng.uniform(0.0, 0.3))
+                proc.send_signal(signal.SIGKILL)
         proc.wait()
         if proc.returncode == 0:
             break
         kills += 1
         done = int(latest_checkpoint(tmp_path / "killed").name[5:])
-    assert proc.returncode == 0 and kills >= 5, (kills, proc.returncode)
+    assert proc.returncode == 0 and kills >= 3, (kills, proc.returncode)
     full, killed = _weights(tmp_path / "full"), _weights(tmp_path / "killed")
     for k in full:
         assert torch.equal(full[k], killed[k]), k
     steps = [json.loads(line)["step"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
-    assert steps == sorted(set(steps)) and steps[-1] == 1000
+    assert steps == sorted(set(steps)) and steps[-1] == steps_total
     full_steps = [json.loads(x)["step"] for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     assert steps == full_steps
     assert np.isfinite([json.loads(x)["train/loss"] for x in

@@ -45,7 +45,7 @@ class Outcome:
     status: str
     seconds: float | None = None  # wall time of the run that made the results (now, or earlier for `skipped`)
     error: str = ""
-    stamp: dict | None = None  # OUT/<name>/reproduce.json as it stands after this invocation
+    stamp: dict | None = None  # OUT/<name>/stamp.json as it stands after this invocation
     note: str = ""  # why it is `not run`
 
 
