@@ -30,10 +30,10 @@ import pytest
 import apclab
 from apclab import collect, data
 from apclab.cli import build_parser, main
-from apclab.config import SECTIONS, InferenceConfig, TrainConfig, field_types, parse_set, preset
-from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.config import SECTIONS, InferenceConfig, TrainConfig, field_types
+from apclab.envs.layouts import load_rooms, select_rooms
 from apclab.experiments import EXPERIMENTS
-from apclab.fileio import sha256_file
+from conftest import TinyRun
 
 ROOT = Path(__file__).parents[1]
 DOCS = ROOT / "docs" / "errors.md"
@@ -47,19 +47,18 @@ class Row:
     args: str  # the command line after `apclab`
     message: str  # what follows `apclab: error: `
     files: dict[str, str | bytes] = field(default_factory=dict)  # written into the working directory first
-    setup: Callable[[Path], None] | None = None  # more set-up: datasets, a trained run
+    setup: Callable[[Path, TinyRun], None] | None = None  # more set-up: datasets, a copy of the tiny run
     skip: Callable[[], str | None] = lambda: None  # a reason this machine cannot show the fault, or None
 
 
 # --- set-up helpers -------------------------------------------------------------------------------------------
 
-TRAINED: dict[str, Path] = {}  # filled by the module fixture: a dataset and a tiny trained run
 RUN_SET = "--preset debug --set train.episodes=64 --set train.checkpoint_every=1"  # the trained run's config
 CKPT = "run/checkpoints/step-00000002"
 
 
-def _arrays() -> dict[str, np.ndarray]:
-    ds = data.load(TRAINED["data"])
+def _arrays(tiny: TinyRun) -> dict[str, np.ndarray]:
+    ds = data.load(tiny.data)
     return {"obs": ds.obs[:10, :5], "actions": ds.actions[:10, :4], "labels": ds.labels[:10],
             "label_names": np.array(ds.label_names), "meta": np.array(json.dumps(ds.meta))}
 
@@ -67,8 +66,8 @@ def _arrays() -> dict[str, np.ndarray]:
 def npz(name: str = "d.npz", drop: str = "", pickle: bool = False, **changes: Callable | np.ndarray):
     """A set-up writing a small dataset with arrays dropped or changed (a change is an array or f(arrays))."""
 
-    def setup(cwd: Path) -> None:
-        arrays = _arrays()
+    def setup(cwd: Path, tiny: TinyRun) -> None:
+        arrays = _arrays(tiny)
         for key, change in changes.items():
             arrays[key] = change(arrays) if callable(change) else change
         arrays.pop(drop, None)
@@ -88,12 +87,13 @@ def _meta(**changes) -> Callable:
     return lambda a: np.array(json.dumps({**json.loads(str(a["meta"])), **changes}))
 
 
-def trained_run(*edits: Callable[[Path], None]) -> Callable[[Path], None]:
-    """A set-up copying the trained run (`run/`, trained on `d.npz`) into the working directory, then editing it."""
+def trained_run(*edits: Callable[[Path], None]) -> Callable[[Path, TinyRun], None]:
+    """A set-up copying the tiny trained run (`run/`, trained on `d.npz`; conftest.py) into the working
+    directory, then editing it."""
 
-    def setup(cwd: Path) -> None:
-        shutil.copy(TRAINED["data"], cwd / "d.npz")
-        shutil.copytree(TRAINED["run"], cwd / "run")
+    def setup(cwd: Path, tiny: TinyRun) -> None:
+        shutil.copy(tiny.data, cwd / "d.npz")
+        shutil.copytree(tiny.run, cwd / "run")
         for ckpt in (cwd / "run" / "checkpoints").iterdir():  # the run's dataset is the copy
             state = json.loads((ckpt / "state.json").read_text())
             state["dataset_path"] = str(cwd / "d.npz")
@@ -182,7 +182,7 @@ ROWS: list[Row] = [
     # collect: rooms files
     Row("collect", "rooms file does not exist", f"collect --rooms nope.rooms {C}", "nope.rooms: no such file"),
     Row("collect", "rooms file is a directory", f"collect --rooms rdir {C}",
-        "rdir: is a directory, expected a text file", setup=lambda d: (d / "rdir").mkdir()),
+        "rdir: is a directory, expected a text file", setup=lambda d, _: (d / "rdir").mkdir()),
     Row("collect", "rooms file not UTF-8", f"collect --rooms bad.rooms {C}",
         "bad.rooms: not UTF-8 text (invalid start byte at byte 7)", {"bad.rooms": NOT_UTF8}),
     Row("collect", "rooms file: a row before any [name]", f"collect --rooms bad.rooms {C}",
@@ -273,22 +273,22 @@ ROWS: list[Row] = [
     Row("collect", "--out in a directory that does not exist", "collect --episodes 5 --length 3 --out no/d.npz",
         "--out no/d.npz: directory no does not exist"),
     Row("collect", "--out is a directory", "collect --episodes 5 --length 3 --out sub",
-        "--out sub: is a directory, expected a file path", setup=lambda d: (d / "sub").mkdir()),
+        "--out sub: is a directory, expected a file path", setup=lambda d, _: (d / "sub").mkdir()),
     Row("collect", "--out not writable", f"collect --episodes 5 --length 3 --out {READ_ONLY}/d.npz",
         f"--out {READ_ONLY}/d.npz: directory {READ_ONLY} is not writable (..."),
     # train: datasets
     Row("train", "--data does not exist", TRAIN, "d.npz: no such file"),
     Row("train", "--data is a directory", TRAIN, "d.npz: is a directory, expected a .npz dataset file",
-        setup=lambda d: (d / "d.npz").mkdir()),
+        setup=lambda d, _: (d / "d.npz").mkdir()),
     Row("train", "--data not a zip archive", TRAIN, "d.npz: not a readable .npz dataset (not a zip archive)",
         {"d.npz": "hello, I am not a dataset\n"}),
     Row("train", "--data a damaged zip", TRAIN, "d.npz: not a readable .npz dataset (...",
         {"d.npz": b"PK\x03\x04" + bytes(40)}),
     Row("train", "--data truncated", TRAIN, "d.npz: not a readable .npz dataset (...",
-        setup=lambda d: (d / "d.npz").write_bytes(truncate(TRAINED["data"].read_bytes()))),
+        setup=lambda d, tiny: (d / "d.npz").write_bytes(truncate(tiny.data.read_bytes()))),
     Row("train", "--data a .npy array", "train --data a.npy --preset debug --out run",
         "a.npy: not a readable .npz dataset (not a zip archive)",
-        setup=lambda d: np.save(d / "a.npy", np.zeros(3))),
+        setup=lambda d, _: np.save(d / "a.npy", np.zeros(3))),
     *[Row("train", f"dataset without `{k}`", TRAIN,
           f"d.npz: missing array {k!r} (a dataset has obs, actions, labels, label_names, meta)", setup=npz(drop=k))
       for k in ("obs", "actions", "labels", "label_names", "meta")],
@@ -341,7 +341,7 @@ ROWS: list[Row] = [
     Row("train", "--config does not exist", "train --data d.npz --config c.toml --out run", "c.toml: no such file",
         setup=npz()),
     Row("train", "--config is a directory", "train --data d.npz --config cdir --out run",
-        "cdir: is a directory, expected a TOML file", setup=lambda d: (npz()(d), (d / "cdir").mkdir())),
+        "cdir: is a directory, expected a TOML file", setup=lambda d, _: (npz()(d), (d / "cdir").mkdir())),
     Row("train", "--config not valid TOML", "train --data d.npz --config c.toml --out run",
         "c.toml: not valid TOML (Expected ']' at the end of a table declaration (at line 1, column 7))",
         {"c.toml": "[model\nd = 8\n"}, npz()),
@@ -442,7 +442,7 @@ ROWS: list[Row] = [
     Row("evaluate", "--run does not exist", EVAL, "run: no such run directory", setup=npz()),
     Row("evaluate", "--run without a checkpoint", EVAL,
         "run: no checkpoint (checkpoints/step-*/) in this run directory",
-        setup=lambda d: (npz()(d), (d / "run" / "checkpoints").mkdir(parents=True))),
+        setup=lambda d, _: (npz()(d), (d / "run" / "checkpoints").mkdir(parents=True))),
     Row("evaluate", "checkpoint weights truncated", EVAL,
         f"{CKPT}/model.safetensors: not a readable safetensors file (...",
         setup=trained_run(write_in_ckpt("model.safetensors", truncate))),
@@ -534,13 +534,13 @@ ROWS: list[Row] = [
     Row("reproduce", "an experiment's directory holds files reproduce did not write",
         "reproduce --out x --only clusters", "--out x: x/clusters holds files not written by apclab reproduce "
         "(no stamp.json); move them away or choose another --out",
-        setup=lambda d: ((d / "x" / "clusters").mkdir(parents=True), (d / "x" / "clusters" / "mine.txt").touch())),
+        setup=lambda d, _: ((d / "x" / "clusters").mkdir(parents=True), (d / "x" / "clusters" / "mine.txt").touch())),
     Row("reproduce", "an experiment's directory is a file", "reproduce --out x --only clusters",
         "--out x: x/clusters exists and is not a directory",
-        setup=lambda d: ((d / "x").mkdir(), (d / "x" / "clusters").write_text("a file"))),
+        setup=lambda d, _: ((d / "x").mkdir(), (d / "x" / "clusters").write_text("a file"))),
     Row("reproduce", "the report's path is a directory", "reproduce --out x --only clusters",
         "--out x: x/index.html is a directory; the report is written there",
-        setup=lambda d: (d / "x" / "index.html").mkdir(parents=True)),
+        setup=lambda d, _: (d / "x" / "index.html").mkdir(parents=True)),
     # demo
     Row("demo", "--out is a file", "demo --out x", "--out x: exists and is not a directory", {"x": "a file"}),
     Row("demo", "--out below a file", "demo --out x/y", "--out x/y: x is not a directory", {"x": "a file"}),
@@ -575,22 +575,6 @@ def table() -> str:
 # --- the tests ------------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module", autouse=True)
-def trained(tmp_path_factory):
-    """A tiny dataset and a run trained on it (2 updates, a checkpoint after each)."""
-    from apclab.training import train
-
-    root = tmp_path_factory.mktemp("trained")
-    rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
-    data.save(collect.rooms(rooms, 20, 4, seed=1), root / "d.npz")
-    cfg = parse_set(["train.episodes=64", "train.checkpoint_every=1"], preset("debug"))
-    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=sha256_file(root / "d.npz"),
-          data_path=str(root / "d.npz"))
-    TRAINED.update(data=root / "d.npz", run=root / "run")
-    yield
-    TRAINED.clear()
-
-
 def snapshot(d: Path) -> dict[str, str]:
     """Every path under `d` with a hash of its content: what a command may not change."""
     return {str(p.relative_to(d)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
@@ -598,7 +582,7 @@ def snapshot(d: Path) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("row", ROWS, ids=_row_id)
-def test_bad_input_refused_by_name(row: Row, tmp_path, monkeypatch, capsys):
+def test_bad_input_refused_by_name(row: Row, tmp_path, monkeypatch, capsys, tiny_run):
     if str(READ_ONLY) in row.args and (not READ_ONLY.is_dir() or _writable(READ_ONLY)):
         pytest.skip(f"{READ_ONLY} is writable here")
     if row.skip() is not None:
@@ -606,7 +590,7 @@ def test_bad_input_refused_by_name(row: Row, tmp_path, monkeypatch, capsys):
     for name, content in row.files.items():
         (tmp_path / name).write_bytes(content if isinstance(content, bytes) else content.encode())
     if row.setup is not None:
-        row.setup(tmp_path)
+        row.setup(tmp_path, tiny_run)
     monkeypatch.chdir(tmp_path)
     before = snapshot(tmp_path)
     capsys.readouterr()

@@ -33,7 +33,6 @@ from apclab.config import parse_set, preset
 from apclab.data import DatasetError
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
-from apclab.fileio import sha256_file
 from apclab.training import load_run, train
 
 ROOT = Path(__file__).parents[1]
@@ -311,16 +310,6 @@ class Boom:
         return (open, (self.marker, "w"))
 
 
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("run")
-    data.save(collect.rooms(FIVE, 100, 4, seed=1), root / "d.npz")
-    cfg = parse_set(["train.episodes=64"], preset("debug"))
-    train(data.load(root / "d.npz"), cfg, root / "run", data_hash=sha256_file(root / "d.npz"),
-          data_path=str(root / "d.npz"))
-    return root
-
-
 def _torch_save_bytes(obj) -> bytes:
     import io
 
@@ -331,19 +320,19 @@ def _torch_save_bytes(obj) -> bytes:
 
 @pytest.mark.parametrize("fmt", ["pickle", "torch.save"])
 @pytest.mark.parametrize("command", ["evaluate", "resume"])
-def test_pickle_in_place_of_weights_is_refused_not_run(trained_run, tmp_path, fmt, command, capsys):
+def test_pickle_in_place_of_weights_is_refused_not_run(tiny_run, tmp_path, fmt, command, capsys):
     import shutil
 
     run = tmp_path / "run"
-    shutil.copytree(trained_run / "run", run)
+    shutil.copytree(tiny_run.run, run)
     marker = tmp_path / "unpickled"
     payload = {"weights": Boom(str(marker))}
     evil = pickle.dumps(payload) if fmt == "pickle" else _torch_save_bytes(payload)
     ckpt = latest_checkpoint(run)
     (ckpt / "model.safetensors").write_bytes(evil)
-    argv = (["evaluate", "--run", str(run), "--data", str(trained_run / "d.npz")] if command == "evaluate" else
-            ["train", "--data", str(trained_run / "d.npz"), "--preset", "debug", "--set", "train.episodes=64",
-             "--out", str(run), "--resume"])
+    argv = (["evaluate", "--run", str(run), "--data", str(tiny_run.data)] if command == "evaluate" else
+            ["train", "--data", str(tiny_run.data), "--preset", "debug", "--set", "train.episodes=64",
+             "--set", "train.checkpoint_every=1", "--out", str(run), "--resume"])
     assert _fails(capsys, argv).startswith(
         f"apclab: error: {ckpt}/model.safetensors: not a readable safetensors file (")
     assert not marker.exists()
@@ -357,18 +346,18 @@ def test_pickle_in_place_of_weights_is_refused_not_run(trained_run, tmp_path, fm
     assert marker.exists()
 
 
-def test_weights_under_another_name_are_not_looked_at(trained_run, tmp_path, capsys):
+def test_weights_under_another_name_are_not_looked_at(tiny_run, tmp_path, capsys):
     """A checkpoint with `model.pt` (a pickle) and no model.safetensors: refused as missing; nothing unpickled."""
     import shutil
 
     run = tmp_path / "run"
-    shutil.copytree(trained_run / "run", run)
+    shutil.copytree(tiny_run.run, run)
     marker = tmp_path / "unpickled"
     ckpt = latest_checkpoint(run)
     (ckpt / "model.safetensors").unlink()
     (ckpt / "model.pt").write_bytes(pickle.dumps(Boom(str(marker))))
     capsys.readouterr()
-    assert main(["evaluate", "--run", str(run), "--data", str(trained_run / "d.npz")]) == 2
+    assert main(["evaluate", "--run", str(run), "--data", str(tiny_run.data)]) == 2
     assert capsys.readouterr().err == f"apclab: error: {ckpt}/model.safetensors: missing\n"
     assert not marker.exists()
 

@@ -17,6 +17,19 @@ from apclab.errors import ApclabError  # noqa: E402
 
 __all__ = ["ApclabError", "__version__"]
 
-from apclab.envs import register_envs as _register_envs  # noqa: E402
+
+
+def _register_envs() -> None:
+    """Register `apclab/GridRoom-v0` and `apclab/GridWorld-v0` with Gymnasium (idempotent; by entry-point string,
+    so nothing of apclab.envs is imported until an env is made)."""
+    import gymnasium as gym
+
+    for env_id, entry in (
+        ("apclab/GridRoom-v0", "apclab.envs.gridworld:make_room_env"),
+        ("apclab/GridWorld-v0", "apclab.envs.gridworld:make_world_env"),
+    ):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry, max_episode_steps=None)
+
 
 _register_envs()

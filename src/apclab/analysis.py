@@ -1,4 +1,4 @@
-"""Metrics on inferred abstract states and predicted observations (DESIGN.md, `evaluate --json`)."""
+"""Metrics on inferred abstract states and predicted observations (`evaluate --json`, docs/core.md)."""
 
 from __future__ import annotations
 

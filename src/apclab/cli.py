@@ -17,18 +17,25 @@ from apclab.errors import ApclabError
 EPILOG_TRAIN = "Config keys (--set section.key=value):\n"
 
 
-def _config(args: argparse.Namespace):
-    from apclab.config import load_toml, parse_set, preset
+def _config(args: argparse.Namespace, kind: str = "episodes"):
+    """The config of a command: a preset or a TOML file, then `--set`, then `--seed`. A key given in the file or
+    by --set that the model of `kind` never reads is refused by name (config.NOT_READ_BY)."""
+    from dataclasses import replace
+
+    from apclab.config import ConfigError, check_applies, from_dict, given_keys, preset, read_toml, set_table
 
     if args.config and args.preset:
         raise ApclabError("--preset and --config: give one, not both")
-    cfg = load_toml(args.config, preset("paper")) if args.config else preset(args.preset or "paper")
-    cfg = parse_set(args.set or [], cfg)
+    if args.config:
+        table = read_toml(args.config)
+        cfg = from_dict(table, preset("paper"), source=str(args.config))
+        check_applies(given_keys(table), kind, str(args.config))
+    else:
+        cfg = preset(args.preset or "paper")
+    table = set_table(args.set or [])
+    cfg = from_dict(table, cfg, source="--set")
+    check_applies(given_keys(table), kind, "--set")
     if args.seed is not None:
-        from dataclasses import replace
-
-        from apclab.config import ConfigError
-
         if args.seed < 0:
             raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
         cfg = replace(cfg, train=replace(cfg.train, seed=args.seed))
@@ -180,11 +187,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from apclab.training import train
     from apclab.vision.frames import is_frames_dataset
 
-    cfg = _config(args)
     if is_frames_dataset(args.data):  # the image model (vision/cli.py)
         from apclab.vision.cli import train_frames_cmd
 
-        return train_frames_cmd(args, cfg, _output_dir(args.out), _bar)
+        return train_frames_cmd(args, _config(args, "frames"), _output_dir(args.out), _bar)
+    cfg = _config(args, "episodes")
     under_torchrun = distributed.under_torchrun()
     if under_torchrun and args.nproc is not None and args.nproc != distributed.local_world_size():
         raise ApclabError(f"--nproc {args.nproc}: this process was started by torchrun with "
@@ -252,7 +259,7 @@ def _print_metrics(metrics: dict, as_json: bool, width: int) -> None:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from apclab import experiments
-    from apclab.config import parse_set, parse_value, preset
+    from apclab.config import check_applies, from_dict, given_keys, parse_value, preset, set_table
 
     if args.list or not args.name:
         for name, what in experiments.EXPERIMENTS.items():
@@ -263,7 +270,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = _output_dir(args.out, make_parents=True)
     sets = args.set or []
     exp = [s for s in sets if s.startswith("exp.")]
-    cfg = parse_set([s for s in sets if not s.startswith("exp.")], preset(args.preset))
+    table = set_table([s for s in sets if not s.startswith("exp.")])
+    cfg = from_dict(table, preset(args.preset), source="--set")
+    check_applies(given_keys(table), experiments.model_kind(args.name), "--set")
     overrides = {}
     for item in exp:
         key, sep, raw = item[4:].partition("=")

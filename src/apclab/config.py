@@ -210,7 +210,7 @@ def _choice(name: str, v: str, options: tuple[str, ...]) -> None:
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # The paper's values (Sec. II, VII): one Adam step on s2 per transition at eta = 0.1.
     "paper": {},
-    # Reaches the quality targets of DESIGN.md in minutes on 2 CPU cores (docs/core.md).
+    # Reaches the quality targets of docs/core.md in minutes on 2 CPU cores.
     "small": {
         "inference": {"eta": 0.2, "steps_per_transition": 4, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
@@ -282,17 +282,21 @@ def preset(name: str) -> Config:
     return from_dict(PRESETS[name], source=f"preset {name}")
 
 
-def load_toml(path: str | Path, base: Config | None = None) -> Config:
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML config file as `{section: {key: value}}`, unchecked (`from_dict` checks it)."""
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{p}: is a directory, expected a TOML file")
     if not p.is_file():
         raise ConfigError(f"{p}: no such file")
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
-    return from_dict(data, base, source=str(p))
+
+
+def load_toml(path: str | Path, base: Config | None = None) -> Config:
+    return from_dict(read_toml(path), base, source=str(path))
 
 
 def parse_value(raw: str) -> Any:
@@ -305,8 +309,9 @@ def parse_value(raw: str) -> Any:
     return parsed["v"] if list(parsed) == ["v"] else raw.strip()
 
 
-def parse_set(items: list[str], base: Config) -> Config:
-    """Apply `--set section.key=value` overrides; the value is read as TOML, or as a bare string."""
+def set_table(items: list[str]) -> dict[str, dict[str, Any]]:
+    """`--set section.key=value` items as `{section: {key: value}}`; each value read as TOML, or as a bare
+    string."""
     data: dict[str, dict[str, Any]] = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -314,18 +319,55 @@ def parse_set(items: list[str], base: Config) -> Config:
         if not sep or not dot or not name:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         data.setdefault(section, {})[name] = parse_value(raw)
-    return from_dict(data, base, source="--set")
+    return data
+
+
+def parse_set(items: list[str], base: Config) -> Config:
+    """Apply `--set section.key=value` overrides (`set_table`)."""
+    return from_dict(set_table(items), base, source="--set")
+
+
+# Keys that one of the two models never reads: given for a run of that model (in a --config file or by --set),
+# they would silently do nothing, so they are refused by name (`check_applies`). `episodes`: the gridworld model
+# on a .npz dataset; `frames`: the image model on a frames dataset (it has its own vision.batch_size,
+# vision.epochs, vision.rnn_hidden; its s2 and hypernet take model.d, embed_dim, hyper_hidden, hyper_layers).
+NOT_READ_BY: dict[str, tuple[str, ...]] = {
+    "episodes": tuple(f"vision.{f.name}" for f in fields(VisionConfig)),
+    "frames": ("model.variant", "model.n_basis", "model.rnn_hidden", "model.matmul", "model.precision",
+               "inference.steps_per_transition", "inference.window", "inference.final_steps",
+               "inference.gradient", "inference.fused_adam", "train.batch_size", "train.episodes"),
+}
+MODEL_NAMES = {"episodes": "the gridworld model (.npz dataset)", "frames": "the image model (frames dataset)"}
+
+
+def check_applies(given: list[str], kind: str, source: str = "config") -> None:
+    """Refuse a key in `given` (`section.key` names a user set) that the model of `kind` never reads."""
+    for key in given:
+        if key in NOT_READ_BY[kind]:
+            raise ConfigError(f"{source}: {key} does not apply to {MODEL_NAMES[kind]}, which never reads it; "
+                              f"leave it out")
+
+
+def given_keys(data: dict[str, Any]) -> list[str]:
+    """`section.key` of every value in a `{section: {key: value}}` table (a TOML file, --set items)."""
+    return [f"{section}.{key}" for section, values in data.items() if isinstance(values, dict) for key in values]
 
 
 def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(cfg)
 
 
-def to_toml(cfg: Config) -> str:
+def to_toml(cfg: Config, kind: str | None = None) -> str:
+    """The config as TOML; with `kind`, only the keys that model reads (what a run directory's config.toml holds,
+    so that it can be given back as `--config` to a run of the same model)."""
     lines = []
     for section, values in to_dict(cfg).items():
+        unread = NOT_READ_BY.get(kind, ()) if kind else ()
+        shown = {k: v for k, v in values.items() if f"{section}.{k}" not in unread}
+        if not shown:
+            continue
         lines.append(f"[{section}]")
-        for key, value in values.items():
+        for key, value in shown.items():
             if isinstance(value, bool):
                 text = "true" if value else "false"
             elif isinstance(value, str):

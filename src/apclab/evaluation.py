@@ -1,4 +1,4 @@
-"""`apclab evaluate`: the metrics of DESIGN.md for a trained model on a dataset of episodes."""
+"""`apclab evaluate`: the metrics of a trained model (docs/core.md) on a dataset of episodes."""
 
 from __future__ import annotations
 

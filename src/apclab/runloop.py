@@ -199,7 +199,7 @@ def run(trainer: Trainer, run_dir: str | Path, *, resume: bool = False, progress
     log = None
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.toml").write_text(to_toml(cfg))
+        (run_dir / "config.toml").write_text(to_toml(cfg, trainer.kind))
         (run_dir / "run.json").write_text(json.dumps({**run_state, "apclab_version": apclab.__version__,
                                                       "processes": processes}, indent=1))
         log = MetricsLog(run_dir / "metrics.jsonl", cfg.train.tensorboard, start)

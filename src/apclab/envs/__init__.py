@@ -1,13 +1,2 @@
-"""Environments: room and world files, vectorized gridworld dynamics, Gymnasium envs and adapters."""
-
-import gymnasium as gym
-
-
-def register_envs() -> None:
-    """Register `apclab/GridRoom-v0` and `apclab/GridWorld-v0` with Gymnasium (idempotent)."""
-    for env_id, entry in (
-        ("apclab/GridRoom-v0", "apclab.envs.gridworld:make_room_env"),
-        ("apclab/GridWorld-v0", "apclab.envs.gridworld:make_world_env"),
-    ):
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=entry, max_episode_steps=None)
+"""Environments: room and world files, vectorized gridworld dynamics, Gymnasium envs and adapters, the egocentric
+3D home. One environment per file; Gymnasium registration of the gridworld envs is in apclab/__init__.py."""

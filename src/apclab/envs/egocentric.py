@@ -1,6 +1,6 @@
 """The egocentric 3D home: a MiniWorld environment built from a home file (`envs/homes.py`), RGB-D frames.
 
-MiniWorld stands in for Habitat 2.0 (paper Sec. III-D; habitat-sim cannot be installed here, DESIGN.md).
+MiniWorld stands in for Habitat 2.0 (paper Sec. III-D; habitat-sim cannot be installed here).
 Rendering is headless through EGL on Mesa: `PYGLET_HEADLESS=true` is set before pyglet is first imported
 (`PYOPENGL_PLATFORM=egl` does not work). The Mesa libraries it needs come from Debian: libegl1 libegl-mesa0
 libgl1 libgl1-mesa-dri libglu1-mesa (installed by `.ci/run`).

@@ -1,4 +1,4 @@
-"""Rooms and worlds: the `*.rooms` and `*.world` text formats (DESIGN.md), parsed with one error per fault.
+"""Rooms and worlds: the `*.rooms` and `*.world` text formats (docs/formats.md), parsed with one error per fault.
 
 A room is a boolean grid `free[r, c]` (`.` free, `#` wall). A world places rooms of one size on a grid of
 slots; adjacent rooms are joined by a door in the middle of their shared edge.

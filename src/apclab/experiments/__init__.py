@@ -37,11 +37,20 @@ def module_name(name: str) -> str:
     return f"apclab.experiments.{name.replace('-', '_')}"
 
 
-def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides: dict[str, Any],
-                   progress: Callable | None = None, log: Callable[[str], None] = lambda s: None) -> dict:
+def _module(name: str):
     if name not in EXPERIMENTS:
         raise ApclabError(f"unknown experiment {name!r} (apclab experiment --list: {', '.join(EXPERIMENTS)})")
-    module = import_module(module_name(name))
+    return import_module(module_name(name))
+
+
+def model_kind(name: str) -> str:
+    """The model an experiment trains: `frames` (the image model) where its module says so, else `episodes`."""
+    return getattr(_module(name), "MODEL_KIND", "episodes")
+
+
+def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides: dict[str, Any],
+                   progress: Callable | None = None, log: Callable[[str], None] = lambda s: None) -> dict:
+    module = _module(name)
     params = apply_params(module.params_for(preset), exp_overrides, name)
     out.mkdir(parents=True, exist_ok=True)
     return module.run(Context(cfg, preset, out, params, progress, log))

@@ -27,6 +27,7 @@ class HierarchyParams:
     walks_per_room: int = 32
     policy_fit_steps: int = 800
     explore_steps: int = 0  # higher-level steps of the exploration; 0 = 10 per room of the world
+    n_basis: int = 0  # K of the lower level's basis mixture; 0 = model.n_basis of the config
     seed: int = 0
 
 
@@ -48,8 +49,8 @@ def learn_lower(ctx: Context, world: World, tag: str = "rooms") -> tuple[Lower, 
     if rooms[0].shape[0] < 3 or rooms[0].shape[1] < 3:
         raise ApclabError(f"world rooms must be at least 3x3 for doors and subgoals, got {rooms[0].shape}")
     cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes))
-    if ctx.debug:  # the debug preset's K = 8 left an output unit dead (a cell never predicted) on 3x3 rooms
-        cfg = replace(cfg, model=replace(cfg.model, n_basis=max(cfg.model.n_basis, 32)))
+    if p.n_basis:
+        cfg = replace(cfg, model=replace(cfg.model, n_basis=p.n_basis))
     model, _, _ = train_rooms(ctx, tag, rooms, p.tau, p.train_episodes, cfg=cfg, seed=p.seed + 1)
     lower, fit = learn_policy(model, ctx.cfg.inference, rooms, p.walks_per_room, p.tau, seed=p.seed,
                               fit_steps=p.policy_fit_steps)

@@ -24,6 +24,7 @@ from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
 from apclab.vision.training import load_batch, train_vision
 
 NAME = "home-clusters"
+MODEL_KIND = "frames"  # the image model: a --set key it never reads is refused (config.NOT_READ_BY)
 CLAIM = ("Paper Fig. 4: trained on next-frame prediction alone, the scaled APC model's amortized s2 forms one "
          "cluster per room of an egocentric 3D home, and its predicted frames beat copying the last frame.")
 

@@ -11,26 +11,19 @@ Eq. 6 writes `s_t W1`; the paper's model predicts "given the current inputs and 
 eq. 12 does, with the action one-hot beside s_t: `[s_t, a_t] W1`. The encoder ends in a ReLU, so s_t lies in
 the same non-negative space as eq. 7's prediction s_hat_{t+1}.
 
-The decoder reads the top-down embedding e_T beside s_hat_{t+1} (`vision.decoder_top_down`, on by default): a
-reading of "top-down modulation" that lets the room's appearance reach the frame without passing through the
-n numbers of s_hat. Without it the teacher-forced lower level has everything it needs in s_t and s2 went
-unused (measured: predictions with another room's s2 were as good, PSNR equal to 4 decimals). Even with it,
-s2 does little and clusters by room only partly (docs/experiments/home-clusters.md). `vision.lower_input`
-"depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame only through s2: the
-lower level models how the geometry in view changes with each action, the higher level which room's colours
-and textures it has. The `small` preset takes it, with `vision.context_pool` "max"; the paper's reading (RGB-D
-into s_t, mean pooling) stays the default.
+Options (docs/config.md): `vision.decoder_top_down` lets the decoder read e_T beside s_hat_{t+1};
+`vision.lower_input` "depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame
+only through s2; `vision.context_pool` pools the amortized encoder's features by mean or max. Why each exists,
+and what was measured with and without it, is in docs/experiments/home-clusters.md.
 
 Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm and a shortcut, He et al.)
-written in plain torch. BatchNorm, as in ResNet-18, rather than GroupNorm or LayerNorm: those normalise each
-frame by its own statistics and so remove its overall colour and brightness, which is what tells rooms apart
-(measured: frames of one uniform colour became indistinguishable). In eval mode BatchNorm uses its running
-statistics, so a frame's code does not depend on the other frames of its batch: encoding one frame online gives
-what encoding it in a batch gave (the model is in eval mode outside training). `width` is the first stage's
-channels (ResNet-18: 64) and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small.
+written in plain torch. BatchNorm rather than a per-frame normalisation, which would remove a frame's overall
+colour and brightness, what tells rooms apart. In eval mode BatchNorm uses its running statistics, so a frame's
+code does not depend on the other frames of its batch. `width` is the first stage's channels (ResNet-18: 64)
+and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small.
 
 Besides the amortized encoder, s2 can be inferred as in the gridworld, by gradient steps on the prediction
-errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision_eval.py.
+errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision/evaluation.py.
 """
 
 from __future__ import annotations
