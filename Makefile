@@ -18,7 +18,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2  # pytest-xdist: the suite on two processes (CI machines have 2 cores)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py

@@ -237,7 +237,7 @@ def test_a_part_of_a_dataset_equals_those_episodes_of_the_whole():
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
     whole = collect.rooms(rooms, 100, 6, seed=4, obs="patch")
     parts = [collect.rooms(rooms, 100, 6, seed=4, obs="patch", part=p) for p in collect.split(100, 3)]
-    joined = parallel.concat(parts)
+    joined = collect.concat(parts)
     for k in ("obs", "actions", "labels", "future_obs", "future_actions"):
         assert np.array_equal(getattr(joined, k), getattr(whole, k)), k
     assert np.array_equal(joined.extra["positions"], whole.extra["positions"])

@@ -33,13 +33,15 @@ def test_inference_trajectories(tmp_path):
     ceiling = np.array(m["bayes_room_accuracy_by_t"])
     assert len(ceiling) == len(m["room_accuracy_by_t"]) == 15
     assert np.all(np.diff(ceiling) >= -1e-12) and ceiling[-1] >= 0.9  # the built-in rooms' ceiling at tau = 15
-    assert all(0.0 <= a <= 1.0 for a in m["room_accuracy_by_t"])
+    acc = np.array(m["room_accuracy_by_t"])
+    assert acc[-1] > 0.2 + 0.1  # five rooms: chance is 0.2 (the debug model: 0.42 at t = 15)
+    assert np.all(acc <= ceiling + 0.1)  # 200 walks: within sampling noise of the ceiling, never far above
 
 
 def test_clusters(tmp_path):
     m = _run("clusters", tmp_path)
     assert m["n_episodes"] == 200
-    assert -1.0 <= m["ari"] <= 1.0 and -1.0 <= m["silhouette"] <= 1.0
+    assert m["ari"] > 0.03  # clusters of s2 agree with the rooms beyond chance (ARI 0; the debug model: 0.09)
     assert 0.9 <= m["bayes_room_accuracy"] <= 1.0  # tau = 10 in the built-in rooms
     assert m["room_accuracy"] > 0.3  # above chance (0.2) even for the debug model
 
@@ -48,13 +50,14 @@ def test_one_shot(tmp_path):
     m = _run("one-shot", tmp_path)
     assert m["n_trials"] == 40
     assert 0.5 < m["bayes_room_accuracy"] < 0.95  # tau = 5 walks often leave two rooms possible
-    assert 0.0 <= m["one_shot_accuracy"] <= 1.0
+    assert m["one_shot_accuracy"] > 0.2  # above chance in five rooms (the debug model: 0.30 of 40 trials)
+    assert m["one_shot_accuracy"] <= m["bayes_room_accuracy"]
 
 
 def test_zero_shot_transfer(tmp_path):
     m = _run("zero-shot-transfer", tmp_path)
     assert m["points"] == 9 and len(m["rooms"]) == 9
-    assert 0.0 <= m["reconstruction_accuracy_hall_v"] <= 1.0
+    assert m["reconstruction_accuracy_hall_v"] > 0.7  # the debug model reads 22 of 25 cells back (0.88)
     assert 0 <= m["novel_valid_rooms"] <= m["distinct_valid_rooms"] <= m["points"]
 
 
@@ -86,7 +89,7 @@ def test_sweep_dim(tmp_path):
     assert [r["d"] for r in m["by_d"]] == [2, 8]
     for r in m["by_d"]:
         assert r["state_action_dependence"] > 0.01  # the tabular form cannot ignore s_t
-        assert 0.0 <= r["next_state_accuracy"] <= 1.0
+        assert r["next_state_accuracy"] > 0.2  # 25 cells: chance 0.04 (the debug models: 0.30, 0.33)
 
 
 def test_sweep_length(tmp_path):

@@ -1,4 +1,4 @@
-"""Frames datasets (frames.py, frames_collect.py): collection is a pure function of the seed, whatever the number
+"""Frames datasets (vision/frames.py, collect.home): collection is a pure function of the seed, whatever the number
 of worker processes; the chunked files round-trip exactly; reading a minibatch touches only its episodes;
 damaged or inconsistent datasets are refused by name."""
 

@@ -26,7 +26,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from apclab import collect, data, training
+from apclab import collect, data, runloop, training
 from apclab.checkpoint import latest_checkpoint, list_checkpoints
 from apclab.cli import main
 from apclab.config import parse_set, preset
@@ -285,14 +285,14 @@ def test_disk_full_while_writing_a_dataset_leaves_nothing(tmp_path, monkeypatch,
 
 def test_io_fault_during_training_is_one_line(run_dir, monkeypatch, capsys):
     """An OSError no check foresaw (here: the disk fills while a checkpoint is written) still ends in one line."""
-    real = training.save_checkpoint
+    real = runloop.save_checkpoint
 
     def save(run, step, *args):
         if step == 10:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(run / "checkpoints" / "step-00000010"))
         return real(run, step, *args)
 
-    monkeypatch.setattr(training, "save_checkpoint", save)
+    monkeypatch.setattr(runloop, "save_checkpoint", save)
     assert _fails(capsys, TRAIN) == "apclab: error: " + FAULTS["io"]
     assert latest_checkpoint(run_dir / "run").name == "step-00000005"
 

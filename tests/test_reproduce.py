@@ -18,12 +18,12 @@ import pytest
 
 import apclab
 from apclab import reproduce as rep
-from apclab.reproduce import runner
 from apclab.cli import main
 from apclab.config import preset
 from apclab.errors import ApclabError
 from apclab.experiments import EXPERIMENTS, module_name
 from apclab.experiments import sweep_length as sweep_length_module
+from apclab.reproduce import runner
 from apclab.reproduce.report import figure_files, format_value
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")

@@ -1,4 +1,4 @@
-"""The scaled APC image model (models/vision.py, vision_training.py, vision_eval.py): shapes through the residual
+"""The scaled APC image model (vision/model.py, vision/training.py, vision/evaluation.py): shapes through the residual
 autoencoder, a frame's code independent of its batch, prediction-error inference batched == one at a time,
 training lowers the loss and learns a tiny world to a threshold, resume == uninterrupted, the CLI end to end."""
 

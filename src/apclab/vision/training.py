@@ -1,4 +1,4 @@
-"""Training the scaled APC image model (models/vision.py) on a frames dataset, single-step next-frame prediction.
+"""Training the scaled APC image model (vision/model.py) on a frames dataset, single-step next-frame prediction.
 
 Each update reads a minibatch of episodes from disk (frames.py streams them), infers s2 with the amortized
 encoder from the episode's 24x24 frames, and descends
