@@ -1,5 +1,6 @@
 """Config: presets, TOML round trip, --set parsing, and each kind of bad value refused by name."""
 
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -69,3 +70,22 @@ def test_unknown_preset():
 def test_docs_config_page_is_in_sync():
     page = Path(__file__).parents[1] / "docs" / "config.md"
     assert page.read_text() == markdown_table(), "regenerate: python -c 'from apclab.config import markdown_table...'"
+
+
+def test_keys_a_model_never_reads_are_refused_and_left_out_of_its_config_toml():
+    from apclab.config import NOT_READ_BY, check_applies, given_keys
+
+    check_applies(["model.n_basis", "train.batch_size"], "episodes")  # the gridworld model reads both
+    with pytest.raises(ConfigError, match=r"^f.toml: vision.width does not apply to the gridworld model"):
+        check_applies(given_keys({"model": {"d": 4}, "vision": {"width": 4}}), "episodes", "f.toml")
+    with pytest.raises(ConfigError, match=r"^--set: train.episodes does not apply to the image model"):
+        check_applies(["vision.epochs", "train.episodes"], "frames", "--set")
+    text = to_toml(preset("small"), "frames")
+    assert "n_basis" not in text and "[vision]" in text
+    reread = from_dict(tomllib.loads(text), preset("paper"))
+    for key in NOT_READ_BY["frames"]:
+        section, name = key.split(".")
+        assert getattr(getattr(reread, section), name) == getattr(getattr(preset("paper"), section), name)
+    small = preset("small")  # every key the image model reads comes back
+    assert reread.vision == small.vision and reread.inference.eta == small.inference.eta and reread.eval == small.eval
+    assert "[vision]" not in to_toml(preset("small"), "episodes")

@@ -174,3 +174,75 @@ def test_cli_train_and_evaluate_on_frames(tmp_path):
         r = subprocess.run(cmd + ["train", "--data", str(ds.path), "--preset", "debug", "--out",
                                   str(tmp_path / "r2"), *extra], capture_output=True, text=True, timeout=300)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+
+
+# --- the run loop's checks, which the image trainer shares with the grid trainer (runloop.py) ---------------------
+
+
+def test_a_non_finite_loss_stops_the_image_trainer_before_its_checkpoint(tmp_path, monkeypatch):
+    from apclab.runloop import NumericalError
+    from apclab.vision import training
+
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    cfg = parse_set(["vision.epochs=3", "train.checkpoint_every=2"], DEBUG)
+    real, calls = training.losses, {"n": 0}
+
+    def spoiled(*args):
+        calls["n"] += 1
+        out = real(*args)
+        if calls["n"] == 3:  # update 3: after the checkpoint of update 2
+            out["loss"] = out["loss"] * float("nan")
+        return out
+
+    monkeypatch.setattr(training, "losses", spoiled)
+    with pytest.raises(NumericalError, match=r"^train: loss became nan at update 3; stopped, last good checkpoint"):
+        train_vision(ds, cfg, tmp_path / "run")
+    assert latest_checkpoint(tmp_path / "run").name == "step-00000002"
+
+
+def test_non_finite_weights_stop_the_image_trainer_before_a_checkpoint(tmp_path, monkeypatch):
+    from apclab.runloop import NumericalError
+    from apclab.vision import training
+
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    cfg = parse_set(["vision.epochs=3", "train.checkpoint_every=2"], DEBUG)
+    real = training.VisionTrainer.step
+
+    def step(self, k):
+        out = real(self, k)
+        if k == 3:  # update 4 (a checkpoint update) spoils a weight after its loss was computed, finite
+            with torch.no_grad():
+                self.model.W4.bias[0] = float("inf")
+        return out
+
+    monkeypatch.setattr(training.VisionTrainer, "step", step)
+    with pytest.raises(NumericalError, match=r"weights became non-finite \(W4.bias\) at update 4"):
+        train_vision(ds, cfg, tmp_path / "run")
+    assert latest_checkpoint(tmp_path / "run").name == "step-00000002"
+
+
+def test_a_grid_run_is_not_resumed_as_an_image_run(tmp_path, tiny_run):
+    import shutil
+
+    from apclab.checkpoint import CheckpointError
+
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    shutil.copytree(tiny_run.run, tmp_path / "run")
+    cfg = json.loads((latest_checkpoint(tmp_path / "run") / "state.json").read_text())["config"]
+    from apclab.config import from_dict
+
+    with pytest.raises(CheckpointError, match="a run of the gridworld model .* not of the image model"):
+        train_vision(ds, from_dict(cfg), tmp_path / "run", resume=True)
+
+
+def test_config_keys_the_image_model_never_reads_are_refused(tmp_path, capsys):
+    from apclab.cli import main
+
+    synthetic(tmp_path / "tiny.frames", episodes=16)
+    for key in ("model.n_basis=16", "train.batch_size=8", "model.variant=rnn"):
+        assert main(["train", "--data", str(tmp_path / "tiny.frames"), "--preset", "debug", "--set", key,
+                     "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err
+        assert err == (f"apclab: error: --set: {key.split('=')[0]} does not apply to the image model (frames "
+                       f"dataset), which never reads it; leave it out\n")
+    assert not (tmp_path / "run").exists()
