@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from apclab import collect, data
-from apclab.bayes import bayes_accuracy, consistent_rooms
+from apclab.bayes import consistent_rooms, room_ceiling, room_posterior
 from apclab.data import DatasetError
 from apclab.envs.gridworld import Layout, observe
 from apclab.envs.layouts import INFERENCE_ROOMS, Room, load_rooms, load_world, parse_rooms, parse_world
@@ -344,7 +344,8 @@ def test_identical_rooms_ceiling_exactly_half():
     cons = consistent_rooms(layout, ds.obs, ds.actions, "position")
     assert cons.shape == (200, 2, 11)
     assert cons.all()
-    np.testing.assert_array_equal(bayes_accuracy(cons, ds.labels), np.full(11, 0.5))
+    np.testing.assert_array_equal(room_ceiling(room_posterior(layout, ds.obs, ds.actions, "position")),
+                                  np.full(11, 0.5))
 
 
 def test_disjoint_free_cells_ceiling_one_from_start():
@@ -354,12 +355,14 @@ def test_disjoint_free_cells_ceiling_one_from_start():
     cons = consistent_rooms(Layout.from_rooms(rooms), ds.obs, ds.actions, "position")
     np.testing.assert_array_equal(cons[np.arange(40), ds.labels], np.ones((40, 6), dtype=bool))
     np.testing.assert_array_equal(cons.sum(axis=1), np.ones((40, 6)))
-    np.testing.assert_array_equal(bayes_accuracy(cons, ds.labels), np.ones(6))
+    post = room_posterior(Layout.from_rooms(rooms), ds.obs, ds.actions, "position")
+    np.testing.assert_array_equal(room_ceiling(post), np.ones(6))
 
 
 def test_ceiling_hand_worked():
-    # 1x3 rooms: 'a' all free, 'b' wall on the right. Start at (0, 1) in 'a' and move right:
-    # 'a' lets the agent through to (0, 2), which 'b' cannot explain.
+    # 1x3 rooms: 'a' all free (3 cells), 'b' wall on the right (2 cells). Start at (0, 1) in 'a' and move right:
+    # 'a' lets the agent through to (0, 2), which 'b' cannot explain. Seeing (0, 1) first, P(a) : P(b) =
+    # 1/3 : 1/2, so the larger posterior is 0.6 (b's, a room of fewer cells explains a shared cell better).
     rooms = list(parse_rooms("[a]\n...\n[b]\n..#\n").values())
     layout = Layout.from_rooms(rooms)
     obs = np.zeros((2, 2, 3), dtype=np.uint8)
@@ -368,14 +371,16 @@ def test_ceiling_hand_worked():
     actions = np.array([[3], [2]])
     cons = consistent_rooms(layout, obs, actions, "position")
     np.testing.assert_array_equal(cons, [[[1, 1], [1, 0]], [[1, 1], [1, 1]]])
-    np.testing.assert_array_equal(bayes_accuracy(cons, np.array([0, 1])), [0.5, 0.75])
+    post = room_posterior(layout, obs, actions, "position")
+    np.testing.assert_allclose(post[:, :, 0], [[0.4, 0.6], [0.4, 0.6]], atol=1e-12)
+    np.testing.assert_allclose(room_ceiling(post), [0.6, 0.8], atol=1e-12)
 
 
 def test_ceiling_builtin_rooms_non_decreasing_and_high():
     ds = collect.rooms(FIVE, 1000, 15, seed=0)
     cons = consistent_rooms(Layout.from_rooms(FIVE), ds.obs, ds.actions, "position")
     assert cons[np.arange(1000), ds.labels].all()  # the true room always explains its own walk
-    acc = bayes_accuracy(cons, ds.labels)
+    acc = room_ceiling(room_posterior(Layout.from_rooms(FIVE), ds.obs, ds.actions, "position"))
     assert acc.shape == (16,)
     assert np.all(np.diff(acc) >= 0)
     assert acc[-1] >= 0.9
@@ -388,8 +393,8 @@ def test_ceiling_with_patch_observations_is_at_least_position():
     ds_both = collect.rooms(FIVE, 300, 5, seed=4, obs="position+patch")
     np.testing.assert_array_equal(ds_pos.actions, ds_both.actions)
     layout = Layout.from_rooms(FIVE)
-    a = bayes_accuracy(consistent_rooms(layout, ds_pos.obs, ds_pos.actions, "position"), ds_pos.labels)
-    b = bayes_accuracy(consistent_rooms(layout, ds_both.obs, ds_both.actions, "position+patch"), ds_both.labels)
+    a = room_ceiling(room_posterior(layout, ds_pos.obs, ds_pos.actions, "position"))
+    b = room_ceiling(room_posterior(layout, ds_both.obs, ds_both.actions, "position+patch"))
     assert np.all(b >= a - 1e-12)
     assert b[0] > a[0]
 
@@ -403,8 +408,8 @@ def test_ceiling_world_slots_identical_rooms():
     slot0 = np.array([0, 1] * 10)
     pos = layout.random_starts(rng, slot0)
     obs = observe(layout, slot0, pos, "position")[:, None]  # no transitions
-    cons = consistent_rooms(layout, obs, np.zeros((20, 0), dtype=np.int64), "position")
-    np.testing.assert_array_equal(bayes_accuracy(cons, slot0), [0.5])
+    post = room_posterior(layout, obs, np.zeros((20, 0), dtype=np.int64), "position")
+    np.testing.assert_array_equal(room_ceiling(post), [0.5])
 
 
 def test_meta_rooms_text_matches(tmp_path):

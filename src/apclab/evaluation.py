@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from apclab.analysis import cluster_scores, knn_accuracy, state_matches
-from apclab.bayes import bayes_accuracy, consistent_rooms
+from apclab.bayes import predictive_ceiling, room_ceiling, room_posterior
 from apclab.config import Config
 from apclab.data import Dataset
 from apclab.envs.gridworld import Layout
@@ -53,14 +53,35 @@ def prediction_scores(model: APC, ds: Dataset, s2: np.ndarray) -> dict[str, floa
     return out
 
 
-def bayes_ceiling(ds: Dataset) -> np.ndarray | None:
-    """Bayes ceiling after each step (T+1,) for gridworld room data; None for other data."""
+def _room_layout(ds: Dataset) -> Layout | None:
     if ds.meta.get("generator") != "rooms":
         return None
     rooms = parse_rooms(ds.meta["rooms"], "dataset meta")
-    layout = Layout.from_rooms([rooms[n] for n in ds.label_names])
-    cons = consistent_rooms(layout, ds.obs, ds.actions, ds.meta["obs_mode"], int(ds.meta.get("patch", 3)))
-    return bayes_accuracy(cons, ds.labels)
+    return Layout.from_rooms([rooms[n] for n in ds.label_names])
+
+
+def bayes_ceiling(ds: Dataset) -> np.ndarray | None:
+    """The exact room-accuracy ceiling after each step (T+1,), E[max posterior] (bayes.py), for gridworld room
+    data; None for other data."""
+    layout = _room_layout(ds)
+    if layout is None:
+        return None
+    post = room_posterior(layout, ds.obs, ds.actions, ds.meta["obs_mode"], int(ds.meta.get("patch", 3)))
+    return room_ceiling(post)
+
+
+def bayes_future_ceiling(ds: Dataset) -> float | None:
+    """The ceiling of `future_next_state_accuracy`: the posterior predictive's accuracy on the walk's
+    continuation, each next observation given every observation before it (bayes.py); None where the data has
+    no continuation or is not gridworld room data."""
+    layout = _room_layout(ds)
+    if layout is None or ds.future_obs is None:
+        return None
+    obs = np.concatenate([ds.obs, ds.future_obs], axis=1)
+    actions = np.concatenate([ds.actions, ds.future_actions], axis=1)
+    curve = predictive_ceiling(layout, obs, actions, ds.meta["obs_mode"], int(ds.meta.get("patch", 3)),
+                               first=ds.tau)
+    return float(curve.mean())
 
 
 def map_labels(train_names: list[str], ds: Dataset) -> np.ndarray:
@@ -91,6 +112,9 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset) -> dict[st
     if ceiling is not None:
         metrics["bayes_room_accuracy"] = float(ceiling[-1])
         metrics["room_accuracy_ratio"] = metrics["room_accuracy"] / float(ceiling[-1])
+    future = bayes_future_ceiling(ds)
+    if future is not None:
+        metrics["bayes_future_next_state_accuracy"] = future
     return metrics
 
 

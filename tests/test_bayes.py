@@ -1,0 +1,114 @@
+"""The exact ceilings (bayes.py) against brute-force enumeration on small rooms of unequal size, and a case
+worked by hand. Rooms of unequal size are what makes the posterior differ from uniform over consistent rooms."""
+
+from __future__ import annotations
+
+import itertools
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from apclab.bayes import predictive_ceiling, room_ceiling, room_posterior
+from apclab.envs.gridworld import Layout, observe
+from apclab.envs.layouts import parse_rooms
+
+# Three 3x3 rooms with 9, 7 and 5 free cells.
+ROOMS = list(parse_rooms("[open]\n...\n...\n...\n[bar]\n...\n.#.\n#..\n[cross]\n#.#\n...\n#.#\n").values())
+
+
+def walks(layout: Layout, tau: int, mode: str):
+    """Every (room, start cell, action sequence) of `tau` steps, with its probability and observations."""
+    rows, probs, slots = [], [], []
+    free = layout.free.reshape(layout.n_slots, -1)
+    for r in range(layout.n_slots):
+        cells = np.flatnonzero(free[r])
+        for cell, acts in itertools.product(cells, itertools.product(range(4), repeat=tau)):
+            pos = np.array([divmod(int(cell), layout.room_shape[1])])
+            slot = np.array([r])
+            obs = [observe(layout, slot, pos, mode)[0]]
+            for a in acts:
+                slot, pos = layout.step(slot, pos, np.array([a]))
+                obs.append(observe(layout, slot, pos, mode)[0])
+            rows.append((np.stack(obs), np.array(acts, dtype=np.int64)))
+            probs.append(Fraction(1, layout.n_slots) / len(cells) / 4**tau)
+            slots.append(r)
+    obs = np.stack([o for o, _ in rows])
+    actions = np.stack([a for _, a in rows]) if tau else np.zeros((len(rows), 0), dtype=np.int64)
+    return obs, actions, probs, slots
+
+
+def brute_posterior(layout: Layout, obs: np.ndarray, actions: np.ndarray, mode: str) -> np.ndarray:
+    """P(room | o_0..o_t) by enumerating, one at a time, every start cell of every room."""
+    free = layout.free.reshape(layout.n_slots, -1)
+    n, t1 = obs.shape[:2]
+    out = np.zeros((n, layout.n_slots, t1))
+    for i in range(n):
+        like = np.zeros((layout.n_slots, t1))
+        for r in range(layout.n_slots):
+            cells = np.flatnonzero(free[r])
+            for cell in cells:
+                slot, pos = np.array([r]), np.array([divmod(int(cell), layout.room_shape[1])])
+                ok = True
+                for t in range(t1):
+                    if t:
+                        slot, pos = layout.step(slot, pos, actions[i, t - 1 : t])
+                    ok = ok and bool((observe(layout, slot, pos, mode)[0] == obs[i, t]).all())
+                    like[r, t] += ok / len(cells)
+        out[i] = like / like.sum(axis=0)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["position", "patch"])
+def test_posterior_equals_brute_force_on_rooms_of_unequal_size(mode):
+    layout = Layout.from_rooms(ROOMS)
+    obs, actions, probs, _ = walks(layout, 2, mode)
+    post = room_posterior(layout, obs, actions, mode)
+    np.testing.assert_allclose(post, brute_posterior(layout, obs, actions, mode), atol=1e-12)
+    if mode == "position":  # not the uniform posterior over consistent rooms, which these rooms' sizes rule out
+        consistent = post > 0
+        assert not np.allclose(post, consistent / consistent.sum(axis=1, keepdims=True))
+
+
+def test_ceiling_is_the_expected_largest_posterior_worked_by_hand():
+    # 'open' (9 free cells) and 'cross' (5, all of them free in 'open'): a start cell free in both gives
+    # P(open) : P(cross) = 1/9 : 1/5, so max = 9/14; the 4 cells only 'open' has give 1. Expected over the
+    # generative distribution: 1/2 (5/9 * 9/14 + 4/9) + 1/2 * 9/14 = 13/18 (a uniform posterior says 11/18).
+    layout = Layout.from_rooms([ROOMS[0], ROOMS[2]])
+    obs, actions, probs, _ = walks(layout, 0, "position")
+    best = room_posterior(layout, obs, actions, "position").max(axis=1)[:, 0]
+    expected = sum(float(p) * b for p, b in zip(probs, best, strict=True))
+    assert abs(expected - 13 / 18) < 1e-12
+    # the ceiling of a data set is that largest posterior averaged over its walks
+    assert room_ceiling(room_posterior(layout, obs[:3], actions[:3], "position"))[0] == pytest.approx(best[:3].mean())
+
+
+def test_predictive_ceiling_equals_brute_force():
+    layout = Layout.from_rooms(ROOMS)
+    obs, actions, _, _ = walks(layout, 3, "patch")
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(obs), size=60, replace=False)
+    obs, actions = obs[pick], actions[pick]
+    got = predictive_ceiling(layout, obs, actions, "patch", first=1)
+    free = layout.free.reshape(layout.n_slots, -1)
+    want = []
+    for t in range(1, 3):  # predict o_{t+1} from o_0..o_t
+        acc = []
+        for i in range(len(obs)):
+            mass: dict[bytes, float] = {}
+            for r in range(layout.n_slots):
+                cells = np.flatnonzero(free[r])
+                for cell in cells:
+                    slot, pos = np.array([r]), np.array([divmod(int(cell), layout.room_shape[1])])
+                    ok = bool((observe(layout, slot, pos, "patch")[0] == obs[i, 0]).all())
+                    for s in range(1, t + 2):
+                        slot, pos = layout.step(slot, pos, actions[i, s - 1 : s])
+                        o = observe(layout, slot, pos, "patch")[0]
+                        if s <= t:
+                            ok = ok and bool((o == obs[i, s]).all())
+                    if ok:
+                        mass[o.tobytes()] = mass.get(o.tobytes(), 0.0) + 1 / len(cells)
+            acc.append(max(mass.values()) / sum(mass.values()))
+        want.append(np.mean(acc))
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert got.shape == (2,) and np.all(got <= 1.0) and np.all(got > 0.3)
