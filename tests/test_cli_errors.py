@@ -5,6 +5,7 @@ here a few of them run as real processes: one line `apclab: error: ...` on stder
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -125,3 +126,12 @@ def test_subprocess_help():
     assert proc.returncode == 0
     assert "inference.eta" in proc.stdout
     assert proc.stderr == ""
+
+
+def test_json_output_is_strict_json():
+    """`--json` and the experiment summary are strict JSON: a metric that could not be computed is null."""
+    from apclab.cli import strict_json
+
+    text = strict_json({"room_accuracy": float("nan"), "x": [1.0, float("inf")], "n": 3})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict constant {c}")) == {
+        "room_accuracy": None, "x": [1.0, None], "n": 3}

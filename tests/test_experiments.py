@@ -38,6 +38,19 @@ def test_inference_trajectories(tmp_path):
     assert np.all(acc <= ceiling + 0.1)  # 200 walks: within sampling noise of the ceiling, never far above
 
 
+def test_rises_is_false_for_a_model_whose_s2_does_not_move(tmp_path, monkeypatch):
+    """`rises` on a broken model: an inference whose s2 is noise that ignores the walk gives a flat curve at
+    chance, and `rises` False."""
+    from apclab.experiments import inference_trajectories as it
+
+    assert it.rises([0.3, 0.35, 0.4, 0.45, 0.5, 0.55], 200) and not it.rises([0.3, 0.31, 0.29, 0.3, 0.31, 0.3], 200)
+    rng = np.random.default_rng(0)
+    monkeypatch.setattr(it, "infer_dataset", lambda model, ds, cfg, trajectory=False: rng.normal(
+        size=(ds.n_episodes, ds.tau + 1, cfg.model.d)).astype(np.float32))
+    m = run_experiment("inference-trajectories", tmp_path, preset("debug"), "debug", {})
+    assert m["rises"] is False and max(m["room_accuracy_by_t"]) < 0.3
+
+
 def test_clusters(tmp_path):
     m = _run("clusters", tmp_path)
     assert m["n_episodes"] == 200

@@ -42,6 +42,22 @@ def _config(args: argparse.Namespace, kind: str = "episodes"):
     return cfg
 
 
+def strict_json(obj, indent: int | None = None) -> str:
+    """JSON a strict parser reads: a NaN or an infinity (a metric that could not be computed) becomes null."""
+    import math
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse's usage errors as one line, like every other bad input (argparse prints usage + error)."""
 
@@ -251,7 +267,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _print_metrics(metrics: dict, as_json: bool, width: int) -> None:
     if as_json:
-        print(json.dumps(metrics))
+        print(strict_json(metrics))
     else:
         for k, v in metrics.items():
             print(f"{k:{width}s} {v:.4f}" if isinstance(v, float) else f"{k:{width}s} {v}")
@@ -292,7 +308,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise
     finally:
         bar.close()
-    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, list)}, indent=1))
+    print(strict_json({k: v for k, v in metrics.items() if not isinstance(v, list)}, indent=1))
     print(f"wrote {args.out}/metrics.json, summary.md and figures in {time.perf_counter() - t0:.0f}s")
     return 0
 
@@ -306,7 +322,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         metrics = run_demo(out, progress=bar, log=print)
     finally:
         bar.close()
-    print(json.dumps(metrics, indent=1))
+    print(strict_json(metrics, indent=1))
     return 0
 
 

@@ -58,10 +58,20 @@ def run(ctx: Context) -> dict:
         "room_accuracy_by_t": acc, "bayes_room_accuracy_by_t": ceiling.tolist(),
         "room_accuracy": acc[-1], "bayes_room_accuracy": float(ceiling[-1]),
         "room_accuracy_ratio": acc[-1] / float(ceiling[-1]),
-        "rises": bool(np.all(np.diff(np.maximum.accumulate(acc)) >= 0) and acc[-1] > acc[0]),
+        "rises": rises(acc, ev.n_episodes),
         "n_episodes": ev.n_episodes,
     }
     return write_results(ctx, NAME, CLAIM, metrics, figures)
+
+
+def rises(acc: list[float], n: int) -> bool:
+    """The curve rises with the evidence: the mean accuracy over its last third exceeds that over its first third
+    by more than twice the standard error of their difference (binomial, `n` walks at each t). A model whose s2
+    does not move with the walk gives a flat curve, and so False."""
+    k = max(1, len(acc) // 3)
+    first, last = float(np.mean(acc[:k])), float(np.mean(acc[-k:]))
+    se = np.sqrt((first * (1 - first) + last * (1 - last)) / (n * k))
+    return bool(last - first > 2 * se)
 
 
 def _plot_curve(ctx: Context, acc: list[float], ceiling: np.ndarray) -> str:
