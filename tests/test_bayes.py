@@ -112,3 +112,36 @@ def test_predictive_ceiling_equals_brute_force():
         want.append(np.mean(acc))
     np.testing.assert_allclose(got, want, atol=1e-12)
     assert got.shape == (2,) and np.all(got <= 1.0) and np.all(got > 0.3)
+
+
+def test_trivial_baselines_against_the_walks_positions(five_rooms):
+    """Copying the last observation is right exactly where the agent bumped into a wall or an edge."""
+    from apclab import collect
+    from apclab.evaluation import bayes_ceiling, map_labels, trivial_baselines
+
+    train, ev = collect.rooms(five_rooms, 1000, 8, seed=1), collect.rooms(five_rooms, 400, 8, seed=2)
+    m = trivial_baselines(train, ev, map_labels(train.label_names, ev), 5, 1000)
+    pos = ev.extra["positions"]
+    stayed = (pos[:, 1:] == pos[:, :-1]).all(-1)
+    assert m["copy_next_state_accuracy"] == pytest.approx(stayed.mean(), abs=1e-6)
+    assert 0.2 < m["copy_next_state_accuracy"] < 0.7
+    # the first cell alone says little about the room; the whole walk more, but no more than its ceiling allows
+    ceiling = bayes_ceiling(ev)
+    assert m["raw_first_knn_room_accuracy"] < ceiling[0] + 0.08
+    assert m["raw_first_knn_room_accuracy"] < m["raw_walk_knn_room_accuracy"] < ceiling[-1] + 0.05
+
+
+def test_walks_seen_in_training_are_found(five_rooms):
+    from apclab import collect
+    from apclab.evaluation import seen_in_training
+
+    train = collect.rooms(five_rooms, 2000, 2, seed=1)
+    test = collect.rooms(five_rooms, 300, 2, seed=2)
+    seen = seen_in_training(train, test)
+    # by hand: a test walk is seen when some training walk has its observations and actions
+    pairs = {(tr_o.tobytes(), tr_a.tobytes()) for tr_o, tr_a in zip(train.obs, train.actions, strict=True)}
+    expected = np.array([(o.tobytes(), a.tobytes()) in pairs for o, a in zip(test.obs, test.actions, strict=True)])
+    np.testing.assert_array_equal(seen, expected)
+    assert 0.3 < seen.mean() < 1.0  # walks of 2 steps in five 5x5 rooms repeat often
+    long_train, long_test = collect.rooms(five_rooms, 50, 15, seed=1), collect.rooms(five_rooms, 50, 15, seed=3)
+    assert not seen_in_training(long_train, long_test).any()

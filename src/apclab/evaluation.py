@@ -84,6 +84,46 @@ def bayes_future_ceiling(ds: Dataset) -> float | None:
     return float(curve.mean())
 
 
+def trivial_baselines(train_ds: Dataset, ds: Dataset, labels: np.ndarray, k: int, reference: int) -> dict:
+    """What needs no model, beside every score: next-state accuracy of copying the last observation (on the walk
+    and on its continuation), and room accuracy of a k-NN on the raw observations (the first one alone, and the
+    whole walk flattened), fit on the same reference episodes as the s2 classifier."""
+    spec = ds.spec
+    obs = torch.as_tensor(ds.obs, dtype=torch.float32)
+    out = {"copy_next_state_accuracy": float(state_matches(obs[:, :-1], obs[:, 1:], spec).float().mean())}
+    if ds.future_obs is not None:
+        fo = torch.as_tensor(ds.future_obs, dtype=torch.float32)
+        before = torch.cat([obs[:, -1:], fo[:, :-1]], dim=1)
+        out["copy_future_next_state_accuracy"] = float(state_matches(before, fo, spec).float().mean())
+    ref = train_ds.subset(np.arange(min(reference, train_ds.n_episodes)))
+    known = labels >= 0
+    if known.any() and ref.obs.shape[1:] == ds.obs.shape[1:]:
+        out["raw_first_knn_room_accuracy"] = knn_accuracy(ref.obs[:, 0], ref.labels, ds.obs[known, 0],
+                                                           labels[known], k)
+        out["raw_walk_knn_room_accuracy"] = knn_accuracy(ref.obs.reshape(ref.n_episodes, -1), ref.labels,
+                                                          ds.obs[known].reshape(int(known.sum()), -1), labels[known], k)
+    return out
+
+
+def _rows(x: np.ndarray) -> np.ndarray:
+    """Each episode's array as one opaque value (a void scalar of its bytes), for exact comparison."""
+    x = np.ascontiguousarray(x.reshape(x.shape[0], -1))
+    return x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1])))[:, 0]
+
+
+def seen_in_training(train_ds: Dataset, ds: Dataset) -> np.ndarray:
+    """(N,) bool: episode n of `ds` occurs verbatim among the training walks (same observations, same actions).
+    Short walks in small rooms repeat by chance; a score on them partly measures memory."""
+    if train_ds.obs.shape[1:] != ds.obs.shape[1:] or train_ds.obs.dtype != ds.obs.dtype:
+        return np.zeros(ds.n_episodes, dtype=bool)
+    walk = lambda d: _rows(np.concatenate([d.obs.reshape(d.n_episodes, -1).astype(np.float64),  # noqa: E731
+                                           d.actions.astype(np.float64)], axis=1))
+    return np.isin(walk(ds), walk(train_ds))
+
+
+OVERLAP_REPORTED = 0.10  # above this share of test walks seen in training, scores on the unseen ones are added
+
+
 def map_labels(train_names: list[str], ds: Dataset) -> np.ndarray:
     """The dataset's labels as indices into the training label names (-1 where the name is unknown)."""
     lookup = {n: i for i, n in enumerate(train_names)}
@@ -91,7 +131,10 @@ def map_labels(train_names: list[str], ds: Dataset) -> np.ndarray:
     return table[ds.labels]
 
 
-def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset) -> dict[str, float]:
+def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: bool = True) -> dict[str, float]:
+    """Every metric of `apclab evaluate` on `ds`, the kNN room classifier fit on `train_ds`'s first episodes.
+    `test_walks_in_training_share` is the share of `ds`'s walks that occur verbatim in `train_ds`; above
+    OVERLAP_REPORTED, the scores on the other walks follow as `unseen_*`."""
     if ds.obs_dim != model.obs_dim:
         raise ApclabError(f"evaluate: the dataset has {ds.obs_dim} values per observation, the model was "
                           f"trained on {model.obs_dim}")
@@ -112,9 +155,19 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset) -> dict[st
     if ceiling is not None:
         metrics["bayes_room_accuracy"] = float(ceiling[-1])
         metrics["room_accuracy_ratio"] = metrics["room_accuracy"] / float(ceiling[-1])
+    metrics.update(trivial_baselines(train_ds, ds, labels, cfg.eval.knn_k, cfg.eval.reference_episodes))
     future = bayes_future_ceiling(ds)
     if future is not None:
         metrics["bayes_future_next_state_accuracy"] = future
+    if overlap:
+        seen = seen_in_training(train_ds, ds)
+        metrics["test_walks_in_training_share"] = float(seen.mean())
+        if seen.mean() > OVERLAP_REPORTED and (~seen).any():
+            unseen = evaluate(model, cfg, train_ds, ds.subset(np.flatnonzero(~seen)), overlap=False)
+            metrics["unseen_n_episodes"] = int((~seen).sum())
+            for k in ("room_accuracy", "bayes_room_accuracy", "next_state_accuracy", "future_next_state_accuracy"):
+                if k in unseen:
+                    metrics[f"unseen_{k}"] = unseen[k]
     return metrics
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from apclab import collect
 from apclab.analysis import pca_2d
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import bayes_ceiling, infer_dataset
+from apclab.evaluation import OVERLAP_REPORTED, bayes_ceiling, infer_dataset, seen_in_training
 from apclab.experiments.common import Context, train_rooms, write_results
 
 NAME = "one-shot"
@@ -35,7 +35,7 @@ def params_for(preset: str) -> Params:
 def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    model, _, _ = train_rooms(ctx, "tau5", rooms, p.tau, p.train_episodes)
+    model, train_ds, _ = train_rooms(ctx, "tau5", rooms, p.tau, p.train_episodes)
     background = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
     shots = collect.rooms(rooms, p.one_shot_trials, p.tau, seed=3)
     bg = infer_dataset(model, background, ctx.cfg)
@@ -47,6 +47,12 @@ def run(ctx: Context) -> dict:
     figure = _plot(ctx, bg, background.labels, s2, shots.labels, hits, background.label_names)
     metrics = {"one_shot_accuracy": float(hits.mean()), "bayes_room_accuracy": ceiling,
                "one_shot_ratio": float(hits.mean()) / ceiling, "n_trials": int(len(hits))}
+    seen = seen_in_training(train_ds, shots)  # short walks repeat: how many of the trials were trained on
+    metrics["test_walks_in_training_share"] = float(seen.mean())
+    if seen.mean() > OVERLAP_REPORTED and (~seen).any():
+        metrics["unseen_one_shot_accuracy"] = float(hits[~seen].mean())
+        metrics["unseen_bayes_room_accuracy"] = float(bayes_ceiling(shots.subset(np.flatnonzero(~seen)))[-1])
+        metrics["unseen_n_trials"] = int((~seen).sum())
     return write_results(ctx, NAME, CLAIM, metrics, [figure])
 
 
