@@ -278,3 +278,19 @@ def test_jobs_run_in_processes_with_the_same_results(first, tmp_path):
         assert untimed(a) == untimed(b)
     with pytest.raises(ApclabError, match="--jobs"):
         rep.reproduce(tmp_path / "bad", "debug", QUICK, jobs=0)
+
+
+def test_report_says_whether_each_bar_was_met_and_marks_a_debug_run(copy, monkeypatch):
+    """A green `ok` says the experiment ran; the bar badge says what its numbers say of the claim."""
+    from apclab.reproduce.report import bar_status
+
+    assert bar_status({"meets_bars": True}) == "bar met" and bar_status({"rises": False}) == "bar missed"
+    assert bar_status({"meets_bars": True, "rises": False}) == "bar missed" and bar_status({"x": 1}) == "no bar"
+    name = QUICK[0]
+    m = json.loads((copy / name / "metrics.json").read_text())
+    (copy / name / "metrics.json").write_text(json.dumps({**m, "meets_bars": False}))
+    monkeypatch.setattr(runner, "run_experiment", lambda *a, **k: pytest.fail("a current experiment was run"))
+    rep.reproduce(copy, "debug", QUICK)
+    page = (copy / "index.html").read_text()
+    assert re.search(rf'data-experiment="{name}" data-status="skipped" data-bar="bar missed"', page)
+    assert "They are not results" in page  # the debug banner

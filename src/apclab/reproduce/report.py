@@ -42,6 +42,9 @@ section { border-top: 2px solid #ddd; padding: 0.5em 0 1em; }
 .status { font-weight: 600; padding: 0 0.4em; border-radius: 3px; }
 .status-ok { background: #d8f5d8; color: #145214; } .status-skipped { background: #dde9f8; color: #123d70; }
 .status-failed { background: #f8d8d8; color: #7a1010; } .status-not-run { background: #eee; color: #555; }
+.status-bar-met { background: #d8f5d8; color: #145214; } .status-bar-missed { background: #f8e6c8; color: #6b3d00; }
+.status-no-bar { background: #eee; color: #555; }
+.banner { background: #fff3cd; border: 1px solid #e0c36b; padding: 0.5em 0.8em; font-weight: 600; }
 .claim { font-size: 1.05em; border-left: 4px solid #7a9cc6; padding-left: 0.7em; margin: 0.5em 0; }
 .row { display: flex; flex-wrap: wrap; gap: 1.5em; align-items: flex-start; }
 .text { flex: 1 1 380px; min-width: 320px; } .wide { overflow-x: auto; }
@@ -76,13 +79,16 @@ def _header(r: Reproduction) -> str:
     summary = ", ".join(f"{n} {s}" for s, n in counts.items() if n)
     only = f", only {', '.join(r.only)}" if r.only else ""
     interrupted = ' <span class="status status-failed">interrupted</span>' if r.interrupted else ""
+    banner = ('<p class="banner">Preset <code>debug</code>: every number on this page comes from models trained '
+              'for seconds, to test the pipeline. They are not results; run <code>--preset small</code> or '
+              '<code>paper</code> for those.</p>\n' if r.preset == "debug" else "")
     rows = []
     for o in r.outcomes:
         what = EXPERIMENTS[o.name]
         rows.append(f'<tr><td><a href="#{_anchor(o.name)}">{_e(o.name)}</a></td><td>{_e(what)}</td>'
-                    f"<td>{_status(o.status)}</td><td class=\"num\">{_seconds(o.seconds)}</td></tr>")
+                    f"<td>{_status(o.status)}{_bar_badge(r, o)}</td><td class=\"num\">{_seconds(o.seconds)}</td></tr>")
     total = sum(o.seconds or 0.0 for o in r.outcomes if o.status in ("ok", "skipped", "failed"))
-    return (f"<p>Preset <code>{_e(r.preset)}</code>{_e(only)}; apclab {_e(r.code['apclab_version'])}, code "
+    return (f"{banner}<p>Preset <code>{_e(r.preset)}</code>{_e(only)}; apclab {_e(r.code['apclab_version'])}, code "
             f"<code>{_e(r.code['code_hash'][:12])}</code>; started {_e(r.started)}; this run took "
             f"{_seconds(r.seconds)}{interrupted}. Experiments: {_e(summary)}.</p>\n"
             f"<p>Regenerate everything: <code>apclab reproduce --out {_e(str(r.out))} --preset "
@@ -111,12 +117,32 @@ def _machine(m: dict | None) -> str:
 # --- one experiment -------------------------------------------------------------------------------------------
 
 
+BAR_FLAGS = ("meets_bars", "rises")  # metrics an experiment computes to say whether its claim's bar was met
+
+
+def bar_status(metrics: dict) -> str:
+    """`bar met`, `bar missed` (any flag of BAR_FLAGS false), or `no bar` (the experiment states none): what the
+    numbers say of the claim, beside whether the experiment ran."""
+    flags = [metrics[k] for k in BAR_FLAGS if isinstance(metrics.get(k), bool)]
+    if not flags:
+        return "no bar"
+    return "bar met" if all(flags) else "bar missed"
+
+
+def _bar_badge(r: Reproduction, o: Outcome) -> str:
+    if o.status not in ("ok", "skipped"):
+        return ""
+    return " " + _status(bar_status(_read_json(r.out / o.name / "metrics.json")))
+
+
 def _section(r: Reproduction, o: Outcome) -> str:
     d = r.out / o.name
     what = EXPERIMENTS[o.name]
     claim = _claim(o.name)
+    bar = bar_status(_read_json(d / "metrics.json")) if o.status in ("ok", "skipped") else ""
+    badge = f" {_status(bar)}" if bar else ""
     head = (f'<section id="{_anchor(o.name)}" class="experiment" data-experiment="{_e(o.name)}" '
-            f'data-status="{_e(o.status)}">\n<h2>{_e(o.name)} {_status(o.status)}</h2>\n'
+            f'data-status="{_e(o.status)}" data-bar="{_e(bar)}">\n<h2>{_e(o.name)} {_status(o.status)}{badge}</h2>\n'
             f'<p class="muted">{_e(what)}</p>\n')
     text = [f'<p class="claim">{_e(claim)}</p>']
     figures, wide = "", ""
