@@ -99,7 +99,7 @@ def test_another_preset_or_code_version_reruns(copy, monkeypatch):
     assert not rep.is_current(out / "sweep-length", {**key, "code_hash": "0" * 64})
     ran = []
 
-    def fake(name, d, cfg, preset, overrides, progress=None, log=None):
+    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
         ran.append(name)
         (d / "metrics.json").write_text("{}")
 
@@ -170,7 +170,7 @@ def test_an_interrupted_experiment_continues_in_place_a_stale_one_starts_afresh(
     cfg, code = preset("debug"), rep.code_version()
     found = {}
 
-    def fake(name, d, cfg, preset, overrides, progress=None, log=None):
+    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
         found[name] = (d / "sentinel").exists()
         (d / "metrics.json").write_text("{}")
 
@@ -236,7 +236,7 @@ def test_cli_reproduce_prints_where_the_report_is(copy, capsys):
 
 
 def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, monkeypatch):
-    def interrupted(name, d, cfg, preset, overrides, progress=None, log=None):
+    def interrupted(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
         (d / "sentinel").write_text("")
         raise KeyboardInterrupt
 

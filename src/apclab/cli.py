@@ -301,8 +301,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     made, bar = _missing_dirs(out), _bar("upd")
     try:
+        if args.seeds < 1:
+            raise ApclabError(f"--seeds: must be >= 1, got {args.seeds}")
         metrics = experiments.run_experiment(args.name, out, cfg, args.preset, overrides, progress=bar,
-                                             log=lambda s: print(s, file=sys.stderr))
+                                             log=lambda s: print(s, file=sys.stderr), seeds=args.seeds)
     except ApclabError:  # an experiment's own checks refused its parameters: leave no empty directory behind
         _remove_empty(made)
         raise
@@ -352,7 +354,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     try:
         result = reproduce.reproduce(out, args.preset, args.only, progress_for=progress_for, done=done,
-                                     log=lambda s: tqdm.write(s, file=sys.stderr), jobs=args.jobs)
+                                     log=lambda s: tqdm.write(s, file=sys.stderr), jobs=args.jobs,
+                                     seeds=args.seeds)
     except ApclabError:  # refused before anything ran: leave no empty directory behind
         _remove_empty(made)
         raise
@@ -436,6 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--preset", default="small", choices=sorted(PRESETS),
                    help="model preset (default: small; paper = one inference step per transition)")
     x.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key or exp.PARAM")
+    x.add_argument("--seeds", type=int, default=1, help="training seeds (train.seed + 0..N-1), each run into "
+                   "DIR/seed-K/; DIR/metrics.json then holds each headline metric M as the mean, M_seeds and the "
+                   "95%% interval M_ci95 (default 1)")
     x.add_argument("--rooms", help="rooms file, for experiments that take one (planning, changing-goals, new-world)")
     x.add_argument("--world", help="world file, for experiments that take one (planning, changing-goals, new-world)")
     x.set_defaults(func=cmd_experiment)
@@ -453,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "--list); the report still shows the others' current results")
     r.add_argument("--jobs", type=int, default=1, help="experiments run at once, each in its own process with one "
                    "torch thread (default 1; 2 on a 2-core machine halves the wall time)")
+    r.add_argument("--seeds", type=int, default=1, help="training seeds per experiment: each headline metric M "
+                   "becomes the mean, with M_seeds and the 95%% interval M_ci95 (default 1; N seeds take N times "
+                   "as long)")
     r.set_defaults(func=cmd_reproduce)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",

@@ -49,8 +49,17 @@ def model_kind(name: str) -> str:
 
 
 def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides: dict[str, Any],
-                   progress: Callable | None = None, log: Callable[[str], None] = lambda s: None) -> dict:
+                   progress: Callable | None = None, log: Callable[[str], None] = lambda s: None,
+                   seeds: int = 1) -> dict:
+    """Run experiment `name` into `out`. With `seeds` > 1, once per training seed into `out/seed-K/`, and
+    `out/metrics.json` holds each headline metric's mean, per-seed values and 95% interval (seeds.py)."""
+    from apclab.experiments.seeds import run_seeds
+
     module = _module(name)
     params = apply_params(module.params_for(preset), exp_overrides, name)
+    if seeds < 1:
+        raise ApclabError(f"seeds: must be >= 1, got {seeds}")
     out.mkdir(parents=True, exist_ok=True)
-    return module.run(Context(cfg, preset, out, params, progress, log))
+    if seeds == 1:
+        return module.run(Context(cfg, preset, out, params, progress, log))
+    return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log)), out, cfg, seeds)

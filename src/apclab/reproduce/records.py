@@ -92,10 +92,10 @@ def code_version() -> dict:
     return {"apclab_version": apclab.__version__, "code_hash": h.hexdigest(), "files": len(files)}
 
 
-def experiment_key(name: str, preset: str, cfg: Config, code: dict) -> dict:
+def experiment_key(name: str, preset: str, cfg: Config, code: dict, seeds: int = 1) -> dict:
     """What a run of `name` depends on, as JSON (tuples as lists): two runs with equal keys give equal results."""
     module = import_module(module_name(name))
-    key = {"experiment": name, "preset": preset, "config": dataclasses.asdict(cfg),
+    key = {"experiment": name, "preset": preset, "seeds": seeds, "config": dataclasses.asdict(cfg),
            "params": dataclasses.asdict(module.params_for(preset)),
            "apclab_version": code["apclab_version"], "code_hash": code["code_hash"]}
     return json.loads(json.dumps(key))
@@ -183,9 +183,10 @@ def check_out(out: Path, names: list[str]) -> None:
                               f"move them away or choose another --out")
 
 
-def command(name: str, out: Path, preset: str) -> str:
+def command(name: str, out: Path, preset: str, seeds: int = 1) -> str:
     """The command that regenerates one experiment's results on its own."""
-    return f"apclab experiment {name} --out {out / name} --preset {preset}"
+    more = f" --seeds {seeds}" if seeds > 1 else ""
+    return f"apclab experiment {name} --out {out / name} --preset {preset}{more}"
 
 
 def one_line(e: BaseException) -> str:

@@ -53,7 +53,7 @@ from apclab.reproduce.report import write_report
 def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = None,
               progress_for: Callable[[str], Callable | None] = lambda name: None,
               done: Callable[[Outcome], None] = lambda outcome: None,
-              log: Callable[[str], None] = lambda s: None, jobs: int = 1) -> Reproduction:
+              log: Callable[[str], None] = lambda s: None, jobs: int = 1, seeds: int = 1) -> Reproduction:
     """Run every experiment (or those in `only`) into `out/<name>/` unless current, then write `out/index.html`.
 
     `progress_for(name)` is called before an experiment runs and returns its progress callback (or None);
@@ -65,6 +65,8 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     out = Path(out)
     if jobs < 1:
         raise ApclabError(f"--jobs: must be >= 1, got {jobs}")
+    if seeds < 1:
+        raise ApclabError(f"--seeds: must be >= 1, got {seeds}")
     names = select(only)
     cfg = preset_config(preset)
     if out.exists() and not out.is_dir():
@@ -78,16 +80,16 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     interrupted = False
     try:
         if jobs > 1:
-            _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done)
+            _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done, seeds)
         for name in names:
             if name not in outcomes:
-                outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log)
+                outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log, seeds)
                 done(outcomes[name])
     except KeyboardInterrupt:  # the report still shows what finished; a rerun continues where this stopped
         interrupted = True
     for name in EXPERIMENTS:  # the unselected ones: their earlier results, where current, else `not run`
         if name not in outcomes:
-            outcomes[name] = _earlier(out, name, preset, cfg, code, selected=name in names)
+            outcomes[name] = _earlier(out, name, preset, cfg, code, selected=name in names, seeds=seeds)
     result = Reproduction(out, preset, list(only or []), [outcomes[n] for n in EXPERIMENTS],
                           time.perf_counter() - t0, host, code, started, interrupted=interrupted)
     write_json(out / RUN_RECORD, result.to_dict())
@@ -98,10 +100,10 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
 
 
 def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
-         progress_for: Callable[[str], Callable | None], log: Callable[[str], None]) -> Outcome:
+         progress_for: Callable[[str], Callable | None], log: Callable[[str], None], seeds: int = 1) -> Outcome:
     d = out / name
     try:
-        key = experiment_key(name, preset, cfg, code)
+        key = experiment_key(name, preset, cfg, code, seeds)
     except Exception as e:  # noqa: BLE001 - an experiment that does not import is a failed experiment
         return Outcome(name, "failed", error=one_line(e), stamp={"traceback": traceback.format_exc()})
     if is_current(d, key):
@@ -116,13 +118,13 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
     log(f"[reproduce] {name}: {'continuing' if resumed else 'running'} into {d}")
     t0 = time.perf_counter()
     try:
-        run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log)
+        run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log, seeds=seeds)
         status, error, tb = "ok", "", ""
     except Exception as e:  # noqa: BLE001 - recorded and shown as failed; the other experiments still run
         status, error, tb = "failed", one_line(e), traceback.format_exc()
     seconds = time.perf_counter() - t0
     stamp = {"status": status, "key": key, "seconds": seconds, "finished": now(), "machine": host,
-             "resumed": resumed, "command": command(name, out, preset)}
+             "resumed": resumed, "command": command(name, out, preset, seeds)}
     if status == "failed":
         stamp.update(error=error, traceback=tb)
     write_json(d / STAMP, stamp)
@@ -146,7 +148,7 @@ def _quiet(s: str) -> None:
 
 
 def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: dict, host: dict, jobs: int,
-                  outcomes: dict[str, Outcome], done: Callable[[Outcome], None]) -> None:
+                  outcomes: dict[str, Outcome], done: Callable[[Outcome], None], seeds: int = 1) -> None:
     """Run `names` in `jobs` worker processes (spawned: no forked torch state), recording each as it ends."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -154,7 +156,7 @@ def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: d
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_one_thread)
     try:
-        futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet): n for n in names}
+        futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet, seeds): n for n in names}
         for f in as_completed(futures):
             outcomes[futures[f]] = f.result()
             done(outcomes[futures[f]])
@@ -162,12 +164,12 @@ def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: d
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _earlier(out: Path, name: str, preset: str, cfg: Config, code: dict, selected: bool) -> Outcome:
+def _earlier(out: Path, name: str, preset: str, cfg: Config, code: dict, selected: bool, seeds: int = 1) -> Outcome:
     """An experiment this invocation did not reach: shown with its earlier results where they are current."""
     d = out / name
     why = "interrupted before it ran" if selected else "not selected (--only)"
     try:
-        key = experiment_key(name, preset, cfg, code)
+        key = experiment_key(name, preset, cfg, code, seeds)
     except Exception as e:  # noqa: BLE001
         return Outcome(name, "not run", error=one_line(e), note=why)
     stamp = read_stamp(d)

@@ -1,0 +1,98 @@
+"""An experiment over several training seeds: each seed's run in `DIR/seed-K/`, and `DIR/metrics.json` with every
+headline metric `M` as its mean over the seeds, `M_seeds` (the per-seed values) and `M_ci95` (the 95% interval
+of the mean, Student's t over the seeds; null for one seed).
+
+Seed K trains with `train.seed` = the config's + K (weight initialisation and minibatch order); the walks an
+experiment collects are the same for every K, so the interval is over the learner's seeds, not over data sets.
+The figures of `seed-0/` are copied into `DIR/` to stand for the run. A headline metric is a top-level number
+or flag of the experiment's metrics, less timings (`*_seconds`) and counts (`n_*`); a flag's mean is whether it
+held for every seed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from scipy import stats
+
+from apclab.config import Config
+from apclab.fileio import atomic_write_text
+
+
+def headline(key: str, value: Any) -> bool:
+    numeric = isinstance(value, int | float) and not isinstance(value, bool)
+    return (numeric or isinstance(value, bool)) and not key.endswith("_seconds") and not key.startswith("n_") \
+        and key not in ("points",)
+
+
+def interval(values: list[float]) -> list[float] | None:
+    """The 95% interval of the mean of `values` (Student's t, n - 1 degrees of freedom); None for n < 2."""
+    n = len(values)
+    if n < 2 or any(not math.isfinite(v) for v in values):
+        return None
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return [mean - half, mean + half]
+
+
+def aggregate(per_seed: list[dict]) -> dict:
+    """The metrics of several seeds' runs as one: headline metrics averaged with `_seeds` and `_ci95` beside
+    them, row by row in a table metric (a list of dicts); everything else (lists, strings, timings) as the first
+    seed gave it."""
+    first = per_seed[0]
+    out: dict[str, Any] = {}
+    for key, value in first.items():
+        if _rows(value) and all(_rows(m.get(key)) and len(m[key]) == len(value) for m in per_seed):
+            out[key] = [_row(list(rows)) for rows in zip(*(m[key] for m in per_seed), strict=True)]
+            continue
+        if not headline(key, value) or not all(key in m for m in per_seed):
+            out[key] = value
+            continue
+        values = [m[key] for m in per_seed]
+        if isinstance(value, int) and not isinstance(value, bool) and len(set(values)) == 1:
+            out[key] = value  # an identifier or a count the seeds share (tau, d): not a measurement
+            continue
+        if isinstance(value, bool):
+            out[key], out[f"{key}_seeds"] = all(values), values
+            continue
+        values = [float(v) for v in values]
+        out[key] = sum(values) / len(values)
+        out[f"{key}_seeds"] = values
+        out[f"{key}_ci95"] = interval(values)
+    out["seeds"] = len(per_seed)
+    return out
+
+
+def _rows(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(r, dict) for r in v)
+
+
+def _row(rows: list[dict]) -> dict:
+    """One row of a table metric (sweep-length's by_tau) over the seeds, aggregated like the top level."""
+    row = aggregate(rows)
+    row.pop("seeds")
+    return row
+
+
+def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, seeds: int) -> dict:
+    """`run_one(dir, cfg)` for each seed into `out/seed-K`, then `out/metrics.json` with the aggregate."""
+    per_seed = []
+    for k in range(seeds):
+        d = out / f"seed-{k}"
+        d.mkdir(parents=True, exist_ok=True)
+        per_seed.append(run_one(d, replace(cfg, train=replace(cfg.train, seed=cfg.train.seed + k))))
+    metrics = aggregate(per_seed)
+    for fig in sorted((out / "seed-0").glob("*.png")):  # the figures of seed 0 stand for the run
+        shutil.copy(fig, out / fig.name)
+    full = json.loads((out / "seed-0" / "metrics.json").read_text())
+    hidden = {k: v for k, v in full.items() if k not in per_seed[0]}  # config, params, preset
+    atomic_write_text(out / "metrics.json", json.dumps({**metrics, **hidden, "seed_dirs":
+                                                        [f"seed-{k}" for k in range(seeds)]}, indent=1))
+    return metrics

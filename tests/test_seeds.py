@@ -1,0 +1,59 @@
+"""Several training seeds per experiment (experiments/seeds.py): the aggregate, its interval, and a real run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from scipy import stats
+
+from apclab.config import preset
+from apclab.experiments import run_experiment
+from apclab.experiments.seeds import aggregate, interval
+
+
+def test_interval_is_students_t_on_a_hand_worked_case():
+    low, high = interval([0.8, 0.9, 1.0])  # mean 0.9, sd 0.1, t(0.975, 2) = 4.3027
+    half = stats.t.ppf(0.975, 2) * 0.1 / 3**0.5
+    assert (low, high) == pytest.approx((0.9 - half, 0.9 + half), abs=1e-12)
+    assert half == pytest.approx(0.24841, abs=1e-5)
+    assert interval([0.5]) is None
+
+
+def test_aggregate_averages_headline_metrics_and_keeps_the_rest():
+    m = aggregate([{"acc": 0.5, "rises": True, "n_episodes": 200, "train_x_seconds": 3.0, "by_t": [1]},
+                   {"acc": 0.7, "rises": False, "n_episodes": 200, "train_x_seconds": 4.0, "by_t": [2]}])
+    assert m["acc"] == pytest.approx(0.6) and m["acc_seeds"] == [0.5, 0.7] and len(m["acc_ci95"]) == 2
+    assert m["rises"] is False and m["rises_seeds"] == [True, False]  # a flag holds only if it held for every seed
+    assert m["n_episodes"] == 200 and "n_episodes_seeds" not in m and m["train_x_seconds"] == 3.0
+    assert m["by_t"] == [1] and m["seeds"] == 2
+
+
+def test_an_experiment_over_three_seeds(tmp_path):
+    m = run_experiment("sweep-length", tmp_path, preset("debug"), "debug", {"taus": "2"}, seeds=3)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["seeds"] == 3 and on_disk["seed_dirs"] == ["seed-0", "seed-1", "seed-2"]
+    per_seed = [json.loads((tmp_path / f"seed-{k}" / "metrics.json").read_text()) for k in range(3)]
+    assert [p["config"]["train"]["seed"] for p in per_seed] == [0, 1, 2]
+    # seed 0 is the one-seed run; the seeds train different models
+    one = run_experiment("sweep-length", tmp_path / "one", preset("debug"), "debug", {"taus": "2"})
+    untimed = [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in per_seed[0]["by_tau"]]
+    assert untimed == [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in one["by_tau"]]
+    accs = [p["by_tau"][0]["next_state_accuracy"] for p in per_seed]
+    assert len(set(accs)) == 3  # three seeds, three models
+    row = on_disk["by_tau"][0]  # the table's rows are aggregated too
+    assert row["tau"] == 2 and "tau_seeds" not in row and row["next_state_accuracy_seeds"] == accs
+    assert row["next_state_accuracy"] == pytest.approx(sum(accs) / 3)
+    low, high = row["next_state_accuracy_ci95"]
+    assert low < row["next_state_accuracy"] < high
+    assert list(tmp_path.glob("*.png"))  # seed 0's figure stands for the run
+    assert m == {k: v for k, v in on_disk.items() if k in m}
+
+
+def test_the_number_of_seeds_is_part_of_reproduces_key():
+    from apclab.reproduce import code_version, command, experiment_key
+
+    code, cfg = code_version(), preset("debug")
+    assert experiment_key("clusters", "debug", cfg, code, 3) != experiment_key("clusters", "debug", cfg, code, 1)
+    assert command("clusters", Path("out"), "small", 3).endswith("--preset small --seeds 3")
