@@ -134,6 +134,11 @@ def write_in_ckpt(name: str, content: bytes | Callable[[bytes], bytes]) -> Calla
     return edit
 
 
+def only_newest(cwd: Path) -> None:
+    """Drop the run's older checkpoint: a damaged newest one then has no valid one to fall back to."""
+    shutil.rmtree(cwd / "run" / "checkpoints" / "step-00000001")
+
+
 def truncate(b: bytes) -> bytes:
     return b[: len(b) // 2]
 
@@ -427,17 +432,19 @@ ROWS: list[Row] = [
         setup=trained_run(other_dataset)),
     Row("train", "--resume: checkpoint weights truncated", f"train --data d.npz {RUN_SET} --out run --resume",
         f"{CKPT}/model.safetensors: not a readable safetensors file (...",
-        setup=trained_run(write_in_ckpt("model.safetensors", truncate))),
+        setup=trained_run(only_newest, write_in_ckpt("model.safetensors", truncate))),
     Row("train", "--resume: optimizer state truncated", f"train --data d.npz {RUN_SET} --out run --resume",
         f"{CKPT}/optimizer.safetensors: not a readable safetensors file (...",
-        setup=trained_run(write_in_ckpt("optimizer.safetensors", truncate))),
+        setup=trained_run(only_newest, write_in_ckpt("optimizer.safetensors", truncate))),
     Row("train", "--resume: checkpoint state truncated", f"train --data d.npz {RUN_SET} --out run --resume",
-        f"{CKPT}/state.json: not valid JSON (...", setup=trained_run(write_in_ckpt("state.json", truncate))),
+        f"{CKPT}/state.json: not valid JSON (...",
+        setup=trained_run(only_newest, write_in_ckpt("state.json", truncate))),
     Row("train", "--resume: checkpoint without state.json", f"train --data d.npz {RUN_SET} --out run --resume",
-        f"{CKPT}/state.json: missing (incomplete checkpoint)", setup=trained_run(remove(f"{CKPT}/state.json"))),
+        f"{CKPT}/state.json: missing (incomplete checkpoint)",
+        setup=trained_run(only_newest, remove(f"{CKPT}/state.json"))),
     Row("train", "--resume: checkpoint from a newer apclab", f"train --data d.npz {RUN_SET} --out run --resume",
         f"{CKPT}/state.json: written by apclab 9.0.0, newer than this apclab {apclab.__version__}; upgrade "
-        "apclab to read it", setup=trained_run(edit_state(apclab_version="9.0.0"))),
+        "apclab to read it", setup=trained_run(only_newest, edit_state(apclab_version="9.0.0"))),
     # evaluate
     Row("evaluate", "--run does not exist", EVAL, "run: no such run directory", setup=npz()),
     Row("evaluate", "--run without a checkpoint", EVAL,
@@ -445,12 +452,12 @@ ROWS: list[Row] = [
         setup=lambda d, tiny: (npz()(d, tiny), (d / "run" / "checkpoints").mkdir(parents=True))),
     Row("evaluate", "checkpoint weights truncated", EVAL,
         f"{CKPT}/model.safetensors: not a readable safetensors file (...",
-        setup=trained_run(write_in_ckpt("model.safetensors", truncate))),
+        setup=trained_run(only_newest, write_in_ckpt("model.safetensors", truncate))),
     Row("evaluate", "checkpoint weights missing", EVAL, f"{CKPT}/model.safetensors: missing",
-        setup=trained_run(remove(f"{CKPT}/model.safetensors"))),
+        setup=trained_run(only_newest, remove(f"{CKPT}/model.safetensors"))),
     Row("evaluate", "checkpoint weights a pickle (not run)", EVAL,
         f"{CKPT}/model.safetensors: not a readable safetensors file (...",
-        setup=trained_run(write_in_ckpt("model.safetensors", b"\x80\x04\x95" + bytes(64)))),
+        setup=trained_run(only_newest, write_in_ckpt("model.safetensors", b"\x80\x04\x95" + bytes(64)))),
     Row("evaluate", "checkpoint from another config (shapes)", EVAL,
         f"{CKPT}/model.safetensors: tensor ...", setup=trained_run(edit_state(config={"model": {"d": 4}}))),
     Row("evaluate", "checkpoint from another config (tensors)", EVAL,
@@ -461,10 +468,10 @@ ROWS: list[Row] = [
     Row("evaluate", "checkpoint state without obs_dim", EVAL, f"{CKPT}/state.json: missing field 'obs_dim'",
         setup=trained_run(edit_state(obs_dim=None))),
     Row("evaluate", "checkpoint state truncated", EVAL, f"{CKPT}/state.json: not valid JSON (...",
-        setup=trained_run(write_in_ckpt("state.json", truncate))),
+        setup=trained_run(only_newest, write_in_ckpt("state.json", truncate))),
     Row("evaluate", "checkpoint from a newer apclab", EVAL,
         f"{CKPT}/state.json: written by apclab 9.0.0, newer than this apclab {apclab.__version__}; upgrade "
-        "apclab to read it", setup=trained_run(edit_state(apclab_version="9.0.0"))),
+        "apclab to read it", setup=trained_run(only_newest, edit_state(apclab_version="9.0.0"))),
     Row("evaluate", "--data does not exist", "evaluate --run run --data nope.npz", "nope.npz: no such file",
         setup=trained_run()),
     Row("evaluate", "--data not a dataset", "evaluate --run run --data notes.txt",

@@ -325,6 +325,8 @@ def test_pickle_in_place_of_weights_is_refused_not_run(tiny_run, tmp_path, fmt, 
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run.run, run)
+    for older in sorted((run / "checkpoints").iterdir())[:-1]:  # no valid checkpoint to fall back to
+        shutil.rmtree(older)
     marker = tmp_path / "unpickled"
     payload = {"weights": Boom(str(marker))}
     evil = pickle.dumps(payload) if fmt == "pickle" else _torch_save_bytes(payload)
@@ -352,6 +354,8 @@ def test_weights_under_another_name_are_not_looked_at(tiny_run, tmp_path, capsys
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run.run, run)
+    for older in sorted((run / "checkpoints").iterdir())[:-1]:  # no valid checkpoint to fall back to
+        shutil.rmtree(older)
     marker = tmp_path / "unpickled"
     ckpt = latest_checkpoint(run)
     (ckpt / "model.safetensors").unlink()

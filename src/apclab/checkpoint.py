@@ -11,11 +11,12 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 import apclab
@@ -73,6 +74,45 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def check_complete(ckpt: Path) -> dict[str, Any]:
+    """The state of `ckpt` once its three files are there and readable (state.json checked, both safetensors
+    files' headers read): what makes a checkpoint one to resume from or evaluate. Raises CheckpointError."""
+    state = read_state(ckpt)
+    for name in ("model.safetensors", "optimizer.safetensors"):
+        path = ckpt / name
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing")
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                for key in f.keys():  # reads every tensor: a truncated file fails here
+                    f.get_tensor(key)
+        except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+            raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
+    return state
+
+
+def latest_valid_checkpoint(run_dir: Path, warn: Callable[[str], None]) -> tuple[Path, dict] | None:
+    """The newest checkpoint of `run_dir` that `check_complete` accepts, and its state; each newer one that it
+    refuses is passed over with `warn(reason)`. None where the run has no checkpoint; CheckpointError where it has
+    some and none is valid."""
+    found = list_checkpoints(run_dir)
+    errors = []
+    for ckpt in reversed(found):
+        try:
+            state = check_complete(ckpt)
+        except CheckpointError as e:
+            errors.append(str(e))
+            continue
+        for error in errors:
+            warn(f"{error}; passed over for the checkpoint before it")
+        return ckpt, state
+    if len(errors) == 1:
+        raise CheckpointError(errors[0])
+    if errors:
+        raise CheckpointError(f"{run_dir}: no valid checkpoint ({'; '.join(errors)})")
+    return None
+
+
 def read_state(ckpt: Path) -> dict[str, Any]:
     path = ckpt / "state.json"
     try:
@@ -81,6 +121,13 @@ def read_state(ckpt: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: missing (incomplete checkpoint)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a JSON object")
+    step = state.get("step")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise CheckpointError(f"{path}: step must be an integer >= 0, got {step!r}")
+    if STEP_DIR.match(ckpt.name) and int(ckpt.name.removeprefix("step-")) != step:
+        raise CheckpointError(f"{path}: step {step} does not match the checkpoint's directory {ckpt.name}")
     version = str(state.get("apclab_version", "?"))
     if _version_tuple(version) > _version_tuple(apclab.__version__):
         raise CheckpointError(f"{path}: written by apclab {version}, newer than this apclab "

@@ -197,9 +197,8 @@ def _bar(unit: str, scale: int = 1, leave: bool = True):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from apclab import data, distributed
-    from apclab.checkpoint import latest_checkpoint
     from apclab.fileio import sha256_file
-    from apclab.runloop import check_resume
+    from apclab.runloop import resume_point
     from apclab.training import train
     from apclab.vision.frames import is_frames_dataset
 
@@ -219,7 +218,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = _output_dir(args.out)
     data_hash = sha256_file(args.data)
     if nproc > 1 and not under_torchrun:  # refuse here what every rank would refuse, then start the ranks
-        check_resume(latest_checkpoint(out), out, cfg, args.resume, data_hash)
+        resume_point(out, cfg, args.resume, data_hash)
         return distributed.launch(nproc, args.argv)
     b = cfg.train.batch_size
     bar = _bar("episodes", scale=b)
@@ -234,6 +233,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     finally:
         bar.close()  # an error then starts on a line of its own
         distributed.shutdown()
+    if result.extra.get("already_complete"):
+        print(f"{out}: the run is already complete (update {result.step} of {cfg.train.updates}); nothing was "
+              f"changed")
+        return 0
     if ranks is None or ranks.main:
         on = "" if ranks is None else f" on {ranks.world_size} processes"
         print(f"trained {result.step} updates ({result.step * b} episodes) into {out}{on} in {result.seconds:.1f}s; "
@@ -480,8 +483,22 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     args.argv = argv  # what `train --nproc N` hands on to each rank it starts
+    import warnings
+
+    from apclab.errors import ApclabWarning, Interrupted
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, ApclabWarning):
+            print(f"apclab: warning: {message}", file=sys.stderr)
+        else:
+            sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+    warnings.showwarning = show
     try:
         return args.func(args)
+    except Interrupted as e:  # SIGTERM / SIGINT during training: a checkpoint was written; the conventional status
+        print(f"apclab: {e}", file=sys.stderr)
+        return 128 + e.signum
     except ApclabError as e:
         print(f"apclab: error: {e}", file=sys.stderr)
         return 2

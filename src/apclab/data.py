@@ -119,6 +119,8 @@ def load(path: str | Path) -> Dataset:
         raise DatasetError(f"{p}: obs has dtype {obs.dtype}, expected a numeric type")
     _finite(p, "obs", obs)
     n, t1 = obs.shape[:2]
+    if n == 0:
+        raise DatasetError(f"{p}: holds no episodes (obs has shape {obs.shape}); collect at least one")
     if t1 < 2:
         raise DatasetError(f"{p}: obs has {t1} steps per episode, need at least 2 (T >= 1)")
     if actions.shape != (n, t1 - 1):

@@ -8,3 +8,16 @@ class ApclabError(Exception):
 def where(path: object, line: int | None = None) -> str:
     """`file:line` prefix for messages about a file."""
     return f"{path}:{line}" if line is not None else f"{path}"
+
+
+class ApclabWarning(UserWarning):
+    """Something the user should know that does not stop the command (a damaged checkpoint passed over). The CLI
+    prints `apclab: warning: <message>`."""
+
+
+class Interrupted(ApclabError):
+    """Training stopped by SIGTERM or SIGINT after writing a checkpoint at the update it had reached."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum

@@ -10,9 +10,15 @@ loses nothing (tests/test_training.py, tests/test_reliability.py).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
+import os
+import signal
+import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,13 +33,15 @@ from apclab import distributed
 from apclab.checkpoint import (
     CheckpointError,
     latest_checkpoint,
+    latest_valid_checkpoint,
+    list_checkpoints,
     load_optimizer,
     load_weights,
     read_state,
     save_checkpoint,
 )
 from apclab.config import Config, from_dict, to_toml
-from apclab.errors import ApclabError
+from apclab.errors import ApclabError, ApclabWarning, Interrupted
 
 Progress = Callable[[int, int, dict], None]
 
@@ -120,7 +128,7 @@ class RunResult:
 
 
 def check_resume(ckpt: Path | None, run_dir: Path, cfg: Config, resume: bool, data_hash: str = "",
-                 kind: str = "episodes") -> dict | None:
+                 kind: str = "episodes", state: dict | None = None) -> dict | None:
     """The state of the checkpoint `ckpt` that a run continues from (None: a fresh run). Refuses a run directory
     that holds a run without `resume`, and a checkpoint made with another config, dataset or kind of model."""
     if ckpt is None:
@@ -128,7 +136,7 @@ def check_resume(ckpt: Path | None, run_dir: Path, cfg: Config, resume: bool, da
     if not resume:
         raise ApclabError(f"{run_dir}: already holds a run (checkpoint {ckpt.name}); pass --resume to continue "
                           f"it or choose another --out")
-    state = read_state(ckpt)
+    state = read_state(ckpt) if state is None else state
     if state.get("dataset_kind", "episodes") != kind:
         raise CheckpointError(f"{ckpt / 'state.json'}: a run of the {_model_of(state.get('dataset_kind'))}, "
                               f"not of the {_model_of(kind)}")
@@ -140,6 +148,25 @@ def check_resume(ckpt: Path | None, run_dir: Path, cfg: Config, resume: bool, da
         raise CheckpointError(f"{ckpt / 'state.json'}: the run was trained on another dataset "
                               f"(hash {state['dataset_hash'][:12]}, given {data_hash[:12]})")
     return state
+
+
+def warn(message: str) -> None:
+    """A warning the CLI prints as one line (`apclab: warning: ...`)."""
+    warnings.warn(message, ApclabWarning, stacklevel=2)
+
+
+def resume_point(run_dir: Path, cfg: Config, resume: bool, data_hash: str = "", kind: str = "episodes"
+                 ) -> tuple[Path | None, dict | None]:
+    """The newest valid checkpoint of `run_dir` to continue from and its state, or (None, None) for a fresh run.
+    A damaged newer checkpoint (truncated weights, an edited state.json, a missing file) is passed over with a
+    warning; a run directory whose checkpoints are all damaged is refused: nothing partial is ever loaded."""
+    if not list_checkpoints(run_dir):
+        return None, None
+    if not resume:
+        check_resume(latest_checkpoint(run_dir), run_dir, cfg, resume)
+    found = latest_valid_checkpoint(run_dir, warn)
+    ckpt, state = found if found is not None else (None, None)
+    return ckpt, check_resume(ckpt, run_dir, cfg, resume, data_hash, kind, state)
 
 
 def _model_of(kind: str | None) -> str:
@@ -168,69 +195,164 @@ def _stop(fault: str, step: int, run_dir: Path) -> None:
     raise NumericalError(f"train: {fault} at update {step}; stopped, {kept}")
 
 
-def _checkpoint_to_resume(run_dir: Path, ranks: distributed.Ranks | None) -> Path | None:
-    """The latest checkpoint; under torch.distributed the one rank 0 sees, so that every rank loads the same."""
-    ckpt = latest_checkpoint(run_dir)
+def _resume_point(run_dir: Path, cfg: Config, resume: bool, data_hash: str, kind: str,
+                  ranks: distributed.Ranks | None) -> tuple[Path | None, dict | None]:
+    """`resume_point`; under torch.distributed rank 0's choice, so that every rank loads the same checkpoint."""
     if ranks is None or ranks.world_size == 1:
-        return ckpt
+        return resume_point(run_dir, cfg, resume, data_hash, kind)
+    ckpt = resume_point(run_dir, cfg, resume, data_hash, kind)[0] if ranks.main else None
     step = torch.tensor([-1 if ckpt is None else int(ckpt.name.removeprefix("step-"))], device=ranks.device)
     dist.broadcast(step, src=0)
-    return None if int(step) < 0 else run_dir / "checkpoints" / f"step-{int(step):08d}"
+    if int(step) < 0:
+        return None, None
+    ckpt = run_dir / "checkpoints" / f"step-{int(step):08d}"
+    return ckpt, check_resume(ckpt, run_dir, cfg, resume, data_hash, kind)
+
+
+class RunLock:
+    """One writer per run directory: an exclusive `flock` on `RUN/.lock`, which names the holder's pid. The
+    kernel drops the lock when its process dies, so a lock left by a killed run never blocks a resume."""
+
+    def __init__(self, run_dir: Path):
+        self.path = run_dir / ".lock"
+        self.fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise ApclabError(f"{self.path.parent}: another apclab process (pid {holder}) is training into "
+                                  f"this run directory; wait for it to end or choose another --out") from None
+            try:  # the file may have been removed by its last holder between our open and our lock: retry
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.fd is not None:
+            self.path.unlink(missing_ok=True)
+            os.close(self.fd)  # closing drops the lock
+            self.fd = None
+
+
+class _StopSignals:
+    """SIGTERM and SIGINT (a scheduler, Ctrl-C) set a flag the loop reads between updates, in the main thread of a
+    single process; the previous handlers come back at exit."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, active: bool):
+        self.active = active and threading.current_thread() is threading.main_thread()
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        if self.active:
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
 
 
 def run(trainer: Trainer, run_dir: str | Path, *, resume: bool = False, progress: Progress | None = None,
         stop_after: int | None = None, ranks: distributed.Ranks | None = None) -> RunResult:
-    """Train `trainer` into `run_dir`: from its latest checkpoint with `resume`, for at most `stop_after` updates
-    of this call. `progress(step, total, {"loss": ...})` after every update (rank 0 only). Writes config.toml,
-    run.json, metrics.jsonl and checkpoints/step-*/ (rank 0 only; every rank checks its weights)."""
+    """Train `trainer` into `run_dir`: from its newest valid checkpoint with `resume`, for at most `stop_after`
+    updates of this call. `progress(step, total, {"loss": ...})` after every update (rank 0 only). Writes
+    config.toml, run.json, metrics.jsonl and checkpoints/step-*/ (rank 0 only; every rank checks its weights),
+    holding the run directory's lock. SIGTERM or SIGINT: a checkpoint at the update reached, then `Interrupted`.
+    A resumed run that is already complete returns at once and writes nothing (`extra["already_complete"]`)."""
     run_dir = Path(run_dir)
-    cfg = trainer.cfg
     main = ranks is None or ranks.main
-    ckpt = _checkpoint_to_resume(run_dir, ranks)
-    state = check_resume(ckpt, run_dir, cfg, resume, trainer.data_hash, trainer.kind)
+    made = main and not run_dir.exists()
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir) if main else contextlib.nullcontext()
+    try:
+        with lock:
+            return _run(trainer, run_dir, resume, progress, stop_after, ranks, main)
+    finally:
+        if made and run_dir.is_dir() and not any(run_dir.iterdir()):
+            run_dir.rmdir()  # refused before anything was written: leave no empty directory behind
+
+
+def _run(trainer: Trainer, run_dir: Path, resume: bool, progress: Progress | None, stop_after: int | None,
+         ranks: distributed.Ranks | None, main: bool) -> RunResult:
+    cfg = trainer.cfg
+    ckpt, state = _resume_point(run_dir, cfg, resume, trainer.data_hash, trainer.kind, ranks)
     start = 0
+    total = trainer.updates
     if state is not None:
+        start = int(state["step"])
+        if start >= total:  # nothing to do: leave every file as it is
+            load_weights(ckpt, trainer.model)
+            trainer.model.eval()
+            return RunResult(trainer.model, start, float("nan"), float("nan"), 0.0, {"already_complete": True})
         load_weights(ckpt, trainer.model)
         load_optimizer(ckpt, trainer.model, trainer.opt, state)
-        start = int(state["step"])
     trainer.loaded()
     processes = 1 if ranks is None else ranks.world_size
     run_state = {**trainer.run_state, "dataset_kind": trainer.kind}
     log = None
     if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.toml").write_text(to_toml(cfg, trainer.kind))
         (run_dir / "run.json").write_text(json.dumps({**run_state, "apclab_version": apclab.__version__,
                                                       "processes": processes}, indent=1))
         log = MetricsLog(run_dir / "metrics.jsonl", cfg.train.tensorboard, start)
-    total = trainer.updates
     end = total if stop_after is None else min(total, start + stop_after)
     b = trainer.batch_size
     t0 = tick = time.perf_counter()
     first, value, sums, n_sum = float("nan"), float("nan"), {}, 0
+
+    def checkpoint(done: int) -> Path | None:
+        check_weights(done, trainer.model, run_dir)  # on every rank: DDP keeps their weights equal
+        if main:
+            return save_checkpoint(run_dir, done, trainer.model, trainer.opt,
+                                   {**run_state, "episodes": done * b, "processes": processes})
+        return None
+
     try:
-        for step in range(start, end):
-            out = trainer.step(step)
-            value = out.values["loss"]
-            done = step + 1
-            check_finite(done, value, out.s2, run_dir)
-            if step == start:
-                first = value
-            for k, v in out.values.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n_sum += 1
-            if log is not None and (done % cfg.train.log_every == 0 or done == end):
-                now = time.perf_counter()
-                log.log(done, {"episodes": done * b, **{f"train/{k}": v / n_sum for k, v in sums.items()},
-                               "train/episodes_per_s": n_sum * b / max(now - tick, 1e-9)})
-                tick, sums, n_sum = now, {}, 0
-            if done % cfg.train.checkpoint_every == 0 or done == end:
-                check_weights(done, trainer.model, run_dir)  # on every rank: DDP keeps their weights equal
-                if main:
-                    save_checkpoint(run_dir, done, trainer.model, trainer.opt,
-                                    {**run_state, "episodes": done * b, "processes": processes})
-            if main and progress is not None:
-                progress(done, total, {"loss": value})
+        with _StopSignals(active=ranks is None) as stop:
+            for step in range(start, end):
+                out = trainer.step(step)
+                signum = stop.signum  # read once: a signal that comes later is seen after the next update
+                value = out.values["loss"]
+                done = step + 1
+                check_finite(done, value, out.s2, run_dir)
+                if step == start:
+                    first = value
+                for k, v in out.values.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n_sum += 1
+                due = done % cfg.train.checkpoint_every == 0 or done == end
+                if log is not None and (done % cfg.train.log_every == 0 or done == end or signum):
+                    now = time.perf_counter()
+                    log.log(done, {"episodes": done * b, **{f"train/{k}": v / n_sum for k, v in sums.items()},
+                                   "train/episodes_per_s": n_sum * b / max(now - tick, 1e-9)})
+                    tick, sums, n_sum = now, {}, 0
+                kept = checkpoint(done) if due or signum else None
+                if main and progress is not None:
+                    progress(done, total, {"loss": value})
+                if signum:
+                    name = signal.Signals(signum).name
+                    raise Interrupted(f"train: stopped by {name} at update {done} of {total}; checkpoint {kept} "
+                                      f"kept; continue with the same command and --resume", signum)
         if ranks is not None:
             dist.barrier()  # on every rank, run returns once rank 0 has written the last checkpoint
     finally:
@@ -241,14 +363,15 @@ def run(trainer: Trainer, run_dir: str | Path, *, resume: bool = False, progress
 
 
 def latest_run_state(run_dir: str | Path) -> tuple[Path, dict]:
-    """A run directory's latest checkpoint and its recorded state; one error for a missing directory or none."""
+    """A run directory's newest valid checkpoint and its recorded state; one error for a missing directory, none,
+    or only damaged ones."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ApclabError(f"{run_dir}: no such run directory")
-    ckpt = latest_checkpoint(run_dir)
-    if ckpt is None:
+    found = latest_valid_checkpoint(run_dir, warn)  # a damaged newest one is passed over, with a warning
+    if found is None:
         raise CheckpointError(f"{run_dir}: no checkpoint (checkpoints/step-*/) in this run directory")
-    return ckpt, read_state(ckpt)
+    return found
 
 
 def run_kind(run_dir: str | Path) -> str | None:

@@ -55,6 +55,9 @@ def train_frames_cmd(args: argparse.Namespace, cfg, out: Path, bar: Callable[...
     finally:
         if hasattr(progress, "close"):
             progress.close()
+    if result.extra.get("already_complete"):
+        print(f"{out}: the run is already complete (update {result.step}); nothing was changed")
+        return 0
     print(f"trained {result.step} updates ({result.step * b} episodes) of the image model into {out} in "
           f"{result.seconds:.1f}s; loss {result.first_loss:.4f} -> {result.final_loss:.4f}")
     return 0

@@ -1,0 +1,174 @@
+"""Faults from outside the process (docs/reliability.md): a second trainer on one run directory, SIGTERM and
+SIGINT, a damaged newest checkpoint, a finished run resumed, a state.json with a bad step, an empty dataset."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from apclab import collect, data
+from apclab.checkpoint import latest_checkpoint
+from apclab.cli import main
+
+ARGS = ["--preset", "debug", "--set", "train.threads=1", "--set", "train.checkpoint_every=5"]
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "apclab", *args]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, five_rooms) -> Path:
+    path = tmp_path_factory.mktemp("faults") / "d.npz"
+    data.save(collect.rooms(five_rooms, 300, 5, seed=1), path)
+    return path
+
+
+def _train(dataset: Path, out: Path, *more: str) -> list[str]:
+    return _cli("train", "--data", str(dataset), *ARGS, *more, "--out", str(out))
+
+
+def _wait_for_checkpoint(out: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while latest_checkpoint(out) is None and proc.poll() is None and time.monotonic() - t0 < timeout:
+        time.sleep(0.02)
+
+
+def test_a_second_trainer_on_the_same_directory_is_refused_naming_the_first(dataset, tmp_path):
+    out = tmp_path / "run"
+    first = subprocess.Popen(_train(dataset, out, "--set", "train.episodes=64000"), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        _wait_for_checkpoint(out, first)
+        assert first.poll() is None, "the first trainer ended before the second could be tried"
+        t0 = time.monotonic()
+        second = subprocess.run(_train(dataset, out, "--set", "train.episodes=64000", "--resume"),
+                                capture_output=True, text=True)
+        assert second.returncode == 2
+        assert second.stderr == (f"apclab: error: {out}: another apclab process (pid {first.pid}) is training "
+                                 f"into this run directory; wait for it to end or choose another --out\n")
+        assert time.monotonic() - t0 < 30  # refused at once (most of this is the interpreter starting)
+    finally:
+        first.kill()
+        first.wait()
+    # the killed trainer's lock does not block a resume
+    done = subprocess.run(_train(dataset, out, "--set", "train.episodes=640", "--resume"), capture_output=True,
+                          text=True)
+    assert done.returncode == 0 or "another config" in done.stderr  # it got past the lock either way
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_leaves_a_checkpoint_at_the_update_reached_and_resume_matches(dataset, tmp_path, signum):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    more = ("--set", "train.episodes=32000", "--set", "train.checkpoint_every=400")  # 1,000 updates
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(_train(dataset, full, *more), check=True, capture_output=True, env=env)
+    proc = subprocess.Popen(_train(dataset, cut, *more), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    t0 = time.monotonic()
+    while not (cut / "metrics.jsonl").exists() and proc.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err
+    ckpt = latest_checkpoint(cut)
+    step = int(ckpt.name.removeprefix("step-"))
+    assert 0 < step < 1000 and step % 400 != 0  # written at the update it had reached, not at a scheduled one
+    name = signal.Signals(signum).name
+    assert err.strip().splitlines()[-1] == (f"apclab: train: stopped by {name} at update {step} of 1000; "
+                                            f"checkpoint {ckpt} kept; continue with the same command and --resume")
+    resumed = subprocess.run(_train(dataset, cut, *more, "--resume"), capture_output=True, env=env)
+    assert resumed.returncode == 0
+    a, b = (load_file(str(latest_checkpoint(d) / "model.safetensors")) for d in (full, cut))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    steps = [json.loads(x)["step"] for x in (cut / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 1000
+
+
+def test_a_damaged_newest_checkpoint_is_passed_over_with_a_warning(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=320", "--out", str(out)]) == 0
+    newest = latest_checkpoint(out)  # step-00000010; step-00000005 before it
+    weights = newest / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    capsys.readouterr()
+    assert main(["evaluate", "--run", str(out), "--data", str(dataset), "--json"]) == 0
+    captured = capsys.readouterr()
+    warning = captured.err.strip().splitlines()
+    assert len(warning) == 1 and warning[0].startswith(f"apclab: warning: {weights}: not a readable safetensors")
+    assert warning[0].endswith("; passed over for the checkpoint before it")
+    assert json.loads(captured.out)["n_episodes"] == 300
+    # --resume continues from step 5 and rewrites step 10 whole
+    assert main(["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=320", "--out", str(out),
+                 "--resume"]) == 0
+    assert load_file(str(weights))  # readable again
+    # with the older one damaged too, nothing is loaded
+    for ckpt in (out / "checkpoints").iterdir():
+        (ckpt / "state.json").write_text("{")
+    capsys.readouterr()
+    assert main(["evaluate", "--run", str(out), "--data", str(dataset)]) == 2
+    assert capsys.readouterr().err.startswith(f"apclab: error: {out}: no valid checkpoint (")
+
+
+def test_resuming_a_finished_run_changes_nothing(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=320", "--out", str(out)]
+    assert main(argv) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert capsys.readouterr().out == f"{out}: the run is already complete (update 10 of 10); nothing was changed\n"
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("step", [-5, "abc", 3.5, True])
+def test_a_state_json_with_a_bad_step_is_refused_and_the_log_is_kept(dataset, tmp_path, capsys, step):
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=640", "--out", str(out)]
+    assert main([*argv, "--set", "train.checkpoint_every=20"]) == 0  # one checkpoint, at update 20
+    ckpt = latest_checkpoint(out)
+    state = json.loads((ckpt / "state.json").read_text())
+    (ckpt / "state.json").write_text(json.dumps({**state, "step": step}))
+    log = (out / "metrics.jsonl").read_text()
+    capsys.readouterr()
+    assert main([*argv, "--set", "train.checkpoint_every=20", "--resume"]) == 2
+    assert capsys.readouterr().err == (f"apclab: error: {ckpt}/state.json: step must be an integer >= 0, got "
+                                       f"{step!r}\n")
+    assert (out / "metrics.jsonl").read_text() == log  # the run's log is intact
+
+
+def test_a_dataset_with_no_episodes_is_refused(tmp_path, capsys):
+    ds = collect.rooms(collect_rooms_list(), 5, 3, seed=0)
+    arrays = {"obs": ds.obs[:0], "actions": ds.actions[:0], "labels": ds.labels[:0],
+              "label_names": np.array(ds.label_names), "meta": np.array(json.dumps(ds.meta))}
+    np.savez(tmp_path / "empty.npz", **arrays)
+    assert main(["train", "--data", str(tmp_path / "empty.npz"), "--preset", "debug", "--out",
+                 str(tmp_path / "run")]) == 2
+    assert capsys.readouterr().err == (f"apclab: error: {tmp_path / 'empty.npz'}: holds no episodes (obs has shape "
+                                       f"(0, 4, 25)); collect at least one\n")
+    assert not (tmp_path / "run").exists()
+
+
+def collect_rooms_list():
+    from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+
+    return select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
+
+
+def test_the_lock_file_is_gone_after_a_run(dataset, tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=64", "--out", str(out)]) == 0
+    assert not (out / ".lock").exists()
+    shutil.rmtree(out)
