@@ -245,6 +245,12 @@ ROWS: list[Row] = [
     Row("collect", "world file with a bad rooms file", f"collect --world w.world --rooms bad.rooms {C}",
         "bad.rooms:3: row has 1 cells, expected 2", {"w.world": "a\n", "bad.rooms": "[a]\n..\n.\n"}),
     # collect: Gymnasium envs
+    Row("collect", "--gym-env: a module that does not import", f"collect --gym-env nosuchpkg:X-v0 {C}",
+        "gym env nosuchpkg:X-v0: cannot import module 'nosuchpkg' (No module named 'nosuchpkg'...."),
+    Row("collect", "--gym-env: the same env twice", f"collect --gym-env CartPole-v1 --gym-env CartPole-v1 {C}",
+        "gym env CartPole-v1: given twice; each env id is one context, give it once"),
+    Row("collect", "--episodes that would not fit in memory", "collect --episodes 1000000000000 --length 15 "
+        "--out d.npz", "episodes 1000000000000 x length 15: about ..."),
     Row("collect", "--gym-env: unknown id", f"collect --gym-env Nope-v0 {C}",
         "gym env Nope-v0: Environment `Nope` doesn't exist...."),
     Row("collect", "--gym-env: actions not Discrete", f"collect --gym-env Pendulum-v1 {C}",
@@ -339,6 +345,11 @@ ROWS: list[Row] = [
     Row("train", "dataset: future arrays of the wrong shape", TRAIN,
         "d.npz: future_actions has shape (10, 2), expected (10, 4)",
         setup=npz(future_obs=lambda a: a["obs"][:, 1:], future_actions=lambda a: a["actions"][:, :2])),
+    Row("train", "dataset: two contexts of one name", TRAIN, "d.npz: label_names holds 'kitchen' twice; each "
+        "context needs a name of its own", setup=npz(label_names=lambda a: np.array(["kitchen"] * 5))),
+    Row("train", "dataset with no episodes", TRAIN, "d.npz: holds no episodes (obs has shape (0, 5, 25)); collect "
+        "at least one", setup=npz(obs=lambda a: a["obs"][:0], actions=lambda a: a["actions"][:0],
+                                  labels=lambda a: a["labels"][:0])),
     Row("train", "dataset holding an object array (pickle)", TRAIN,
         "d.npz: refused: Object arrays cannot be loaded when allow_pickle=False",
         setup=npz(pickle=True, label_names=lambda a: a["label_names"].astype(object))),
@@ -458,6 +469,9 @@ ROWS: list[Row] = [
     Row("evaluate", "checkpoint weights a pickle (not run)", EVAL,
         f"{CKPT}/model.safetensors: not a readable safetensors file (...",
         setup=trained_run(only_newest, write_in_ckpt("model.safetensors", b"\x80\x04\x95" + bytes(64)))),
+    Row("evaluate", "eval.knn_k above the reference episodes", EVAL, "eval.knn_k = 10000: more neighbours than "
+        "the 20 reference episodes the room classifier is fit on; lower it or raise eval.reference_episodes",
+        setup=trained_run(edit_state(config={"eval": {"knn_k": 10000}}))),
     Row("evaluate", "checkpoint from another config (shapes)", EVAL,
         f"{CKPT}/model.safetensors: tensor ...", setup=trained_run(edit_state(config={"model": {"d": 4}}))),
     Row("evaluate", "checkpoint from another config (tensors)", EVAL,

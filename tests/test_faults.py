@@ -172,3 +172,34 @@ def test_the_lock_file_is_gone_after_a_run(dataset, tmp_path):
     assert main(["train", "--data", str(dataset), *ARGS, "--set", "train.episodes=64", "--out", str(out)]) == 0
     assert not (out / ".lock").exists()
     shutil.rmtree(out)
+
+
+def test_a_rooms_file_with_a_utf8_bom_reads_as_without(tmp_path):
+    from apclab.envs.layouts import load_rooms
+
+    text = "[a]\n...\n.#.\n...\n"
+    (tmp_path / "plain.rooms").write_text(text, encoding="utf-8")
+    (tmp_path / "bom.rooms").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert load_rooms(tmp_path / "bom.rooms") == load_rooms(tmp_path / "plain.rooms")
+
+
+def test_evaluating_on_contexts_never_trained_on_warns_that_room_accuracy_is_null(tiny_run, tmp_path, capsys):
+    from apclab.envs.layouts import load_rooms
+
+    office = list(load_rooms(None, builtin="office.rooms").values())
+    data.save(collect.rooms(office, 20, 4, seed=3), tmp_path / "office.npz")
+    capsys.readouterr()
+    assert main(["evaluate", "--run", str(tiny_run.run), "--data", str(tmp_path / "office.npz"), "--json"]) == 0
+    out = capsys.readouterr()
+    assert out.err.strip() == ("apclab: warning: evaluate: none of the dataset's contexts (corridor, kitchenette, "
+                               "lobby, meeting, storage) was trained on; room_accuracy is null (the other metrics "
+                               "hold)")
+    assert json.loads(out.out)["room_accuracy"] is None
+
+
+def test_an_npz_given_as_a_frames_dataset_is_named_for_what_it_is(tmp_path):
+    from apclab.vision.frames import FramesError, open_frames
+
+    (tmp_path / "d.npz").write_bytes(b"PK\x03\x04")
+    with pytest.raises(FramesError, match=r"d.npz: a file, not a frames dataset \(a directory with dataset.json\)"):
+        open_frames(tmp_path / "d.npz")

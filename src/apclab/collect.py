@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import inspect
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
@@ -48,6 +49,30 @@ def check_counts(episodes: int, length: int, workers: int = 1) -> None:
     for name, value in (("episodes", episodes), ("length", length), ("workers", workers)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ApclabError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+def available_bytes() -> int:
+    """Memory this process may still take: MemAvailable of /proc/meminfo (physical memory where it is not read)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(episodes: int, length: int, obs_size: int, walked: int | None = None) -> None:
+    """Refuse, before anything is allocated, walks that would not fit in memory: the draws of all `episodes`
+    (actions, start cells, labels) and, for the `walked` of them this process simulates, the observations of the
+    walk and its continuation (float32) with the positions and rooms beside them."""
+    walked = episodes if walked is None else walked
+    need = episodes * (16 * length + 24) + walked * (2 * length + 1) * (4 * obs_size + 32)
+    have = available_bytes()
+    if need > have:
+        raise ApclabError(f"episodes {episodes} x length {length}: about {need / 2**30:.1f} GiB of walks "
+                          f"({obs_size} values per observation), more than the {have / 2**30:.1f} GiB of memory "
+                          f"available; collect fewer or shorter walks")
 
 
 def part_slice(part: tuple[int, int] | None, episodes: int) -> slice:
@@ -159,6 +184,8 @@ def rooms(rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str
     check_counts(episodes, length)
     cut = part_slice(part, episodes)
     layout = Layout.from_rooms(rooms)
+    size = sum(x["size"] for x in obs_spec(obs, layout.room_shape, patch))
+    check_memory(episodes, length, size, cut.stop - cut.start)
     rng = np.random.default_rng(seed)
     labels = _balanced_labels(rng, episodes, len(rooms))
     o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch, cut)
@@ -173,6 +200,8 @@ def world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "p
     check_counts(episodes, length)
     cut = part_slice(part, episodes)
     layout = Layout.from_world(world)
+    size = sum(x["size"] for x in obs_spec(obs, layout.room_shape, patch))
+    check_memory(episodes, length, size, cut.stop - cut.start)
     rng = np.random.default_rng(seed)
     slot0 = _balanced_labels(rng, episodes, layout.n_slots)
     o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch, cut)

@@ -132,6 +132,9 @@ def load(path: str | Path) -> Dataset:
     if not np.issubdtype(labels.dtype, np.integer):
         raise DatasetError(f"{p}: labels has dtype {labels.dtype}, expected int64")
     names = [str(x) for x in arrays["label_names"].reshape(-1)]
+    twice = sorted({x for x in names if names.count(x) > 1})
+    if twice:
+        raise DatasetError(f"{p}: label_names holds {twice[0]!r} twice; each context needs a name of its own")
     if labels.size and (labels.min() < 0 or labels.max() >= len(names)):
         raise DatasetError(f"{p}: labels must lie in [0, {len(names)}) (label_names has {len(names)}), "
                            f"got range [{labels.min()}, {labels.max()}]")

@@ -14,6 +14,7 @@ from apclab.envs.layouts import parse_rooms
 from apclab.errors import ApclabError
 from apclab.inference import infer
 from apclab.models.apc import APC
+from apclab.runloop import warn
 from apclab.training import to_tensors
 
 CHUNK = 4096  # episodes inferred at once: bounds memory on big datasets
@@ -141,8 +142,16 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
     if int(ds.actions.max(initial=0)) >= model.n_actions:
         raise ApclabError(f"evaluate: the dataset has actions up to {int(ds.actions.max())}, the model knows "
                           f"{model.n_actions}")
+    n_ref = min(cfg.eval.reference_episodes, train_ds.n_episodes)
+    if cfg.eval.knn_k > n_ref:
+        raise ApclabError(f"eval.knn_k = {cfg.eval.knn_k}: more neighbours than the {n_ref} reference episodes the "
+                          f"room classifier is fit on; lower it or raise eval.reference_episodes")
+    unknown = sorted(set(ds.label_names) - set(train_ds.label_names))
+    if unknown and set(map_labels(train_ds.label_names, ds)) == {-1}:
+        warn(f"evaluate: none of the dataset's contexts ({', '.join(unknown)}) was trained on; room_accuracy is "
+             f"null (the other metrics hold)")
     s2 = infer_dataset(model, ds, cfg)
-    ref = train_ds.subset(np.arange(min(cfg.eval.reference_episodes, train_ds.n_episodes)))
+    ref = train_ds.subset(np.arange(n_ref))
     ref_s2 = infer_dataset(model, ref, cfg)
     labels = map_labels(train_ds.label_names, ds)
     known = labels >= 0

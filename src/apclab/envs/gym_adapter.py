@@ -26,12 +26,19 @@ def make(env_id: str) -> gym.Env:
         env = gym.make(env_id)
     except gym.error.Error as e:
         raise ApclabError(f"gym env {env_id}: {e}") from None
+    except ModuleNotFoundError as e:  # `module:EnvId`, where the module does not import
+        module = env_id.partition(":")[0]
+        raise ApclabError(f"gym env {env_id}: cannot import module {module!r} ({e}); install it, or run from the "
+                          f"directory that holds it") from None
     return env
 
 
 def check_envs(env_ids: list[str], envs: list[gym.Env]) -> tuple[int, int]:
     """(observation size, number of actions) that the envs of one dataset share; each env must have a Discrete
-    action space and a Box observation."""
+    action space and a Box observation, and each id may be given once (it names one context)."""
+    twice = sorted({e for e in env_ids if env_ids.count(e) > 1})
+    if twice:
+        raise ApclabError(f"gym env {twice[0]}: given twice; each env id is one context, give it once")
     for env_id, env in zip(env_ids, envs, strict=True):
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ApclabError(f"gym env {env_id}: action space {env.action_space} is not Discrete")

@@ -273,7 +273,7 @@ def load_home(path: str | Path | None = None) -> Home:
     if not p.is_file():
         raise HomeError(f"{p}: no such file")
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:
         raise HomeError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     return parse_home(text, str(p), "json" if p.suffix.lower() == ".json" else "toml")

@@ -188,7 +188,7 @@ def _read(path: str | Path) -> str:
     if not p.is_file():
         raise ApclabError(f"{p}: no such file")
     try:
-        return p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:
         raise LayoutError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
 

@@ -121,6 +121,9 @@ def _fail(path: Path, msg: str) -> FramesError:
 def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
     """Open and check a frames dataset (metadata, every chunk's shape and dtype; `verify`: also sha256)."""
     p = Path(path)
+    if p.is_file():
+        raise FramesError(f"{p}: a file, not a frames dataset (a directory with {META}); the image model reads "
+                          f"frames datasets (apclab collect --home), the gridworld model .npz files")
     if not p.is_dir():
         raise FramesError(f"{p}: no such dataset directory")
     if not (p / META).is_file():
