@@ -203,3 +203,32 @@ def test_an_npz_given_as_a_frames_dataset_is_named_for_what_it_is(tmp_path):
     (tmp_path / "d.npz").write_bytes(b"PK\x03\x04")
     with pytest.raises(FramesError, match=r"d.npz: a file, not a frames dataset \(a directory with dataset.json\)"):
         open_frames(tmp_path / "d.npz")
+
+
+def _mount_tmpfs(path: Path, size: str) -> bool:
+    path.mkdir()
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+def test_a_full_disk_stops_training_in_one_line_and_resume_elsewhere_is_exact(dataset, tmp_path):
+    """A tmpfs that holds two debug checkpoints (about 270 KiB each) but not three: the third cannot be written."""
+    disk = tmp_path / "small-disk"
+    if not _mount_tmpfs(disk, "600k"):
+        pytest.skip("cannot mount a tmpfs here (needs root and a kernel that allows it)")
+    try:
+        argv = ["--set", "train.episodes=3200", "--set", "train.checkpoint_every=10"]
+        full = subprocess.run(_train(dataset, disk / "run", *argv), capture_output=True, text=True)
+        assert full.returncode == 2, full.stderr
+        line = full.stderr.strip().splitlines()[-1]
+        assert line.startswith(f"apclab: error: {disk / 'run' / 'checkpoints'}/step-") and "the disk is full" in line
+        names = sorted(p.name for p in (disk / "run" / "checkpoints").iterdir())
+        assert names == ["step-00000010", "step-00000020"]  # only complete checkpoints, no temporary one
+        moved = tmp_path / "big-disk-run"
+        shutil.copytree(disk / "run", moved)
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+    assert subprocess.run(_train(dataset, moved, *argv, "--resume"), capture_output=True).returncode == 0
+    subprocess.run(_train(dataset, tmp_path / "whole", *argv), check=True, capture_output=True)
+    a, b = (load_file(str(latest_checkpoint(d) / "model.safetensors")) for d in (moved, tmp_path / "whole"))
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -170,7 +170,9 @@ FAULTS = {
                "run/checkpoints/step-00000005 kept",
     "first": "train: s2 became non-finite (in 32 of 32 episodes) at update 1; stopped, no checkpoint was written yet",
     "disk full": "d.npz: cannot write (No space left on device)",
-    "io": "run/checkpoints/step-00000010: No space left on device",
+    "io": "run/checkpoints/step-00000010: the disk is full (no space left on device); what was complete before is "
+          "kept: free space or move the directory to a larger disk, then run the command again (train: with "
+          "--resume)",
 }
 
 

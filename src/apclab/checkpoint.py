@@ -8,7 +8,9 @@ name and renamed into place, so a directory with the final name is always comple
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import re
 import shutil
 from collections.abc import Callable
@@ -50,10 +52,15 @@ def save_checkpoint(
     names = [n for n, _ in model.named_parameters()]
     opt_tensors, opt_meta = _optimizer_tensors(opt, names)
     opt_tensors["rng/torch"] = torch.get_rng_state()
-    with AtomicDir(final) as d:
-        save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
-                  str(d.path / "model.safetensors"))
-        save_file(opt_tensors, str(d.path / "optimizer.safetensors"))
+    with AtomicDir(final) as d:  # an error on the way leaves no part of this checkpoint behind
+        try:
+            save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
+                      str(d.path / "model.safetensors"))
+            save_file(opt_tensors, str(d.path / "optimizer.safetensors"))
+        except SafetensorError as e:  # safetensors reports a full disk as its own error: make it the OSError it is
+            if "os error 28" in str(e):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final)) from None
+            raise CheckpointError(f"{final}: cannot write the checkpoint ({e})") from None
         meta = {"step": step, "apclab_version": apclab.__version__, "optimizer": opt_meta, **state}
         (d.path / "state.json").write_text(json.dumps(meta, indent=1))
         d.commit()

@@ -503,6 +503,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"apclab: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # an I/O fault no check foresaw (disk full, a file removed meanwhile): still one line
+        import errno
+
+        if e.errno == errno.ENOSPC:
+            print(f"apclab: error: {e.filename or ''}: the disk is full (no space left on device); what was "
+                  f"complete before is kept: free space or move the directory to a larger disk, then run the "
+                  f"command again (train: with --resume)", file=sys.stderr)
+            return 2
         print(f"apclab: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
