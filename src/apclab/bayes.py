@@ -92,15 +92,18 @@ def predictive_ceiling(layout: Layout, obs: np.ndarray, actions: np.ndarray, mod
             slot_b, pos_b = layout.step(slot_b, pos_b, np.repeat(actions[:, t - 1], r * c))
         o = observe(layout, slot_b, pos_b, mode, patch).reshape(n, r, c, -1)
         if t > first:  # the predictive of o_t from o_0..o_{t-1}: the mass of each distinct predicted o_t
-            w = np.where(alive, weight, 0.0).reshape(-1)
-            keys = np.concatenate([episode[:, None], o.reshape(n * r * c, -1)], axis=1)
-            _, group = np.unique(keys, axis=0, return_inverse=True)
-            mass = np.bincount(group.reshape(-1), weights=w)
+            live = np.flatnonzero(alive.reshape(-1))  # only triples still consistent carry mass
+            w = weight.reshape(-1)[live]
+            keys = np.concatenate([episode[live, None].astype(np.float64),
+                                   o.reshape(n * r * c, -1)[live].astype(np.float64)], axis=1)
+            keys = np.ascontiguousarray(keys).view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1])))[:, 0]
+            _, group = np.unique(keys, return_inverse=True)
+            mass = np.bincount(group, weights=w)
             owner = np.zeros(len(mass), dtype=np.int64)
-            owner[group.reshape(-1)] = episode
+            owner[group] = episode[live]
             best = np.zeros(n)
             np.maximum.at(best, owner, mass)
-            total = np.bincount(episode, weights=w, minlength=n)
+            total = np.bincount(episode[live], weights=w, minlength=n)
             out.append(float((best / np.where(total > 0, total, 1.0)).mean()))
         alive &= (o == flat_obs[:, t, None, None, :]).all(axis=-1)
     return np.array(out)
