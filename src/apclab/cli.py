@@ -324,7 +324,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = _output_dir(args.out, make_parents=True)
     bar = _bar("upd")
     try:
-        metrics = run_demo(out, progress=bar, log=print)
+        metrics = run_demo(out, progress=bar, log=print, preset_name=args.preset)
     finally:
         bar.close()
     print(strict_json(metrics, indent=1))
@@ -390,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Collect random walks in the five built-in rooms, train the `small` preset, "
                        "evaluate on fresh held-out episodes; writes metrics.json and a PCA figure of s2.")
     d.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
+    d.add_argument("--preset", default="small", choices=sorted(PRESETS),
+                   help="model preset (default: small, about 3.5 minutes on 2 cores; debug: seconds, for checks)")
     d.set_defaults(func=cmd_demo)
 
     c = sub.add_parser("collect", help="random-policy trajectories into a dataset (.npz)",
