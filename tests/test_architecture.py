@@ -17,7 +17,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("entry points", ("apclab.cli", "apclab.__main__", "apclab.demo", "apclab.vision.cli")),
     ("reproduce", ("apclab.reproduce", "apclab.reproduce.")),
     ("experiments", ("apclab.experiments", "apclab.experiments.")),
-    ("agents", ("apclab.agents", "apclab.agents.")),
+    ("agents", ("apclab.agents", "apclab.agents.", "apclab.wrappers")),
     ("trainers and evaluation", ("apclab.training", "apclab.vision.training", "apclab.evaluation",
                                  "apclab.vision.evaluation", "apclab.analysis", "apclab.bayes", "apclab.plots")),
     ("run loop", ("apclab.runloop", "apclab.checkpoint", "apclab.distributed", "apclab.inference")),

@@ -1,0 +1,61 @@
+"""What `S2Observation` costs per step, as a ratio to the wrapped env's own step, measured in one process.
+
+    python benchmarks/wrapper.py [--run RUN] [--steps N]
+
+Without --run it trains a debug-preset model first (seconds). Prints one JSON line: the env's median step time,
+the wrapped env's, and their ratio (rounds alternate, so a busy moment hits both)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+from apclab import collect
+from apclab.config import parse_set, preset
+from apclab.envs.gridworld import make_room_env
+from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
+from apclab.training import load_run, train
+from apclab.wrappers import S2Observation
+
+
+def per_step(env, actions) -> float:
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(int(a))
+        if term or trunc:
+            env.reset()
+    return (time.perf_counter() - t0) / len(actions)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", help="a trained gridworld run (default: train a debug one)")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args()
+    run = args.run
+    if run is None:
+        run = tempfile.mkdtemp() + "/run"
+        rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "b")
+        train(collect.rooms(rooms, 400, 5, seed=1), parse_set(["train.episodes=640"], preset("debug")), run)
+    model, cfg, _ = load_run(run)
+    actions = np.random.default_rng(0).integers(0, 4, size=args.steps)
+    raw = make_room_env(room="kitchen")
+    wrapped = S2Observation(make_room_env(room="kitchen"), model, cfg.inference)
+    env_t, wrap_t = [], []
+    for _ in range(args.rounds):
+        env_t.append(per_step(raw, actions))
+        wrap_t.append(per_step(wrapped, actions))
+    e, w = statistics.median(env_t), statistics.median(wrap_t)
+    print(json.dumps({"env_step_us": e * 1e6, "wrapped_step_us": w * 1e6, "ratio": w / e,
+                      "model": {"d": model.cfg.d, "hyper_hidden": model.cfg.hyper_hidden}, "steps": args.steps}))
+
+
+if __name__ == "__main__":
+    main()
