@@ -232,3 +232,41 @@ def test_a_full_disk_stops_training_in_one_line_and_resume_elsewhere_is_exact(da
     subprocess.run(_train(dataset, tmp_path / "whole", *argv), check=True, capture_output=True)
     a, b = (load_file(str(latest_checkpoint(d) / "model.safetensors")) for d in (moved, tmp_path / "whole"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_reproduce_refuses_a_second_run_on_its_directory(tmp_path):
+    from apclab.errors import ApclabError
+    from apclab.reproduce import reproduce
+    from apclab.runloop import RunLock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with RunLock(out, "running reproduce into this directory"):  # what a live reproduce holds
+        with pytest.raises(ApclabError, match=rf"^{out}: another apclab process \(pid {os.getpid()}\) is running "
+                                              r"reproduce into this directory; wait for it to end"):
+            reproduce(out, "debug", ["sweep-length"])
+    assert not (out / "sweep-length").exists()
+
+
+def test_sigterm_during_reproduce_keeps_the_experiment_resumable(tmp_path):
+    """SIGTERM while an experiment trains: its checkpoint is written, its stamp stays `running`, the report says
+    interrupted, and the next run continues it in place and finishes it."""
+    out = tmp_path / "out"
+    cmd = _cli("reproduce", "--preset", "debug", "--only", "clusters", "--out", str(out))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    runs = out / "clusters" / "runs" / "tau10"
+    t0 = time.monotonic()
+    while latest_checkpoint(runs) is None and proc.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.02)
+    assert proc.poll() is None, "clusters finished before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    stamp = json.loads((out / "clusters" / "stamp.json").read_text())
+    assert stamp["status"] == "running"
+    assert 'class="status status-failed">interrupted' in (out / "index.html").read_text()
+    again = subprocess.run(cmd, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    stamp = json.loads((out / "clusters" / "stamp.json").read_text())
+    assert stamp["status"] == "ok" and stamp["resumed"] is True

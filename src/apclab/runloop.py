@@ -213,8 +213,9 @@ class RunLock:
     """One writer per run directory: an exclusive `flock` on `RUN/.lock`, which names the holder's pid. The
     kernel drops the lock when its process dies, so a lock left by a killed run never blocks a resume."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, doing: str = "training into this run directory"):
         self.path = run_dir / ".lock"
+        self.doing = doing
         self.fd: int | None = None
 
     def __enter__(self) -> RunLock:
@@ -225,8 +226,8 @@ class RunLock:
             except BlockingIOError:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
                 os.close(fd)
-                raise ApclabError(f"{self.path.parent}: another apclab process (pid {holder}) is training into "
-                                  f"this run directory; wait for it to end or choose another --out") from None
+                raise ApclabError(f"{self.path.parent}: another apclab process (pid {holder}) is {self.doing}; "
+                                  f"wait for it to end or choose another --out") from None
             try:  # the file may have been removed by its last holder between our open and our lock: retry
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:

@@ -17,8 +17,11 @@ failed in the report. Library code: no printing; the caller passes progress call
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -26,7 +29,7 @@ from pathlib import Path
 
 from apclab.config import Config
 from apclab.config import preset as preset_config
-from apclab.errors import ApclabError
+from apclab.errors import ApclabError, Interrupted
 from apclab.experiments import EXPERIMENTS, run_experiment
 from apclab.reproduce.records import (
     RUN_RECORD,
@@ -46,6 +49,7 @@ from apclab.reproduce.records import (
     write_json,
 )
 from apclab.reproduce.report import write_report
+from apclab.runloop import RunLock
 
 # --- the run --------------------------------------------------------------------------------------------------
 
@@ -77,6 +81,31 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     code, host = code_version(), machine()
     outcomes: dict[str, Outcome] = {}
     out.mkdir(parents=True, exist_ok=True)
+    # one reproduce per OUT; SIGTERM stops it as Ctrl-C does
+    with RunLock(out, "running reproduce into this directory"), _sigterm_interrupts():
+        return _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started,
+                    outcomes)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM (a scheduler) raises KeyboardInterrupt in the main thread, as SIGINT does: the experiment running
+    keeps its `running` stamp (and its checkpoints), the report is written, and the next run continues it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handle(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handle)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started, outcomes):
     interrupted = False
     try:
         if jobs > 1:
@@ -120,6 +149,8 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
     try:
         run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log, seeds=seeds)
         status, error, tb = "ok", "", ""
+    except Interrupted:  # training stopped by a signal, its checkpoint written: the stamp stays `running`
+        raise KeyboardInterrupt from None
     except Exception as e:  # noqa: BLE001 - recorded and shown as failed; the other experiments still run
         status, error, tb = "failed", one_line(e), traceback.format_exc()
     seconds = time.perf_counter() - t0
