@@ -270,3 +270,15 @@ def test_sigterm_during_reproduce_keeps_the_experiment_resumable(tmp_path):
     assert again.returncode == 0, again.stderr
     stamp = json.loads((out / "clusters" / "stamp.json").read_text())
     assert stamp["status"] == "ok" and stamp["resumed"] is True
+
+
+def test_a_model_too_large_for_memory_is_refused_before_it_is_built():
+    from apclab.config import preset
+    from apclab.errors import ApclabError
+    from apclab.training import build
+
+    with pytest.raises(ApclabError, match=r"^model: the basis transition \(model.n_basis 32 x 4 actions x 40000 x "
+                                          r"40000 values per observation\) needs about 3051.8 GiB"):
+        build(preset("small"), 40_000, 4)  # a 200x200 room, one-hot positions
+    model, _ = build(preset("small"), 25, 4)  # a 5x5 room still builds
+    assert model.obs_dim == 25

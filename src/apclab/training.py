@@ -19,8 +19,10 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from apclab import distributed
+from apclab.collect import available_bytes
 from apclab.config import Config, to_dict
 from apclab.data import Dataset
+from apclab.errors import ApclabError
 from apclab.inference import infer
 from apclab.models.apc import APC
 from apclab.runloop import RunResult, StepResult, Trainer, batch_indices, load_model, run
@@ -82,7 +84,22 @@ def distributed_step(learner: DistributedDataParallel, model: APC, opt: torch.op
     return mean
 
 
+def check_model_memory(cfg: Config, obs_dim: int, n_actions: int) -> None:
+    """Refuse, before allocating it, a model whose basis of transition matrices (K x actions x n x n, with its
+    gradient and Adam's two moments) would not fit in memory: a 200x200 room gives n = 40,000."""
+    if cfg.model.variant != "basis":
+        return
+    need = 16 * cfg.model.n_basis * n_actions * obs_dim * obs_dim
+    have = available_bytes()
+    if need > have:
+        raise ApclabError(f"model: the basis transition (model.n_basis {cfg.model.n_basis} x {n_actions} actions x "
+                          f"{obs_dim} x {obs_dim} values per observation) needs about {need / 2**30:.1f} GiB with its "
+                          f"gradient and Adam's moments, more than the {have / 2**30:.1f} GiB of memory available; "
+                          f"use smaller rooms or fewer basis matrices")
+
+
 def build(cfg: Config, obs_dim: int, n_actions: int) -> tuple[APC, torch.optim.Optimizer]:
+    check_model_memory(cfg, obs_dim, n_actions)
     torch.manual_seed(cfg.train.seed)
     model = APC(cfg.model, obs_dim, n_actions)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
