@@ -282,3 +282,32 @@ def test_a_model_too_large_for_memory_is_refused_before_it_is_built():
         build(preset("small"), 40_000, 4)  # a 200x200 room, one-hot positions
     model, _ = build(preset("small"), 25, 4)  # a 5x5 room still builds
     assert model.obs_dim == 25
+
+
+def test_inputs_on_a_read_only_filesystem_are_read_and_evaluated(tiny_run, tmp_path):
+    """A dataset, a rooms file and a run directory on a read-only mount: evaluate and collect read them and write
+    nothing beside them (the directory is bind-mounted read-only over itself)."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    shutil.copy(tiny_run.data, ro / "d.npz")
+    shutil.copytree(tiny_run.run, ro / "run")
+    for ckpt in (ro / "run" / "checkpoints").iterdir():  # the run's training dataset is the copy
+        state = json.loads((ckpt / "state.json").read_text())
+        (ckpt / "state.json").write_text(json.dumps({**state, "dataset_path": str(ro / "d.npz")}))
+    (ro / "a.rooms").write_text("[a]\n...\n.#.\n...\n")
+    if subprocess.run(["mount", "--bind", str(ro), str(ro)], capture_output=True).returncode != 0:
+        pytest.skip("cannot bind-mount here")
+    try:
+        if subprocess.run(["mount", "-o", "remount,ro,bind", str(ro)], capture_output=True).returncode != 0:
+            pytest.skip("cannot remount read-only here")
+        with pytest.raises(OSError):
+            (ro / "probe").write_text("x")
+        ev = subprocess.run(_cli("evaluate", "--run", str(ro / "run"), "--data", str(ro / "d.npz"), "--json"),
+                            capture_output=True, text=True)
+        assert ev.returncode == 0, ev.stderr
+        assert json.loads(ev.stdout)["n_episodes"] == 20
+        co = subprocess.run(_cli("collect", "--rooms", str(ro / "a.rooms"), "--episodes", "5", "--length", "3",
+                                 "--out", str(tmp_path / "out.npz")), capture_output=True, text=True)
+        assert co.returncode == 0, co.stderr
+    finally:
+        subprocess.run(["umount", str(ro)], check=False)
