@@ -311,3 +311,23 @@ def test_inputs_on_a_read_only_filesystem_are_read_and_evaluated(tiny_run, tmp_p
         assert co.returncode == 0, co.stderr
     finally:
         subprocess.run(["umount", str(ro)], check=False)
+
+
+def test_a_full_disk_during_collect_keeps_the_previous_dataset(tmp_path):
+    disk = tmp_path / "small-disk"
+    if not _mount_tmpfs(disk, "300k"):
+        pytest.skip("cannot mount a tmpfs here (needs root and a kernel that allows it)")
+    try:
+        out = disk / "d.npz"
+        small = subprocess.run(_cli("collect", "--episodes", "50", "--length", "4", "--seed", "1", "--out", str(out)),
+                               capture_output=True, text=True)
+        assert small.returncode == 0, small.stderr
+        before = out.read_bytes()
+        big = subprocess.run(_cli("collect", "--episodes", "20000", "--length", "15", "--out", str(out)),
+                             capture_output=True, text=True)
+        assert big.returncode == 2
+        assert big.stderr.strip().splitlines()[-1] == f"apclab: error: {out}: cannot write (No space left on device)"
+        assert out.read_bytes() == before and data.load(out).n_episodes == 50  # the previous dataset, intact
+        assert sorted(p.name for p in disk.iterdir()) == ["d.npz"]  # no temporary file left behind
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
