@@ -1,4 +1,7 @@
-"""`clusters` (paper Fig. 9A): tau = 10, final s2 of 100 held-out episodes per room, 2-D PCA by room."""
+"""`clusters` (paper Fig. 9A): tau = 10, final s2 of 100 held-out episodes per room, 2-D PCA by room.
+
+Scored on test walks (`TEST_SEED`); the walks `final_steps` was chosen on (`VALIDATION_SEED`) are scored beside
+them as `val_*`."""
 
 from __future__ import annotations
 
@@ -9,12 +12,15 @@ import numpy as np
 from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
-from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.experiments.common import TEST_SEED, VALIDATION_SEED, Context, train_rooms, write_results
 from apclab.plots import scatter_by_label
 
 NAME = "clusters"
 CLAIM = ("Paper Fig. 9A: after tau = 10 steps of inference, the final s2 of episodes from five rooms form "
          "separate clusters, one per room, learnt without labels.")
+
+
+VALIDATED = ("room_accuracy", "bayes_room_accuracy", "room_accuracy_ratio", "ari", "next_state_accuracy")
 
 
 @dataclass(frozen=True)
@@ -33,11 +39,15 @@ def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, train_ds, _ = train_rooms(ctx, "tau10", rooms, p.tau, p.train_episodes)
-    ev = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=2)
+    # final_steps was chosen on the validation walks; the metrics are those of the test walks, no choice saw them
+    val = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=VALIDATION_SEED)
+    ev = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=TEST_SEED)
     # Scored after `final_steps` more Adam steps on the whole walk: with inference stopped at the last step, s2
     # lies on a band from the prior outwards whose length is the evidence seen, and KMeans cuts bands poorly.
     cfg = replace(ctx.cfg, inference=replace(ctx.cfg.inference, final_steps=p.final_steps))
     metrics = evaluate(model, cfg, train_ds, ev)
+    on_val = evaluate(model, cfg, train_ds, val, overlap=False)
+    metrics.update({f"val_{k}": on_val[k] for k in VALIDATED if k in on_val})
     s2 = infer_dataset(model, ev, cfg)
     scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",
                      title=f"Final s2 after tau = {p.tau} steps, {p.per_room} episodes per room (PCA)")

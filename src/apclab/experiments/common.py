@@ -40,6 +40,12 @@ class Context:
         return self.preset == "debug"
 
 
+# Held-out walks. VALIDATION_SEED draws the walks every experiment was scored on while its settings (presets,
+# final_steps, ...) were chosen; TEST_SEED draws walks no choice has seen. An experiment that reports both puts
+# the test score under the metric's name and the validation one beside it as `val_<metric>`.
+VALIDATION_SEED = 2
+TEST_SEED = 5
+
 COUNTS = re.compile(r"\d+(,\d+)*")  # a string parameter listing counts: "2,5,15,25,50"
 
 
