@@ -68,12 +68,24 @@ def test_a_second_trainer_on_the_same_directory_is_refused_naming_the_first(data
     assert done.returncode == 0 or "another config" in done.stderr  # it got past the lock either way
 
 
+SIGNAL_RUN = ("--set", "train.episodes=32000", "--set", "train.checkpoint_every=400")  # 1,000 updates
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(dataset, tmp_path_factory) -> Path:
+    """The run the interrupted ones must end equal to (shared by both signals)."""
+    full = tmp_path_factory.mktemp("full") / "run"
+    subprocess.run(_train(dataset, full, *SIGNAL_RUN), check=True, capture_output=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return full
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_leaves_a_checkpoint_at_the_update_reached_and_resume_matches(dataset, tmp_path, signum):
-    full, cut = tmp_path / "full", tmp_path / "cut"
-    more = ("--set", "train.episodes=32000", "--set", "train.checkpoint_every=400")  # 1,000 updates
+def test_a_signal_leaves_a_checkpoint_at_the_update_reached_and_resume_matches(dataset, tmp_path, signum,
+                                                                              uninterrupted):
+    full, cut = uninterrupted, tmp_path / "cut"
+    more = SIGNAL_RUN
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run(_train(dataset, full, *more), check=True, capture_output=True, env=env)
     proc = subprocess.Popen(_train(dataset, cut, *more), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env)
     t0 = time.monotonic()
