@@ -145,3 +145,22 @@ def test_walks_seen_in_training_are_found(five_rooms):
     assert 0.3 < seen.mean() < 1.0  # walks of 2 steps in five 5x5 rooms repeat often
     long_train, long_test = collect.rooms(five_rooms, 50, 15, seed=1), collect.rooms(five_rooms, 50, 15, seed=3)
     assert not seen_in_training(long_train, long_test).any()
+
+
+def test_unseen_scores_equal_an_evaluation_of_the_unseen_walks_alone(tiny_run, five_rooms):
+    from apclab import collect, data
+    from apclab.evaluation import evaluate, seen_in_training
+    from apclab.training import load_run
+
+    model, cfg, _ = load_run(tiny_run.run)
+    train = data.load(tiny_run.data)
+    fresh = collect.rooms(five_rooms, 30, 4, seed=9)
+    both = collect.concat([train.subset(np.arange(12)), fresh])  # 12 of 42 walks were trained on
+    m = evaluate(model, cfg, train, both)
+    seen = seen_in_training(train, both)
+    assert m["test_walks_in_training_share"] == pytest.approx(seen.mean()) and seen[:12].all()
+    alone = evaluate(model, cfg, train, both.subset(np.flatnonzero(~seen)), overlap=False)
+    assert m["unseen_n_episodes"] == int((~seen).sum())
+    for k in ("room_accuracy", "bayes_room_accuracy", "next_state_accuracy", "future_next_state_accuracy"):
+        assert m[f"unseen_{k}"] == pytest.approx(alone[k], abs=1e-6), k
+

@@ -62,10 +62,11 @@ def test_a_second_trainer_on_the_same_directory_is_refused_naming_the_first(data
     finally:
         first.kill()
         first.wait()
-    # the killed trainer's lock does not block a resume
+    # the killed trainer's lock does not block a resume: the next refusal is the config check behind the lock
     done = subprocess.run(_train(dataset, out, "--set", "train.episodes=640", "--resume"), capture_output=True,
                           text=True)
-    assert done.returncode == 0 or "another config" in done.stderr  # it got past the lock either way
+    assert done.returncode == 2 and "another apclab process" not in done.stderr
+    assert "the run was made with another config" in done.stderr
 
 
 SIGNAL_RUN = ("--set", "train.episodes=32000", "--set", "train.checkpoint_every=400")  # 1,000 updates
@@ -161,8 +162,8 @@ def test_a_state_json_with_a_bad_step_is_refused_and_the_log_is_kept(dataset, tm
     assert (out / "metrics.jsonl").read_text() == log  # the run's log is intact
 
 
-def test_a_dataset_with_no_episodes_is_refused(tmp_path, capsys):
-    ds = collect.rooms(collect_rooms_list(), 5, 3, seed=0)
+def test_a_dataset_with_no_episodes_is_refused(tmp_path, capsys, five_rooms):
+    ds = collect.rooms(five_rooms, 5, 3, seed=0)
     arrays = {"obs": ds.obs[:0], "actions": ds.actions[:0], "labels": ds.labels[:0],
               "label_names": np.array(ds.label_names), "meta": np.array(json.dumps(ds.meta))}
     np.savez(tmp_path / "empty.npz", **arrays)
@@ -171,12 +172,6 @@ def test_a_dataset_with_no_episodes_is_refused(tmp_path, capsys):
     assert capsys.readouterr().err == (f"apclab: error: {tmp_path / 'empty.npz'}: holds no episodes (obs has shape "
                                        f"(0, 4, 25)); collect at least one\n")
     assert not (tmp_path / "run").exists()
-
-
-def collect_rooms_list():
-    from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-
-    return select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
 
 
 def test_the_lock_file_is_gone_after_a_run(dataset, tmp_path):

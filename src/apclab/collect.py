@@ -177,18 +177,26 @@ def _grid_meta(generator: str, layout: Layout, obs: str, patch: int, seed: int, 
             "obs_spec": obs_spec(obs, layout.room_shape, patch), "apclab_version": apclab.__version__}
 
 
+def _grid_walks(layout: Layout, episodes: int, length: int, seed: int, obs: str, patch: int,
+                part: tuple[int, int] | None, n_starts: int):
+    """The checks and draws rooms and worlds share: each episode's start (room or slot, balanced over
+    `n_starts`) and the walks of `part`. -> (cut, starts of all episodes, obs, actions, slots, positions)."""
+    check_counts(episodes, length)
+    cut = part_slice(part, episodes)
+    check_memory(episodes, length, sum(x["size"] for x in obs_spec(obs, layout.room_shape, patch)),
+                 cut.stop - cut.start)
+    rng = np.random.default_rng(seed)
+    starts = _balanced_labels(rng, episodes, n_starts)
+    return (cut, starts, *_walks(layout, rng, starts, length, obs, patch, cut))
+
+
 def rooms(rooms: list[Room], episodes: int, length: int, seed: int = 0, obs: str = "position", patch: int = 3,
           part: tuple[int, int] | None = None) -> Dataset:
     """`episodes` random walks of `length` steps, an equal share in each room (labels = room index).
     With `part=(a, b)`, only episodes a..b-1 of that dataset."""
-    check_counts(episodes, length)
-    cut = part_slice(part, episodes)
     layout = Layout.from_rooms(rooms)
-    size = sum(x["size"] for x in obs_spec(obs, layout.room_shape, patch))
-    check_memory(episodes, length, size, cut.stop - cut.start)
-    rng = np.random.default_rng(seed)
-    labels = _balanced_labels(rng, episodes, len(rooms))
-    o, actions, slots, positions = _walks(layout, rng, labels, length, obs, patch, cut)
+    cut, labels, o, actions, slots, positions = _grid_walks(layout, episodes, length, seed, obs, patch, part,
+                                                            len(rooms))
     meta = _grid_meta("rooms", layout, obs, patch, seed, rooms=rooms_to_text({r.name: r for r in rooms}))
     return _grid_dataset(layout, o, actions, slots, positions, labels[cut], [r.name for r in rooms], length, meta)
 
@@ -197,14 +205,9 @@ def world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "p
           part: tuple[int, int] | None = None) -> Dataset:
     """Random walks in a world; an episode starts in a uniformly drawn slot and is labelled by its start room.
     With `part=(a, b)`, only episodes a..b-1 of that dataset."""
-    check_counts(episodes, length)
-    cut = part_slice(part, episodes)
     layout = Layout.from_world(world)
-    size = sum(x["size"] for x in obs_spec(obs, layout.room_shape, patch))
-    check_memory(episodes, length, size, cut.stop - cut.start)
-    rng = np.random.default_rng(seed)
-    slot0 = _balanced_labels(rng, episodes, layout.n_slots)
-    o, actions, slots, positions = _walks(layout, rng, slot0, length, obs, patch, cut)
+    cut, slot0, o, actions, slots, positions = _grid_walks(layout, episodes, length, seed, obs, patch, part,
+                                                           layout.n_slots)
     meta = _grid_meta("world", layout, obs, patch, seed, rooms=rooms_to_text(world.rooms), world=world.to_text())
     return _grid_dataset(layout, o, actions, slots, positions, layout.slot_room[slot0[cut]],
                          list(layout.room_names), length, meta)

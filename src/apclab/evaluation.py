@@ -117,9 +117,12 @@ def seen_in_training(train_ds: Dataset, ds: Dataset) -> np.ndarray:
     Short walks in small rooms repeat by chance; a score on them partly measures memory."""
     if train_ds.obs.shape[1:] != ds.obs.shape[1:] or train_ds.obs.dtype != ds.obs.dtype:
         return np.zeros(ds.n_episodes, dtype=bool)
-    walk = lambda d: _rows(np.concatenate([d.obs.reshape(d.n_episodes, -1).astype(np.float64),  # noqa: E731
-                                           d.actions.astype(np.float64)], axis=1))
-    return np.isin(walk(ds), walk(train_ds))
+    return np.isin(_walk_rows(ds), _walk_rows(train_ds))
+
+
+def _walk_rows(d: Dataset) -> np.ndarray:
+    return _rows(np.concatenate([d.obs.reshape(d.n_episodes, -1).astype(np.float64),
+                                 d.actions.astype(np.float64)], axis=1))
 
 
 OVERLAP_REPORTED = 0.10  # above this share of test walks seen in training, scores on the unseen ones are added
@@ -132,8 +135,16 @@ def map_labels(train_names: list[str], ds: Dataset) -> np.ndarray:
     return table[ds.labels]
 
 
-def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: bool = True) -> dict[str, float]:
-    """Every metric of `apclab evaluate` on `ds`, the kNN room classifier fit on `train_ds`'s first episodes.
+def reference_s2(model: APC, cfg: Config, train_ds: Dataset) -> np.ndarray:
+    """The final s2 of the reference episodes the room classifier is fit on (`train_ds`'s first ones)."""
+    n_ref = min(cfg.eval.reference_episodes, train_ds.n_episodes)
+    return infer_dataset(model, train_ds.subset(np.arange(n_ref)), cfg)
+
+
+def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: bool = True,
+             ref_s2: np.ndarray | None = None) -> dict[str, float]:
+    """Every metric of `apclab evaluate` on `ds`, the kNN room classifier fit on `train_ds`'s first episodes
+    (their s2 `ref_s2`, inferred here unless given: `reference_s2`).
     `test_walks_in_training_share` is the share of `ds`'s walks that occur verbatim in `train_ds`; above
     OVERLAP_REPORTED, the scores on the other walks follow as `unseen_*`."""
     if ds.obs_dim != model.obs_dim:
@@ -152,7 +163,7 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
              f"null (the other metrics hold)")
     s2 = infer_dataset(model, ds, cfg)
     ref = train_ds.subset(np.arange(n_ref))
-    ref_s2 = infer_dataset(model, ref, cfg)
+    ref_s2 = reference_s2(model, cfg, train_ds) if ref_s2 is None else ref_s2
     labels = map_labels(train_ds.label_names, ds)
     known = labels >= 0
     metrics: dict[str, float] = {"n_episodes": int(ds.n_episodes)}
@@ -171,12 +182,18 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
     if overlap:
         seen = seen_in_training(train_ds, ds)
         metrics["test_walks_in_training_share"] = float(seen.mean())
-        if seen.mean() > OVERLAP_REPORTED and (~seen).any():
-            unseen = evaluate(model, cfg, train_ds, ds.subset(np.flatnonzero(~seen)), overlap=False)
-            metrics["unseen_n_episodes"] = int((~seen).sum())
-            for k in ("room_accuracy", "bayes_room_accuracy", "next_state_accuracy", "future_next_state_accuracy"):
-                if k in unseen:
-                    metrics[f"unseen_{k}"] = unseen[k]
+        if seen.mean() > OVERLAP_REPORTED and (~seen).any():  # the same s2, on the walks never trained on
+            keep = np.flatnonzero(~seen)
+            sub, sub_known = ds.subset(keep), known[keep]
+            metrics["unseen_n_episodes"] = int(len(keep))
+            metrics["unseen_room_accuracy"] = (
+                knn_accuracy(ref_s2, ref.labels, s2[keep][sub_known], labels[keep][sub_known], cfg.eval.knn_k)
+                if sub_known.any() else float("nan"))
+            if ceiling is not None:
+                metrics["unseen_bayes_room_accuracy"] = float(bayes_ceiling(sub)[-1])
+            scores = prediction_scores(model, sub, s2[keep])
+            metrics.update({f"unseen_{k}": scores[k] for k in ("next_state_accuracy", "future_next_state_accuracy")
+                            if k in scores})
     return metrics
 
 

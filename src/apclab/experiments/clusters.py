@@ -11,7 +11,7 @@ import numpy as np
 
 from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import evaluate, infer_dataset
+from apclab.evaluation import evaluate, infer_dataset, reference_s2
 from apclab.experiments.common import TEST_SEED, VALIDATION_SEED, Context, train_rooms, write_results
 from apclab.plots import scatter_by_label
 
@@ -45,8 +45,9 @@ def run(ctx: Context) -> dict:
     # Scored after `final_steps` more Adam steps on the whole walk: with inference stopped at the last step, s2
     # lies on a band from the prior outwards whose length is the evidence seen, and KMeans cuts bands poorly.
     cfg = replace(ctx.cfg, inference=replace(ctx.cfg.inference, final_steps=p.final_steps))
-    metrics = evaluate(model, cfg, train_ds, ev)
-    on_val = evaluate(model, cfg, train_ds, val, overlap=False)
+    ref_s2 = reference_s2(model, cfg, train_ds)  # one inference of the reference walks for both sets
+    metrics = evaluate(model, cfg, train_ds, ev, ref_s2=ref_s2)
+    on_val = evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2)
     metrics.update({f"val_{k}": on_val[k] for k in VALIDATED if k in on_val})
     s2 = infer_dataset(model, ev, cfg)
     scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",

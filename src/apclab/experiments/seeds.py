@@ -27,8 +27,7 @@ from apclab.fileio import atomic_write_text
 
 def headline(key: str, value: Any) -> bool:
     numeric = isinstance(value, int | float) and not isinstance(value, bool)
-    return (numeric or isinstance(value, bool)) and not key.endswith("_seconds") and not key.startswith("n_") \
-        and key not in ("points",)
+    return (numeric or isinstance(value, bool)) and not key.endswith("_seconds") and not key.startswith("n_")
 
 
 def interval(values: list[float]) -> list[float] | None:
