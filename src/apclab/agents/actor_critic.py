@@ -99,3 +99,74 @@ class A2CAgent:
             loss.backward()
             self.opt.step()
         return float(ret.mean())
+
+
+class OptionA2C:
+    """A2C over the APC agent's abstract actions (an option-level actor-critic, semi-Markov): each decision picks
+    one of the four exits (run by the subgoal policy) or "go to cell k" of the current room (run on the room's
+    learned table), k over the room's cells; options to cells the table cannot reach are masked.
+
+    It sees its state as the A2C over primitive actions does (one-hot over every cell of the world) and learns
+    from reward alone; an option's reward is the sum over its steps, discounted by gamma per step. `run` is
+    `(slot, pos, option) -> (slot, pos, steps, reached goal)` for a batch; `valid` (S, n_options) bool."""
+
+    def __init__(self, n_states: int, valid: np.ndarray, run, cfg: A2CConfig = A2CConfig(), seed: int = 0):
+        torch.manual_seed(seed)
+        self.cfg, self.run, self.valid = cfg, run, torch.as_tensor(valid)
+        self.net = ActorCritic(n_states, cfg.hidden)
+        self.net.pi = nn.Linear(cfg.hidden, valid.shape[1])
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+
+    def episode(self, state_of, slot: np.ndarray, pos: np.ndarray, max_steps: int, step_reward: float = -0.01,
+                goal_reward: float = 1.0) -> float:
+        """One episode in every copy from (slot, pos) (E,), (E, 2); `state_of(slot, pos)` -> state ids (E,).
+        Returns the mean return over the copies."""
+        c = self.cfg
+        e = len(slot)
+        live = np.ones(e, dtype=bool)
+        t = np.zeros(e, dtype=np.int64)
+        ret = np.zeros(e)
+        while live.any():
+            logps, values, rewards, discounts, alive, entropies = [], [], [], [], [], []
+            for _ in range(c.n_steps):
+                if not live.any():
+                    break
+                state = state_of(slot, pos)
+                logits, v = self.net(torch.as_tensor(state))
+                logits = logits.masked_fill(~self.valid[state], -1e9)
+                dist = torch.distributions.Categorical(logits=logits)
+                o = dist.sample()
+                budget = np.where(live, max_steps - t, 0)
+                new_slot, new_pos, steps, reached = self.run(slot, pos, o.numpy(), budget)
+                steps = np.where(live, steps, 0)
+                reached = reached & live
+                r = step_reward * (1 - c.gamma ** steps) / (1 - c.gamma) * live + goal_reward * c.gamma ** np.maximum(
+                    steps - 1, 0) * reached  # the option's reward, discounted within it
+                ret += step_reward * steps + goal_reward * reached
+                logps.append(dist.log_prob(o))
+                values.append(v)
+                entropies.append(dist.entropy())
+                rewards.append(torch.as_tensor(r, dtype=torch.float32))
+                discounts.append(torch.as_tensor(c.gamma ** np.maximum(steps, 1), dtype=torch.float32))
+                alive.append(torch.as_tensor(live, dtype=torch.float32))
+                slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
+                t += steps
+                live = live & ~reached & (t < max_steps) & (steps > 0)
+            with torch.no_grad():
+                _, bootstrap = self.net(torch.as_tensor(state_of(slot, pos)))
+            g = bootstrap * torch.as_tensor(live, dtype=torch.float32)
+            returns = []
+            for r, dsc, m in zip(reversed(rewards), reversed(discounts), reversed(alive), strict=True):
+                g = r + dsc * g * m
+                returns.append(g)
+            returns.reverse()
+            ret_t, v_t = torch.stack(returns), torch.stack(values)
+            mask, logp_t = torch.stack(alive), torch.stack(logps)
+            adv = (ret_t - v_t).detach()
+            n = mask.sum().clamp(min=1)
+            loss = (-(logp_t * adv * mask).sum() + c.value_coef * (((ret_t - v_t) ** 2) * mask).sum()
+                    - c.entropy * (torch.stack(entropies) * mask).sum()) / n
+            self.opt.zero_grad()
+            loss.backward()
+            self.opt.step()
+        return float(ret.mean())

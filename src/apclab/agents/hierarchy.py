@@ -9,8 +9,10 @@ takes. It never reads the world file: the true dynamics (`Layout.step`) only mov
   a short walk to infer `s2` (eq. 1-2), and executing an abstract action with the policy. Both run for a
   batch of agents at once.
 - `explore`: records higher-level steps `(place, s2_T, a2_T, opened, s2_{T+1})` to learn f2 from.
-- `Planner`: Dijkstra over abstract states `(place, entry cell)` with f2 for the next state and the policy's
-  duration head for each abstract action's cost; every call of either counts as one model evaluation.
+- `Planner`: Dijkstra (or A*) over abstract states `(place, entry cell)` with f2 for the next state and the
+  policy's duration head for each abstract action's cost; every call of either counts as one model evaluation.
+  The goal may be any cell: the last leg, inside the goal's room, is planned on that room's transition function
+  as the hypernetwork generates it from the room's s2 (each (cell, action) read counts as one evaluation).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from apclab.models.abstract import (
     door_cells,
     model_table,
     subgoal_cells,
+    value_iteration,
 )
 from apclab.models.apc import APC
 
@@ -73,14 +76,17 @@ class Lower:
         return subgoal_cells(model_table(self.model, s2, self.shape), self.shape)[:, len(EXITS):]
 
     def run_subgoal(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
-                    target: np.ndarray, max_steps: int = 30, stop: tuple[int, int] | None = None):
+                    target: np.ndarray, max_steps: int = 30, stop: tuple[int, int] | None = None,
+                    trace: list[int] | None = None, budget: np.ndarray | None = None):
         """Execute abstract action a2 (B,) with the policy under each room's s2 (B, d) until it completes.
 
         `target` (B,) is the goal cell index for goal subgoals (ignored for exits). Returns
         (slot, pos, steps (B,), done (B,), crossed (B,)): an exit completes with its exit move from the door
         cell; `crossed` says whether that move entered another room (the agent sees its cell jump to the
-        opposite door). `stop` = (slot, cell), for a batch of one, ends the run on reaching it (an episode's
-        goal: the environment ends the episode there), with `done` False unless the subgoal also completed."""
+        opposite door). `stop` = (slot, cell) halts each agent that reaches it (an episode's goal: the
+        environment ends the episode there), with `done` False unless the subgoal also completed.
+        `trace`, for a batch of one, gets the cell the agent observes after each of its steps; `budget` (B,)
+        halts each agent after its own number of steps (at most `max_steps`)."""
         w = self.shape[1]
         b = len(slot)
         steps = np.zeros(b, dtype=np.int64)
@@ -89,22 +95,58 @@ class Lower:
         is_exit = a2 < len(EXITS)
         cell = pos[:, 0] * w + pos[:, 1]
         done |= ~is_exit & (cell == target)
+        halted = np.zeros(b, dtype=bool)
         for _ in range(max_steps):
-            if done.all():
+            if budget is not None:
+                halted |= steps >= budget
+            if (done | halted).all():
                 break
             act = self.policy.act(cell, a2, s2)
             new_slot, new_pos = layout.step(slot, pos, act)
-            live = ~done
+            live = ~done & ~halted
             new_cell = new_pos[:, 0] * w + new_pos[:, 1]
             exit_move = live & is_exit & (cell == self.doors[np.minimum(a2, 3)]) & (act == a2)
             crossed |= exit_move & (new_cell == self.doors[np.minimum(a2, 3) ^ 1]) & (new_cell != cell)
             slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
             steps += live
             cell = pos[:, 0] * w + pos[:, 1]
+            if trace is not None and live[0]:
+                trace.append(int(cell[0]))
             done |= exit_move | (live & ~is_exit & (cell == target))
-            if stop is not None and ((slot == stop[0]) & (cell == stop[1]) & live).any():
-                break  # the environment's episode is over
+            if stop is not None:  # the environment's episode is over for an agent on its goal
+                halted |= live & (slot == stop[0]) & (cell == stop[1])
         return slot, pos, steps, done, crossed
+
+    def run_to_cell(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, table: np.ndarray,
+                    target: np.ndarray, max_steps: int, stop: tuple[int, int] | None = None,
+                    trace: list[int] | None = None, budget: np.ndarray | None = None):
+        """Walk to cell `target` (B,) of the current room, greedily on value iteration over the room's learned
+        table (B, n, 4), re-read from the observed cell at every step (closed loop). Same returns as
+        `run_subgoal` (`crossed` is always False: the table's moves stay in the room)."""
+        w = self.shape[1]
+        b = len(slot)
+        v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
+        steps = np.zeros(b, dtype=np.int64)
+        cell = pos[:, 0] * w + pos[:, 1]
+        done = cell == target
+        halted = np.zeros(b, dtype=bool)
+        for _ in range(max_steps):
+            if budget is not None:
+                halted |= steps >= budget
+            if (done | halted).all():
+                break
+            act = np.take_along_axis(v, table[np.arange(b), cell], axis=1).argmin(1)  # (B,)
+            new_slot, new_pos = layout.step(slot, pos, act)
+            live = ~done & ~halted
+            slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
+            steps += live
+            cell = pos[:, 0] * w + pos[:, 1]
+            if trace is not None and live[0]:
+                trace.append(int(cell[0]))
+            done |= live & (cell == target)
+            if stop is not None:  # the environment's episode is over for an agent on its goal
+                halted |= live & (slot == stop[0]) & (cell == stop[1])
+        return slot, pos, steps, done, np.zeros(b, dtype=bool)
 
 
 @dataclass
@@ -196,54 +238,118 @@ def _towards_untried(graph: dict[int, dict[int, int]], here: int, tried: set[tup
     return -1
 
 
+GOTO = -1  # the plan's last abstract action: to any cell of the goal's room, by the learned model's table
+
+
 @dataclass
 class Plan:
-    a2: list[int]  # abstract actions in order
+    a2: list[int]  # abstract actions in order (exits 0..3; GOTO last)
     places: list[tuple[int, int]]  # the place each is taken in
     s2: list[np.ndarray]  # the s2 the policy is conditioned on in each
-    targets: list[int]  # goal cell for goal subgoals, -1 for exits
+    targets: list[int]  # goal cell for GOTO, -1 for exits
     predicted_steps: float
-    evaluations: int  # model evaluations (f2 and duration calls)
+    evaluations: int  # model evaluations: f2 calls, duration calls and reads of the goal room's learned table
+
+
+def _legs(table: np.ndarray, start: int, goals: set[int], reads: set[tuple[int, int]]) -> dict[int, int]:
+    """Steps from `start` to each of `goals` by breadth-first search on one room's learned table (n, 4),
+    stopping once every goal is found; every (cell, action) it reads is added to `reads`. Goals the model
+    gives no way to are left out."""
+    dist = {start: 0}
+    found = {start: 0} if start in goals else {}
+    frontier = [start]
+    while frontier and len(found) < len(goals):
+        nxt = []
+        for x in frontier:
+            for a in range(table.shape[1]):
+                reads.add((x, a))
+                y = int(table[x, a])
+                if y in dist:
+                    continue
+                dist[y] = dist[x] + 1
+                if y in goals:
+                    found[y] = dist[y]
+                nxt.append(y)
+        frontier = nxt
+    return found
 
 
 @dataclass
 class Planner:
-    """Plans over abstract actions with f2 (next place's s2, exit open?) and the policy's duration head."""
+    """Plans over abstract actions with f2 (next place's s2, exit open?), the policy's duration head, and, in
+    the goal's room, the lower-level model's own transitions to reach any cell of it."""
 
     lower: Lower
     f2: AbstractTransition
     memory: Exploration
     _ids: dict = field(init=False)
+    _tables: np.ndarray = field(init=False)
 
     def __post_init__(self):
         self._ids = self.memory.place_id()
+        # each remembered place's transition function, as generated from its s2 (read lazily by `plan`: only
+        # the cells and actions a search reads count as model evaluations)
+        self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
+
+    def table(self, place: tuple[int, int]) -> np.ndarray:
+        """(n, 4) the learned lower-level table of a remembered place."""
+        return self._tables[self._ids[place]]
 
     def plan(self, start_place: tuple[int, int], start_cell: int, goal_place: tuple[int, int],
-             goal_cell: int) -> Plan | None:
-        """Dijkstra over (place, entry cell); None when the goal cannot be reached under the learned models."""
+             goal_cell: int, heuristic: bool = False) -> Plan | None:
+        """The cheapest plan to one goal cell: Dijkstra over (place, entry cell), or A* with `heuristic` (the
+        Manhattan distance to the goal in the agent's own world frame: place x room side + cell, admissible
+        since a step moves one cell). None when the goal cannot be reached under the learned models."""
+        return self.plan_nearest(start_place, start_cell, {goal_place: [goal_cell]}, heuristic)
+
+    def plan_nearest(self, start_place: tuple[int, int], start_cell: int,
+                     goals: dict[tuple[int, int], list[int]], heuristic: bool = False) -> Plan | None:
+        """The cheapest plan to whichever of `goals` ({place: cells}) is nearest: one search for all of them.
+        The last leg, inside a goal's room, is a breadth-first search on that room's learned table."""
         ids, mem = self._ids, self.memory
-        if start_place not in ids or goal_place not in ids:
+        goals = {pl: set(int(c) for c in cs) for pl, cs in goals.items() if pl in ids and len(cs)}
+        if start_place not in ids or not goals:
             return None
-        goal_k = np.flatnonzero(mem.place_goals[ids[goal_place]] == goal_cell)
-        if len(goal_k) == 0:
-            return None
+        h, w = self.lower.shape
+        goal_xy = [(pl[0] * h + c // w, pl[1] * w + c % w) for pl, cs in goals.items() for c in cs]
+
+        def estimate(node) -> float:
+            if not heuristic or node[0] == "goal":
+                return 0.0
+            (pr, pc), cell = node
+            r, c = pr * h + cell // w, pc * w + cell % w
+            return float(min(abs(r - gr) + abs(c - gc) for gr, gc in goal_xy))
+
         evals = 0
+        reads: set[tuple[tuple[int, int], int, int]] = set()  # (place, cell, action) the last legs read
         s2_of = {start_place: mem.place_s2[ids[start_place]]}
         f2_of: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-        best: dict = {(start_place, start_cell): 0.0}
+        start = (start_place, start_cell)
+        best: dict = {start: 0.0}
         parent: dict[tuple, tuple] = {}
-        heap = [(0.0, 0, (start_place, start_cell))]
+        heap = [(estimate(start), 0, start)]
         tie = 1
+        closed = set()
+        reached = None
         while heap:
-            cost, _, node = heapq.heappop(heap)
-            if node == "goal":
+            _, _, node = heapq.heappop(heap)
+            if node[0] == "goal":
+                reached = node
                 break
-            if best.get(node, np.inf) < cost:
+            if node in closed:
                 continue
+            closed.add(node)
+            cost = best[node]
             place, entry = node
-            s2 = s2_of[place][None]
-            a2s = list(range(len(EXITS))) + ([len(EXITS) + int(goal_k[0])] if place == goal_place else [])
-            dur = self.lower.policy.steps(np.full(len(a2s), entry), np.array(a2s), s2.repeat(len(a2s), 0))
+            edges: list[tuple[int, float, object]] = []  # (a2, cost of the step, next node)
+            if place in goals:
+                room_reads: set[tuple[int, int]] = set()
+                for cell, leg in _legs(self.table(place), entry, goals[place], room_reads).items():
+                    edges.append((GOTO, float(leg), ("goal", place, cell)))
+                reads |= {(place, *r) for r in room_reads}
+            dur = self.lower.policy.steps(np.full(len(EXITS), entry), np.arange(len(EXITS)),
+                                          s2_of[place][None].repeat(len(EXITS), 0))
+            evals += len(EXITS)
             if place not in f2_of:  # f2 depends on the place and its s2, not on the entry cell: once per place
                 # f2's input is the s2 the agent remembers of the place, so its predictions do not drift along a
                 # chain of predictions; its output is the s2 the policy uses in the next room.
@@ -251,44 +357,118 @@ class Planner:
                 f2_of[place] = self.f2.predict(np.full(4, ids[place]), here_s2, np.arange(4))
                 evals += 4
             opened, s2_next = f2_of[place]
-            evals += len(a2s)
-            for i, a2 in enumerate(a2s):
-                c = cost + max(float(dur[i]), 1.0)
-                if a2 >= len(EXITS):
-                    nxt = "goal"
-                elif opened[a2]:
-                    nplace = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
-                    if nplace not in ids:
-                        continue
-                    s2_of.setdefault(nplace, s2_next[a2])
-                    nxt = (nplace, int(self.lower.doors[a2 ^ 1]))
-                else:
+            for a2 in range(len(EXITS)):
+                nplace = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
+                if not opened[a2] or nplace not in ids:
                     continue
-                if c < best.get(nxt, np.inf):
+                s2_of.setdefault(nplace, s2_next[a2])
+                edges.append((a2, max(float(dur[a2]), 1.0), (nplace, int(self.lower.doors[a2 ^ 1]))))
+            for a2, step_cost, nxt in edges:
+                c = cost + step_cost
+                if nxt not in closed and c < best.get(nxt, np.inf):
                     best[nxt] = c
                     parent[nxt] = (node, a2)
-                    heapq.heappush(heap, (c, tie, nxt))
+                    heapq.heappush(heap, (c + estimate(nxt), tie, nxt))
                     tie += 1
-        if "goal" not in parent:
+        if reached is None:
             return None
-        a2s, places, node = [], [], "goal"
+        a2s, places, node = [], [], reached
         while node in parent:
             node, a2 = parent[node]
             a2s.append(a2)
             places.append(node[0])
         a2s.reverse()
         places.reverse()
-        return Plan(a2s, places, [s2_of[p] for p in places],
-                    [goal_cell if a >= len(EXITS) else -1 for a in a2s], best["goal"], evals)
+        return Plan(a2s, places, [s2_of[p] for p in places], [reached[2] if a == GOTO else -1 for a in a2s],
+                    best[reached], evals + len(reads))
 
-    def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 30):
-        """Run the plan in the true world: (slot, pos, primitive steps, all subgoals completed)."""
+    def run_option(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: int, s2: np.ndarray,
+                   target: int, place: tuple[int, int], max_steps: int, stop: tuple[int, int] | None = None,
+                   trace: list[int] | None = None):
+        """One abstract action of a plan in the true world, for a batch of one: an exit by the policy, GOTO by
+        the learned table of `place`. Returns what `Lower.run_subgoal` returns."""
+        if a2 == GOTO:
+            return self.lower.run_to_cell(layout, slot, pos, self.table(place)[None], np.array([target]),
+                                          max_steps, stop, trace)
+        return self.lower.run_subgoal(layout, slot, pos, np.array([a2]), s2[None], np.array([target]),
+                                      max_steps, stop, trace)
+
+    def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0):
+        """Run the plan in the true world: (slot, pos, primitive steps, all abstract actions completed).
+        `max_steps` bounds each abstract action (0: four times the room's cells)."""
+        max_steps = max_steps or 4 * self.lower.shape[0] * self.lower.shape[1]
         s, p = np.array([slot]), np.array([pos])
         total, ok = 0, True
-        for a2, s2, target in zip(plan.a2, plan.s2, plan.targets, strict=True):
-            s, p, steps, done, _ = self.lower.run_subgoal(layout, s, p, np.array([a2]), s2[None],
-                                                          np.array([target]), max_steps)
+        for a2, place, s2, target in zip(plan.a2, plan.places, plan.s2, plan.targets, strict=True):
+            s, p, steps, done, _ = self.run_option(layout, s, p, a2, s2, target, place, max_steps)
             total += int(steps[0])
             ok &= bool(done[0])
         return int(s[0]), (int(p[0, 0]), int(p[0, 1])), total, ok
 
+
+@dataclass
+class FlatPlan:
+    actions: list[int]  # primitive actions in order
+    states: list[tuple[tuple[int, int], int]]  # the (place, cell) predicted after each
+    predicted_steps: float
+    evaluations: int  # model evaluations: (state, action) successors asked for, and f2's exit calls
+
+
+@dataclass
+class FlatPlanner:
+    """The flat control of the hierarchy: the same learned lower level (each remembered place's generated
+    table), the same map (f2's open exits between remembered places), searched over primitive actions by
+    breadth-first search with duplicate detection over (place, cell)."""
+
+    planner: Planner
+
+    def plan_nearest(self, start_place: tuple[int, int], start_cell: int,
+                     goals: dict[tuple[int, int], list[int]]) -> FlatPlan | None:
+        """The shortest predicted action sequence to whichever of `goals` ({place: cells}) is nearest."""
+        pl = self.planner
+        ids, doors = pl._ids, pl.lower.doors
+        targets = {(p, int(c)) for p, cs in goals.items() if p in ids for c in cs}
+        start = (start_place, start_cell)
+        if start_place not in ids or not targets:
+            return None
+        opened_of: dict[tuple[int, int], np.ndarray] = {}
+        evals = 0
+        parent: dict = {start: None}
+        frontier = [start]
+        hit = start if start in targets else None
+        while frontier and hit is None:
+            nxt = []
+            for node in frontier:
+                place, cell = node
+                if place not in opened_of:
+                    opened_of[place] = pl.f2.predict(np.full(4, ids[place]),
+                                                     pl.memory.place_s2[ids[place]][None].repeat(4, 0),
+                                                     np.arange(4))[0]
+                    evals += 4
+                table = pl.table(place)
+                for a in range(len(EXITS)):
+                    evals += 1
+                    nplace = (place[0] + int(MOVES[a][0]), place[1] + int(MOVES[a][1]))
+                    if cell == doors[a] and opened_of[place][a] and nplace in ids:
+                        y = (nplace, int(doors[a ^ 1]))
+                    else:
+                        y = (place, int(table[cell, a]))
+                    if y in parent:
+                        continue
+                    parent[y] = (node, a)
+                    if y in targets:
+                        hit = y
+                        break
+                    nxt.append(y)
+                if hit is not None:
+                    break
+            frontier = nxt
+        if hit is None:
+            return None
+        actions, states, node = [], [], hit
+        while parent[node] is not None:
+            prev, a = parent[node]
+            actions.append(a)
+            states.append(node)
+            node = prev
+        return FlatPlan(actions[::-1], states[::-1], float(len(actions)), evals)

@@ -5,6 +5,8 @@ States are integers `slot * n + row * w + col`; `world_table` is the true transi
 per (state, action) whose successor a planner asks for, the same unit as `Planner.plan`'s count.
 
 - `graph_search`: breadth-first search over states with duplicate detection (the fair baseline).
+- `astar_search`: A* with duplicate detection and the Manhattan distance in world coordinates as its
+  (admissible, consistent) heuristic: the strongest primitive-action baseline here.
 - `tree_search`: the MPC planner's search, breadth-first over action *sequences* with no duplicate detection,
   so its cost grows as 4^depth. `tree_search_cost` counts its evaluations exactly without enumerating them
   (the tree has 4^k nodes at depth k whatever the dynamics; the last level is searched in order until the
@@ -13,6 +15,8 @@ per (state, action) whose successor a planner asks for, the same unit as `Planne
 """
 
 from __future__ import annotations
+
+import heapq
 
 import numpy as np
 
@@ -61,6 +65,45 @@ def graph_search(table: np.ndarray, start: int, goal: int) -> tuple[int, int, li
                     return len(actions), evals, actions[::-1]
                 nxt.append(y)
         frontier = nxt
+    raise ValueError(f"goal state {goal} unreachable from {start}")
+
+
+def world_coords(layout: Layout) -> np.ndarray:
+    """(S, 2) each state's (row, col) in the whole world's grid of cells: the slot's place times the room's
+    side plus the cell. One primitive step changes it by at most 1 in Manhattan distance."""
+    h, w = layout.room_shape
+    ids = np.arange(layout.n_slots * h * w)
+    slot, rest = np.divmod(ids, h * w)
+    r, c = np.divmod(rest, w)
+    return np.stack([layout.slot_cell[slot, 0] * h + r, layout.slot_cell[slot, 1] * w + c], axis=1)
+
+
+def astar_search(table: np.ndarray, coords: np.ndarray, start: int, goal: int) -> tuple[int, int]:
+    """A* with duplicate detection, h = Manhattan distance of `coords` to the goal: (distance, model
+    evaluations), one evaluation per (state, action) expanded, stopping when the goal is popped."""
+    if start == goal:
+        return 0, 0
+    gr, gc = coords[goal]
+    def h(x: int) -> int:
+        return int(abs(coords[x, 0] - gr) + abs(coords[x, 1] - gc))
+    best = {start: 0}
+    heap = [(h(start), 0, start)]
+    closed: set[int] = set()
+    evals = 0
+    while heap:
+        _, neg_g, x = heapq.heappop(heap)
+        g = -neg_g
+        if x == goal:
+            return g, evals
+        if x in closed:
+            continue
+        closed.add(x)
+        for a in range(N_ACTIONS):
+            y = int(table[x, a])
+            evals += 1
+            if y not in closed and g + 1 < best.get(y, 1 << 60):
+                best[y] = g + 1
+                heapq.heappush(heap, (g + 1 + h(y), -(g + 1), y))  # ties: deeper first
     raise ValueError(f"goal state {goal} unreachable from {start}")
 
 

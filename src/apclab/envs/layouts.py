@@ -218,3 +218,39 @@ def select_rooms(rooms: dict[str, Room], names: list[str] | tuple[str, ...] | No
         if n not in rooms:
             raise ApclabError(f"{source}: no room named {n!r} (has: {', '.join(rooms)})")
     return [rooms[n] for n in names]
+
+
+def random_room(side: int, rng: np.random.Generator, name: str, wall_share: float = 0.2) -> Room:
+    """A `side` x `side` room of random interior walls: the door cells (edge middles) and their inward
+    neighbours free, the free cells 4-connected. Redrawn until both hold (a few draws at the default share)."""
+    if side < 3 or side % 2 == 0:
+        raise LayoutError(f"random rooms need an odd side of at least 3 (doors sit at edge middles), got {side}")
+    m = side // 2
+    keep = {(0, m), (side - 1, m), (m, 0), (m, side - 1), (1, m), (side - 2, m), (m, 1), (m, side - 2)}
+    for _ in range(1000):
+        free = rng.random((side, side)) >= wall_share
+        for r, c in keep:
+            free[r, c] = True
+        if _connected(free):
+            return Room(name, free)
+    raise LayoutError(f"no connected {side}x{side} room in 1000 draws at wall share {wall_share}")
+
+
+def random_rooms(side: int, types: int, seed: int, wall_share: float = 0.2) -> dict[str, Room]:
+    """`types` distinct random rooms of one side, named `r<side>-<k>`; a (side, types, seed) names the set."""
+    rng = np.random.default_rng([seed, side, 29])
+    rooms: dict[str, Room] = {}
+    while len(rooms) < types:
+        room = random_room(side, rng, f"r{side}-{len(rooms)}", wall_share)
+        if not any(np.array_equal(room.free, r.free) for r in rooms.values()):
+            rooms[room.name] = room
+    return rooms
+
+
+def random_world(rooms: dict[str, Room], rows: int, cols: int, seed: int) -> World:
+    """A full `rows` x `cols` grid of room types drawn uniformly from `rooms` (one size, door cells free), joined
+    by a door wherever two rooms share an edge, as the world format puts them: every room is reachable."""
+    rng = np.random.default_rng([seed, rows, cols, 31])
+    names = list(rooms)
+    slots = tuple(tuple(names[int(i)] for i in rng.integers(len(names), size=cols)) for _ in range(rows))
+    return parse_world(World(slots, rooms).to_text(), rooms, f"<random {rows}x{cols} world, seed {seed}>")

@@ -23,6 +23,7 @@ EXPERIMENTS: dict[str, str] = {
     "variants": "Sec. VI-A: basis mixture (eq. 8-10) vs embedding RNN (eq. 11-13)",
     "home-clusters": "Fig. 4: scaled APC on an egocentric 3D home: s2 clusters by room, next frames",
     "planning": "Fig. 6 right: abstract-action planning cost vs MPC tree and graph search by distance",
+    "planning-scale": "Sec. VIII at scale: planning cost by world size (9-100 rooms) and room side (5-9)",
     "changing-goals": "Fig. 6 left: return per episode as the goal moves, APC vs actor-critic",
     "new-world": "Sec. VIII: a new composition of known rooms: only f2 relearned, exploration needed",
 }

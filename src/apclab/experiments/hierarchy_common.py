@@ -8,7 +8,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from apclab.agents.hierarchy import Exploration, Lower, Planner, explore
-from apclab.agents.learn import learn_policy, score_policy, true_subgoals
+from apclab.agents.learn import learn_policy, score_policy
+from apclab.agents.search import astar_search, graph_search, state_id, tree_search_cost
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import World, load_rooms, load_world
 from apclab.errors import ApclabError
@@ -123,8 +124,36 @@ def room_distances(layout: Layout) -> np.ndarray:
     return out
 
 
-def goal_cells(world: World, layout: Layout, slot: int) -> np.ndarray:
-    """The true goal-subgoal cells of a slot's room (where goals are placed)."""
-    room = world.rooms[layout.room_names[layout.slot_room[slot]]]
-    g = true_subgoals(room)[4:]
-    return g[g >= 0]
+def random_goal(layout: Layout, slot: int, rng: np.random.Generator,
+                avoid: tuple[int, int] | None = None) -> int:
+    """A cell index drawn uniformly from a slot's free cells (not `avoid` = (slot, cell))."""
+    w = layout.room_shape[1]
+    cells = [int(r * w + c) for r, c in layout.free_cells(slot) if avoid != (slot, int(r * w + c))]
+    return cells[int(rng.integers(len(cells)))]
+
+
+def query_costs(planner: Planner, layout: Layout, table: np.ndarray, coords: np.ndarray, s_slot: int,
+                start: tuple[int, int], g_slot: int, goal: int, tree: bool = False) -> dict:
+    """One planning query from (s_slot, start) to cell `goal` of g_slot, by every planner: model evaluations of
+    APC (Dijkstra; and A* with the Manhattan heuristic at the abstract level), of graph search and A* over
+    primitive actions with the true dynamics (and the MPC tree search with `tree`); APC's plan executed in the
+    true world (success, steps) against the optimal path."""
+    w = layout.room_shape[1]
+    sid, gid = state_id(layout, s_slot, start), state_id(layout, g_slot, divmod(goal, w))
+    optimal, graph_cost, _ = graph_search(table, sid, gid)
+    _, astar_cost = astar_search(table, coords, sid, gid)
+    out = {"optimal_path_steps": optimal, "graph_cost": graph_cost, "astar_cost": astar_cost}
+    if tree:
+        out["tree_cost"] = tree_search_cost(table, sid, gid)[1]
+    here, there = place_of(layout, s_slot), place_of(layout, g_slot)
+    plan = planner.plan(here, start[0] * w + start[1], there, goal)
+    fast = planner.plan(here, start[0] * w + start[1], there, goal, heuristic=True)
+    ok, steps = False, float("nan")
+    if plan is not None:
+        slot, pos, n, done = planner.execute(layout, plan, s_slot, start)
+        ok = bool(done and state_id(layout, slot, pos) == gid)
+        steps = float(n) if ok else float("nan")
+    return {**out, "success": ok, "apc_path_steps": steps,
+            "apc_cost": plan.evaluations if plan is not None else float("nan"),
+            "apc_astar_cost": fast.evaluations if fast is not None else float("nan"),
+            "apc_astar_found": fast is not None}

@@ -13,17 +13,17 @@ from dataclasses import dataclass
 import matplotlib.pyplot as plt
 import numpy as np
 
-from apclab.agents.search import graph_search, state_id, tree_search_cost, world_table
+from apclab.agents.search import world_coords, world_table
 from apclab.experiments.common import Context, write_results
 from apclab.experiments.hierarchy_common import (
     HierarchyParams,
     explore_world,
     f2_scores,
-    goal_cells,
     learn_lower,
     learn_planner,
     load_layout,
-    place_of,
+    query_costs,
+    random_goal,
     room_distances,
 )
 
@@ -45,6 +45,11 @@ def params_for(preset: str) -> Params:
     return Params()
 
 
+COST_KEYS = {"apc_cost": "apc_cost", "mpc_tree_cost": "tree_cost", "mpc_graph_cost": "graph_cost",
+             "astar_cost": "astar_cost", "apc_astar_cost": "apc_astar_cost", "apc_path_steps": "apc_path_steps",
+             "optimal_path_steps": "optimal_path_steps"}
+
+
 def run(ctx: Context) -> dict:
     p = ctx.params
     world, layout = load_layout(p)
@@ -52,45 +57,36 @@ def run(ctx: Context) -> dict:
     memory = explore_world(ctx, lower, layout, p.seed)
     planner = learn_planner(lower, memory, p.seed)
     f2m = f2_scores(planner, explore_world(ctx, lower, layout, p.seed + 100))
-    table = world_table(layout)
+    table, coords = world_table(layout), world_coords(layout)
     dist = room_distances(layout)
     rng = np.random.default_rng([p.seed, 5])
     rows, successes = [], []
-    w = layout.room_shape[1]
-    for d in range(int(dist[0].max()) + 1):
-        costs = {k: [] for k in ("apc_cost", "mpc_tree_cost", "mpc_graph_cost", "apc_path_steps",
-                                 "optimal_path_steps")}
+    for d in range(1, int(dist[0].max()) + 1):  # goals in rooms other than the start room
+        costs: dict[str, list] = {k: [] for k in COST_KEYS}
         pairs = np.argwhere(dist == d)
         for i in rng.permutation(len(pairs))[:p.queries_per_distance]:
             s_slot, g_slot = (int(x) for x in pairs[i])
-            goal = int(rng.choice(goal_cells(world, layout, g_slot)))
-            free = [tuple(int(v) for v in c) for c in layout.free_cells(s_slot) if (s_slot, c[0] * w + c[1])
-                    != (g_slot, goal)]
-            start = free[int(rng.integers(len(free)))]
-            sid, gid = state_id(layout, s_slot, start), state_id(layout, g_slot, divmod(goal, w))
-            optimal, graph_cost, _ = graph_search(table, sid, gid)
-            _, tree_cost = tree_search_cost(table, sid, gid)
-            plan = planner.plan(place_of(layout, s_slot), start[0] * w + start[1], place_of(layout, g_slot), goal)
-            ok, steps = False, np.nan
-            if plan is not None:
-                slot, pos, steps, done = planner.execute(layout, plan, s_slot, start)
-                ok = done and state_id(layout, slot, pos) == gid
-                costs["apc_cost"].append(plan.evaluations)
-            successes.append(ok)
-            costs["mpc_tree_cost"].append(tree_cost)
-            costs["mpc_graph_cost"].append(graph_cost)
-            costs["apc_path_steps"].append(steps if ok else np.nan)
-            costs["optimal_path_steps"].append(optimal)
+            goal = random_goal(layout, g_slot, rng)  # any free cell of the goal's room
+            start = tuple(int(v) for v in layout.free_cells(s_slot)[int(rng.integers(len(layout.free_cells(s_slot))))])
+            q = query_costs(planner, layout, table, coords, s_slot, start, g_slot, goal, tree=True)
+            successes.append(q["success"])
+            for k, key in COST_KEYS.items():
+                costs[k].append(q[key])
         rows.append({"distance_rooms": d, "queries": len(costs["mpc_graph_cost"]),
-                     **{k: float(np.nanmean(v)) if len(v) else float("nan") for k, v in costs.items()}})
+                     **{k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+                        for k, v in costs.items()}})
     far = rows[-1]
     metrics = {
+        "goal_cells": "any",
         "success_rate": float(np.mean(successes)),
         "apc_path_over_optimal": float(sum(r["apc_path_steps"] * r["queries"] for r in rows)
                                        / sum(r["optimal_path_steps"] * r["queries"] for r in rows)),
-        "tree_over_apc_cost_at_max_distance": far["mpc_tree_cost"] / far["apc_cost"],
         "graph_over_apc_cost_at_max_distance": far["mpc_graph_cost"] / far["apc_cost"],
+        "astar_over_apc_cost_at_max_distance": far["astar_cost"] / far["apc_cost"],
+        "astar_over_apc_astar_cost_at_max_distance": far["astar_cost"] / far["apc_astar_cost"],
+        "tree_over_apc_cost_at_max_distance": far["mpc_tree_cost"] / far["apc_cost"],
         "world_rooms": int(layout.n_slots),
+        "room_side": int(layout.room_shape[0]),
         "explore_primitive_steps": memory.primitive_steps,
         "explore_higher_level_steps": len(memory.records["a2"]),
         "places_found": len(memory.places),
@@ -101,15 +97,18 @@ def run(ctx: Context) -> dict:
     }
     _plot(ctx, rows)
     return write_results(ctx, NAME, CLAIM, metrics, ["planning_cost.png"],
-                         notes="Costs are means over the queries at each distance, in model evaluations.")
+                         notes="Goals: any free cell of a room other than the start room. Costs are means over "
+                               "the queries at each distance, in model evaluations.")
 
 
 def _plot(ctx: Context, rows: list[dict]) -> None:
     d = [r["distance_rooms"] for r in rows]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
-    for key, label, style in (("mpc_tree_cost", "MPC tree search (true dynamics)", "s-"),
+    for key, label, style in (("mpc_tree_cost", "MPC tree search, no duplicate detection (strawman)", "s:"),
                               ("mpc_graph_cost", "graph search (true dynamics)", "^-"),
-                              ("apc_cost", "APC, abstract actions (learned f2)", "o-")):
+                              ("astar_cost", "A*, Manhattan heuristic (true dynamics)", "v-"),
+                              ("apc_cost", "APC, abstract actions (learned models)", "o-"),
+                              ("apc_astar_cost", "APC with the heuristic at the abstract level", "D-")):
         ax.plot(d, [max(r[key], 1) for r in rows], style, label=label)
     ax.set_yscale("log")
     ax.set_xticks(d)

@@ -163,9 +163,11 @@ def policy_targets(model: APC, s2: np.ndarray, shape: tuple[int, int]):
 
 
 def fit_policy(policy: SubgoalPolicy, s2: np.ndarray, examples, steps: int = 1500, lr: float = 3e-3,
-               seed: int = 0) -> dict[str, float]:
-    """Fit the policy (cross-entropy to the uniform distribution over optimal actions) and its duration head."""
+               seed: int = 0, batch: int = 8192) -> dict[str, float]:
+    """Fit the policy (cross-entropy to the uniform distribution over optimal actions) and its duration head,
+    on minibatches of `batch` examples drawn at random (all of them when there are fewer)."""
     torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     pi, ci, gi, best, dur = examples
     z = torch.as_tensor(s2, dtype=torch.float32)[torch.as_tensor(pi)]
     cell, a2 = torch.as_tensor(ci), torch.as_tensor(gi)
@@ -173,9 +175,11 @@ def fit_policy(policy: SubgoalPolicy, s2: np.ndarray, examples, steps: int = 150
     target = target / target.sum(-1, keepdim=True)
     dur_t = torch.as_tensor(dur, dtype=torch.float32)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    n = len(cell)
     for _ in range(steps):
-        logits, d = policy(cell, a2, z)
-        loss = -(target * logits.log_softmax(-1)).sum(-1).mean() + ((d - dur_t) ** 2).mean()
+        i = torch.randint(n, (batch,), generator=gen) if n > batch else slice(None)
+        logits, d = policy(cell[i], a2[i], z[i])
+        loss = -(target[i] * logits.log_softmax(-1)).sum(-1).mean() + ((d - dur_t[i]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
