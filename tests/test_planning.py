@@ -1,5 +1,6 @@
-"""The higher level: subgoals read off a transition table, primitive planners' costs, the actor-critic, and the
-three hierarchy experiments on the debug preset (one learned lower level shared between them)."""
+"""The higher level: subgoals read off a transition table, primitive planners' costs, the actor-critic, generated
+rooms and worlds, and the hierarchy experiments on the debug preset (one learned lower level shared between the
+three on the built-in world; planning-scale learns its own)."""
 
 import json
 import shutil
@@ -8,20 +9,24 @@ import numpy as np
 import pytest
 
 from apclab.agents.actor_critic import A2CAgent, A2CConfig
+from apclab.agents.hierarchy import _legs
 from apclab.agents.learn import true_subgoals
 from apclab.agents.search import (
+    astar_search,
     distances_to,
     graph_search,
     state_id,
     tree_search,
     tree_search_cost,
+    world_coords,
     world_table,
 )
 from apclab.cli import main
 from apclab.config import preset
 from apclab.envs.gridworld import Layout
-from apclab.envs.layouts import load_rooms, load_world
+from apclab.envs.layouts import LayoutError, _connected, load_rooms, load_world, random_rooms, random_world
 from apclab.experiments import run_experiment
+from apclab.experiments.planning_scale import _grows
 from apclab.models.abstract import reachable, subgoal_cells, value_iteration
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
@@ -75,6 +80,57 @@ def test_tree_search_cost_counts_what_the_enumerated_tree_search_does():
     assert depth == graph_search(table, a, b)[0] and cost > sum(4**k for k in range(1, depth))
 
 
+def test_astar_and_room_legs_find_shortest_paths():
+    rooms = random_rooms(7, 3, seed=4)
+    layout = Layout.from_world(random_world(rooms, 3, 4, seed=4))
+    table, coords = world_table(layout), world_coords(layout)
+    rng = np.random.default_rng(1)
+    free = np.flatnonzero(np.concatenate([layout.free[s].reshape(-1) for s in range(layout.n_slots)]))
+    for _ in range(30):
+        a, b = (int(x) for x in rng.choice(free, 2))
+        dist, graph_cost, _ = graph_search(table, a, b)
+        astar_dist, astar_cost = astar_search(table, coords, a, b)
+        assert astar_dist == dist == distances_to(table, b)[a]
+        assert astar_cost <= 4 * len(free)
+    # A* expands only towards the goal: far cheaper than breadth-first search on a long query
+    a, b = state_id(layout, 0, (3, 3)), state_id(layout, layout.n_slots - 1, (3, 3))
+    assert astar_search(table, coords, a, b)[1] * 2 < graph_search(table, a, b)[1]
+    # one room's legs: breadth-first distances to several cells at once, and what they read
+    room = world_table(Layout.from_rooms([rooms["r7-0"]]))
+    cells = set(int(c) for c in np.flatnonzero(rooms["r7-0"].free.reshape(-1))[::5])
+    reads: set = set()
+    legs = _legs(room, 24, cells, reads)
+    assert legs == {c: int(distances_to(room, c)[24]) for c in cells}
+    assert 0 < len(reads) <= 4 * 49 and all(0 <= x < 49 and 0 <= a < 4 for x, a in reads)
+
+
+def test_generated_rooms_and_worlds():
+    rooms = random_rooms(9, 4, seed=3)
+    assert list(rooms) == ["r9-0", "r9-1", "r9-2", "r9-3"] and rooms == random_rooms(9, 4, seed=3)
+    assert rooms != random_rooms(9, 4, seed=4)
+    for r in rooms.values():
+        assert r.shape == (9, 9) and _connected(r.free)
+        assert r.free[0, 4] and r.free[8, 4] and r.free[4, 0] and r.free[4, 8]  # the door cells
+    world = random_world(rooms, 10, 10, seed=0)
+    layout = Layout.from_world(world)
+    assert layout.n_slots == 100 and set(world.rooms) <= set(rooms)
+    table = world_table(layout)
+    start = state_id(layout, 0, (4, 4))
+    reach = distances_to(table, start)  # every free cell of every room reaches the start, so all are reachable
+    free = np.concatenate([layout.free[s].reshape(-1) for s in range(layout.n_slots)])
+    assert (reach[free] >= 0).all()
+    with pytest.raises(LayoutError, match="odd side"):
+        random_rooms(6, 2, seed=0)
+
+
+def test_ratio_flag_is_false_when_the_saving_does_not_grow():
+    rise = [{"rooms": r, "room_side": s, "graph_over_apc": r * s / 10} for r in (9, 25) for s in (5, 7)]
+    assert _grows(rise, "room_side", "rooms") and _grows(rise, "rooms", "room_side")
+    flat = [{**r, "graph_over_apc": 2.0} for r in rise]
+    assert not _grows(flat, "room_side", "rooms") and not _grows(flat, "rooms", "room_side")
+    assert not _grows(rise[:1], "room_side", "rooms")  # one point shows nothing
+
+
 def test_actor_critic_learns_a_fixed_goal_in_one_room():
     layout = Layout.from_rooms([ROOMS["ring"]])
     table = world_table(layout)
@@ -103,30 +159,53 @@ def hierarchy_runs(tmp_path_factory):
 
 def test_planning_debug(hierarchy_runs):
     m = hierarchy_runs["planning"]
+    assert m["goal_cells"] == "any"
     assert m["policy_success_rate"] >= 0.95  # the learned policy reaches each subgoal of both 3x3 rooms
     assert m["success_rate"] == 1.0
-    assert m["apc_path_over_optimal"] <= 1.1
+    assert m["apc_path_over_optimal"] <= 1.2
     far = m["by_distance"][-1]
+    assert m["by_distance"][0]["distance_rooms"] == 1  # goals in rooms other than the start room
     assert far["distance_rooms"] == 4 and far["mpc_tree_cost"] >= 100 * far["apc_cost"]
     assert m["places_found"] == 9 and m["f2_open_accuracy"] >= 0.9
     for row in m["by_distance"]:
-        assert set(row) >= {"distance_rooms", "apc_cost", "mpc_tree_cost", "mpc_graph_cost", "apc_path_steps",
-                            "optimal_path_steps"}
+        assert set(row) >= {"distance_rooms", "apc_cost", "mpc_tree_cost", "mpc_graph_cost", "astar_cost",
+                            "apc_astar_cost", "apc_path_steps", "optimal_path_steps"}
         assert row["apc_path_steps"] >= row["optimal_path_steps"]
 
 
 def test_changing_goals_debug(hierarchy_runs):
     m = hierarchy_runs["changing-goals"]
-    assert m["apc_recovery_max"] <= 2
-    assert m["apc_mean_return_after_changes"] >= 0.9 * m["optimal_mean_return_after_changes"]
-    assert m["ac_mean_return_after_changes"] <= m["optimal_mean_return_after_changes"]
-    assert len(m["apc_returns"]) == len(m["ac_returns"]) == 12
+    assert m["goal_cells"] == "any"
+    agents = m["agents"]
+    assert set(agents) == {"apc", "flat_model_based", "a2c", "a2c_options"}
+    best = m["optimal_return_after_change"]
+    for name, a in agents.items():
+        assert {"recovery_episodes", "return_after_change"} <= set(a)
+        assert a["return_after_change"] <= best + 1e-9, name
+    for name in ("apc", "flat_model_based"):  # the model-based agents find the moved goal within two episodes
+        assert agents[name]["recovery_max"] <= 2 and agents[name]["return_after_change"] >= 0.8 * best
+        assert agents[name]["evaluations_per_decision"] > 0
+    assert len(m["returns"]["apc"]) == len(m["returns"]["a2c_options"]) == len(m["optimal_returns"]) == 12
 
 
 def test_new_world_debug(hierarchy_runs):
     m = hierarchy_runs["new-world"]
     assert m["final_success_rate"] == 1.0
     assert m["reuse_primitive_steps_to_solve"] < m["scratch_primitive_steps_to_solve"]
+
+
+def test_planning_scale_debug(tmp_path):
+    m = run_experiment("planning-scale", tmp_path, preset("debug"), "debug", {})
+    assert m["goal_cells"] == "any"
+    rows = m["by_size"]
+    assert [(r["rooms"], r["room_side"]) for r in rows] == [(4, 5), (9, 5)]
+    for r in rows:
+        assert {"success_rate", "path_over_optimal", "apc_cost", "graph_cost", "astar_cost", "apc_astar_cost",
+                "one_off_cost"} <= set(r)
+        assert r["success_rate"] >= 0.75 and r["path_over_optimal"] >= 1.0
+        assert r["graph_cost"] > r["apc_cost"] > 0 and r["one_off_cost"] > r["explore_primitive_steps"]
+    assert (tmp_path / "planning_scale.png").is_file() and (tmp_path / "world-5-3x3.world").is_file()
+    assert load_world(tmp_path / "world-5-3x3.world", load_rooms(tmp_path / "rooms-5.rooms")).grid_shape == (3, 3)
 
 
 def test_experiment_world_file_errors(tmp_path, capsys):

@@ -93,10 +93,12 @@ class GoalSeeker:
             budget = min(4 * lower.shape[0] * lower.shape[1], max_steps - steps)
             s, p, n, done, crossed = self.planner.run_option(layout, s, p, a2, s2, tgt, place, budget, goal, trace)
             steps += int(n[0])
-            if crossed[0]:
+            if crossed[0] >= 0:  # the last step went through a door
                 self.ruled_out.update((place, c) for c in trace[:-1])
-                place = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
+                place = (place[0] + int(MOVES[crossed[0]][0]), place[1] + int(MOVES[crossed[0]][1]))
                 self.ruled_out.add((place, trace[-1]))
+                if a2 != crossed[0]:
+                    return s, p, place, steps, False  # not the exit planned: plan again from here
             else:
                 self.ruled_out.update((place, c) for c in trace)
             if (int(s[0]), int(p[0, 0] * lower.shape[1] + p[0, 1])) == goal or not done[0] or steps >= max_steps:
@@ -115,7 +117,7 @@ class GoalSeeker:
             s, p = layout.step(s, p, np.array([a]))
             steps += 1
             new = int(p[0, 0] * w + p[0, 1])
-            if cell == lower.doors[a] and new == lower.doors[a ^ 1] and new != cell:
+            if lower.crossing(np.array([cell]), np.array([new]), np.array([a]))[0]:
                 place = (place[0] + int(MOVES[a][0]), place[1] + int(MOVES[a][1]))
             self.ruled_out.add((place, new))
             if (int(s[0]), new) == goal or (place, new) != (want_place, want_cell):

@@ -32,7 +32,6 @@ from apclab.models.abstract import (
     SubgoalPolicy,
     door_cells,
     model_table,
-    subgoal_cells,
     value_iteration,
 )
 from apclab.models.apc import APC
@@ -71,10 +70,6 @@ class Lower:
             obs = nxt
         return state.s2.numpy().copy(), slot, pos, self.walk
 
-    def goal_cells(self, s2: np.ndarray) -> np.ndarray:
-        """(B, 4) the cells of goal-0..3 of each room, read off the learned model; -1 where none."""
-        return subgoal_cells(model_table(self.model, s2, self.shape), self.shape)[:, len(EXITS):]
-
     def run_subgoal(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
                     target: np.ndarray, max_steps: int = 30, stop: tuple[int, int] | None = None,
                     trace: list[int] | None = None, budget: np.ndarray | None = None):
@@ -82,16 +77,18 @@ class Lower:
 
         `target` (B,) is the goal cell index for goal subgoals (ignored for exits). Returns
         (slot, pos, steps (B,), done (B,), crossed (B,)): an exit completes with its exit move from the door
-        cell; `crossed` says whether that move entered another room (the agent sees its cell jump to the
-        opposite door). `stop` = (slot, cell) halts each agent that reaches it (an episode's goal: the
-        environment ends the episode there), with `done` False unless the subgoal also completed.
+        cell; `crossed` is the direction (0..3) of a move that entered another room, -1 for none (the agent
+        sees its cell jump to the opposite door: `crossing`); a crossing ends the option whatever it was, so
+        the agent never loses track of its place. `stop` = (slot, cell) halts each agent that reaches it (an
+        episode's goal: the environment ends the episode there), with `done` False unless the subgoal also
+        completed.
         `trace`, for a batch of one, gets the cell the agent observes after each of its steps; `budget` (B,)
         halts each agent after its own number of steps (at most `max_steps`)."""
         w = self.shape[1]
         b = len(slot)
         steps = np.zeros(b, dtype=np.int64)
         done = np.zeros(b, dtype=bool)
-        crossed = np.zeros(b, dtype=bool)
+        crossed = np.full(b, -1, dtype=np.int64)
         is_exit = a2 < len(EXITS)
         cell = pos[:, 0] * w + pos[:, 1]
         done |= ~is_exit & (cell == target)
@@ -106,7 +103,9 @@ class Lower:
             live = ~done & ~halted
             new_cell = new_pos[:, 0] * w + new_pos[:, 1]
             exit_move = live & is_exit & (cell == self.doors[np.minimum(a2, 3)]) & (act == a2)
-            crossed |= exit_move & (new_cell == self.doors[np.minimum(a2, 3) ^ 1]) & (new_cell != cell)
+            cross = live & self.crossing(cell, new_cell, act)
+            crossed = np.where(cross, act, crossed)
+            halted |= cross
             slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
             steps += live
             cell = pos[:, 0] * w + pos[:, 1]
@@ -117,18 +116,56 @@ class Lower:
                 halted |= live & (slot == stop[0]) & (cell == stop[1])
         return slot, pos, steps, done, crossed
 
+    def run_exit(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
+                 max_steps: int, stop: tuple[int, int] | None = None, trace: list[int] | None = None,
+                 budget: np.ndarray | None = None):
+        """Exit `a2` (B,) by the policy; where the policy does not complete it, by the room's learned table
+        generated from the same s2 (walk to the door cell, then the exit move), with what is left of the
+        budget. Same returns as `run_subgoal`; `done` False only where neither reached the door."""
+        b = len(slot)
+        budget = np.full(b, max_steps) if budget is None else budget
+        slot, pos, steps, done, crossed = self.run_subgoal(layout, slot, pos, a2, s2, np.full(b, -1), max_steps,
+                                                           stop, trace, budget)
+        w = self.shape[1]
+        on_goal = np.zeros(b, dtype=bool) if stop is None else (slot == stop[0]) & (
+            pos[:, 0] * w + pos[:, 1] == stop[1])
+        retry = np.flatnonzero(~done & ~on_goal & (steps < budget) & (crossed < 0))
+        if not len(retry):
+            return slot, pos, steps, done, crossed
+        table = model_table(self.model, s2[retry], self.shape)
+        door = self.doors[a2[retry]]
+        rs, rp, rsteps, at_door, rcross = self.run_to_cell(layout, slot[retry], pos[retry], table, door,
+                                                           max_steps, stop, trace, budget[retry] - steps[retry])
+        go = at_door & (rsteps + steps[retry] < budget[retry])  # one step left for the exit move
+        ns, npos = layout.step(rs, rp, a2[retry])
+        new_cell = npos[:, 0] * w + npos[:, 1]
+        if trace is not None and go[0]:
+            trace.append(int(new_cell[0]))
+        slot[retry] = np.where(go, ns, rs)
+        pos[retry] = np.where(go[:, None], npos, rp)
+        steps[retry] += rsteps + go
+        done[retry] = go
+        crossed[retry] = np.where(go & self.crossing(door, new_cell, a2[retry]), a2[retry], rcross)
+        return slot, pos, steps, done, crossed
+
+    def crossing(self, cell: np.ndarray, new_cell: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Whether a step from `cell` by `act` to `new_cell` went through a door: from the door cell of that
+        edge to the opposite edge's door cell, a jump no move inside a room of side >= 3 makes."""
+        return (cell == self.doors[act]) & (new_cell == self.doors[act ^ 1]) & (new_cell != cell)
+
     def run_to_cell(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, table: np.ndarray,
                     target: np.ndarray, max_steps: int, stop: tuple[int, int] | None = None,
                     trace: list[int] | None = None, budget: np.ndarray | None = None):
         """Walk to cell `target` (B,) of the current room, greedily on value iteration over the room's learned
         table (B, n, 4), re-read from the observed cell at every step (closed loop). Same returns as
-        `run_subgoal` (`crossed` is always False: the table's moves stay in the room)."""
+        `run_subgoal` (a step through a door, which the table does not foresee, ends the walk there)."""
         w = self.shape[1]
         b = len(slot)
         v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
         steps = np.zeros(b, dtype=np.int64)
         cell = pos[:, 0] * w + pos[:, 1]
         done = cell == target
+        crossed = np.full(b, -1, dtype=np.int64)
         halted = np.zeros(b, dtype=bool)
         for _ in range(max_steps):
             if budget is not None:
@@ -138,6 +175,9 @@ class Lower:
             act = np.take_along_axis(v, table[np.arange(b), cell], axis=1).argmin(1)  # (B,)
             new_slot, new_pos = layout.step(slot, pos, act)
             live = ~done & ~halted
+            cross = live & self.crossing(cell, new_pos[:, 0] * w + new_pos[:, 1], act)
+            crossed = np.where(cross, act, crossed)
+            halted |= cross
             slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
             steps += live
             cell = pos[:, 0] * w + pos[:, 1]
@@ -146,7 +186,7 @@ class Lower:
             done |= live & (cell == target)
             if stop is not None:  # the environment's episode is over for an agent on its goal
                 halted |= live & (slot == stop[0]) & (cell == stop[1])
-        return slot, pos, steps, done, np.zeros(b, dtype=bool)
+        return slot, pos, steps, done, crossed
 
 
 @dataclass
@@ -156,7 +196,6 @@ class Exploration:
     records: dict[str, np.ndarray]
     places: list[tuple[int, int]]  # place id -> place (row, col) in the agent's dead-reckoned frame
     place_s2: np.ndarray  # (n_places, d) mean inferred s2 per place
-    place_goals: np.ndarray  # (n_places, 4) goal cells per place, from the learned model at its s2
     primitive_steps: int
     true_room: np.ndarray  # (n_records,) room type index of each record's room (for scoring only)
     true_room_next: np.ndarray
@@ -190,19 +229,25 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
             if a2 < 0:
                 break  # every exit of every place reached has been tried: the exploration is complete
         room = int(layout.slot_room[s[0]])
-        s, p, steps, _, crossed = lower.run_subgoal(layout, s, p, np.array([a2]), s2, np.array([-1]))
+        n_cells = lower.shape[0] * lower.shape[1]
+        s, p, steps, done, crossed = lower.run_exit(layout, s, p, np.array([a2]), s2, 4 * n_cells)
         prim += int(steps[0])
         tried.add((here, a2))
+        if not done[0] and crossed[0] < 0:
+            continue  # neither the policy nor the learned table reached the door: nothing learned of this exit
         s2_next = s2
-        if crossed[0]:
-            place = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
+        went = int(crossed[0])
+        if went >= 0:  # through a door: the one tried, or (rarely) another the walk stepped through
+            place = (place[0] + int(MOVES[went][0]), place[1] + int(MOVES[went][1]))
             ids.setdefault(place, len(ids))
-            graph[here][a2] = ids[place]
+            graph[here][went] = ids[place]
+            tried.add((here, went))
             graph.setdefault(ids[place], {})
             s2_next, s, p, walk = lower.infer_s2(layout, s, p, rng)
             prim += walk
             seen_s2.setdefault(ids[place], []).append(s2_next[0])
-        for k, v in zip(rec, (here, s2[0], a2, bool(crossed[0]), s2_next[0], ids[place]), strict=True):
+        for k, v in zip(rec, (here, s2[0], went if went >= 0 else a2, went >= 0, s2_next[0], ids[place]),
+                        strict=True):
             rec[k].append(v)
         rooms.append(room)
         rooms_next.append(int(layout.slot_room[s[0]]))
@@ -216,7 +261,7 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
                  "s2_next": np.array(rec["s2_next"], dtype=np.float32), "place_next": place_next,
                  # f2's target: the next place's s2 averaged over every visit (one walk's inference is noisy)
                  "s2_target": place_s2[place_next], "s2_memory": place_s2[np.array(rec["place"], dtype=np.int64)]},
-        places=places, place_s2=place_s2, place_goals=lower.goal_cells(place_s2), primitive_steps=prim,
+        places=places, place_s2=place_s2, primitive_steps=prim,
         true_room=np.array(rooms), true_room_next=np.array(rooms_next))
 
 
@@ -386,89 +431,40 @@ class Planner:
                    target: int, place: tuple[int, int], max_steps: int, stop: tuple[int, int] | None = None,
                    trace: list[int] | None = None):
         """One abstract action of a plan in the true world, for a batch of one: an exit by the policy, GOTO by
-        the learned table of `place`. Returns what `Lower.run_subgoal` returns."""
+        the learned table of `place` (an exit the policy fails falls back on the table: `Lower.run_exit`).
+        Returns what `Lower.run_subgoal` returns."""
         if a2 == GOTO:
             return self.lower.run_to_cell(layout, slot, pos, self.table(place)[None], np.array([target]),
                                           max_steps, stop, trace)
-        return self.lower.run_subgoal(layout, slot, pos, np.array([a2]), s2[None], np.array([target]),
-                                      max_steps, stop, trace)
+        return self.lower.run_exit(layout, slot, pos, np.array([a2]), s2[None], max_steps, stop, trace)
 
-    def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0):
-        """Run the plan in the true world: (slot, pos, primitive steps, all abstract actions completed).
-        `max_steps` bounds each abstract action (0: four times the room's cells)."""
+    def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0,
+                replans: int = 3):
+        """Run the plan in the true world: (slot, pos, primitive steps, goal reached by completed actions).
+
+        `max_steps` bounds each abstract action (0: four times the room's cells). When an action fails (it
+        times out, or a step goes through a door it did not plan), the agent plans again from where it finds
+        itself, up to `replans` times; each new plan's model evaluations are added to `plan.evaluations`."""
         max_steps = max_steps or 4 * self.lower.shape[0] * self.lower.shape[1]
+        w = self.lower.shape[1]
+        goal_place, goal_cell = plan.places[-1], plan.targets[-1]
         s, p = np.array([slot]), np.array([pos])
-        total, ok = 0, True
-        for a2, place, s2, target in zip(plan.a2, plan.places, plan.s2, plan.targets, strict=True):
-            s, p, steps, done, _ = self.run_option(layout, s, p, a2, s2, target, place, max_steps)
-            total += int(steps[0])
-            ok &= bool(done[0])
-        return int(s[0]), (int(p[0, 0]), int(p[0, 1])), total, ok
-
-
-@dataclass
-class FlatPlan:
-    actions: list[int]  # primitive actions in order
-    states: list[tuple[tuple[int, int], int]]  # the (place, cell) predicted after each
-    predicted_steps: float
-    evaluations: int  # model evaluations: (state, action) successors asked for, and f2's exit calls
-
-
-@dataclass
-class FlatPlanner:
-    """The flat control of the hierarchy: the same learned lower level (each remembered place's generated
-    table), the same map (f2's open exits between remembered places), searched over primitive actions by
-    breadth-first search with duplicate detection over (place, cell)."""
-
-    planner: Planner
-
-    def plan_nearest(self, start_place: tuple[int, int], start_cell: int,
-                     goals: dict[tuple[int, int], list[int]]) -> FlatPlan | None:
-        """The shortest predicted action sequence to whichever of `goals` ({place: cells}) is nearest."""
-        pl = self.planner
-        ids, doors = pl._ids, pl.lower.doors
-        targets = {(p, int(c)) for p, cs in goals.items() if p in ids for c in cs}
-        start = (start_place, start_cell)
-        if start_place not in ids or not targets:
-            return None
-        opened_of: dict[tuple[int, int], np.ndarray] = {}
-        evals = 0
-        parent: dict = {start: None}
-        frontier = [start]
-        hit = start if start in targets else None
-        while frontier and hit is None:
-            nxt = []
-            for node in frontier:
-                place, cell = node
-                if place not in opened_of:
-                    opened_of[place] = pl.f2.predict(np.full(4, ids[place]),
-                                                     pl.memory.place_s2[ids[place]][None].repeat(4, 0),
-                                                     np.arange(4))[0]
-                    evals += 4
-                table = pl.table(place)
-                for a in range(len(EXITS)):
-                    evals += 1
-                    nplace = (place[0] + int(MOVES[a][0]), place[1] + int(MOVES[a][1]))
-                    if cell == doors[a] and opened_of[place][a] and nplace in ids:
-                        y = (nplace, int(doors[a ^ 1]))
-                    else:
-                        y = (place, int(table[cell, a]))
-                    if y in parent:
-                        continue
-                    parent[y] = (node, a)
-                    if y in targets:
-                        hit = y
-                        break
-                    nxt.append(y)
-                if hit is not None:
+        place, total, current = plan.places[0], 0, plan
+        for attempt in range(replans + 1):
+            ok = True
+            for a2, s2, target in zip(current.a2, current.s2, current.targets, strict=True):
+                s, p, steps, done, crossed = self.run_option(layout, s, p, a2, s2, target, place, max_steps)
+                total += int(steps[0])
+                if crossed[0] >= 0:
+                    place = (place[0] + int(MOVES[crossed[0]][0]), place[1] + int(MOVES[crossed[0]][1]))
+                if not done[0] or (crossed[0] >= 0) != (a2 != GOTO) or (a2 != GOTO and crossed[0] != a2):
+                    ok = False
                     break
-            frontier = nxt
-        if hit is None:
-            return None
-        actions, states, node = [], [], hit
-        while parent[node] is not None:
-            prev, a = parent[node]
-            actions.append(a)
-            states.append(node)
-            node = prev
-        return FlatPlan(actions[::-1], states[::-1], float(len(actions)), evals)
+            if ok or attempt == replans:
+                break
+            again = self.plan(place, int(p[0, 0] * w + p[0, 1]), goal_place, goal_cell)
+            if again is None:
+                break
+            plan.evaluations += again.evaluations
+            current = again
+        return int(s[0]), (int(p[0, 0]), int(p[0, 1])), total, ok

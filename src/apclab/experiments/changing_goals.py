@@ -103,8 +103,8 @@ def option_runner(planner: Planner, layout: Layout):
                 continue
             i = np.flatnonzero(m)
             if call == "exit":
-                r = lower.run_subgoal(layout, slot[i], pos[i], option[i], s2[slot[i]], np.full(len(i), -1), cap,
-                                      goal[0], budget=budget[i])
+                r = lower.run_exit(layout, slot[i], pos[i], option[i], s2[slot[i]], cap, goal[0],
+                                   budget=budget[i])
             else:
                 r = lower.run_to_cell(layout, slot[i], pos[i], tables[slot[i]], option[i] - len(EXITS), cap,
                                       goal[0], budget=budget[i])

@@ -84,25 +84,54 @@ def learn_planner(lower: Lower, memory: Exploration, seed: int) -> Planner:
     return Planner(lower, f2, memory)
 
 
-def f2_scores(planner: Planner, held_out: Exploration) -> dict[str, float]:
+def f2_scores(planner: Planner, held_out: Exploration, zero_s2: bool = False,
+              untried_only: bool = False) -> dict[str, float]:
     """f2 on higher-level steps of another exploration: exit open/blocked, and the next room's type.
 
     The next room's type is the nearest room-type centre (from the training exploration's s2, by true type)
-    of f2's predicted s2; true types are used for scoring only."""
+    of f2's predicted s2; true types are used for scoring only. `zero_s2`: with f2's s2 input zeroed (what the
+    place embedding alone carries). `untried_only`: only the (place, exit) pairs the training exploration never
+    tried."""
     mem = planner.memory
     ids = mem.place_id()
     rec = held_out.records
     known = np.array([held_out.places[i] in ids for i in rec["place"]])
     place = np.array([ids.get(held_out.places[i], 0) for i in rec["place"]])
-    opened, s2_next = planner.f2.predict(place[known], rec["s2"][known], rec["a2"][known])
+    if untried_only:
+        tried = set(zip(mem.records["place"].tolist(), mem.records["a2"].tolist(), strict=True))
+        known &= np.array([(int(p), int(a)) not in tried for p, a in zip(place, rec["a2"], strict=True)], dtype=bool)
+    if not known.any():
+        return {"f2_heldout_steps": 0, "f2_open_accuracy": float("nan"), "f2_next_room_accuracy": float("nan"),
+                "f2_open_share": float("nan")}
+    s2 = rec["s2"][known] * (0.0 if zero_s2 else 1.0)
+    opened, s2_next = planner.f2.predict(place[known], s2, rec["a2"][known])
     types = np.unique(mem.true_room)
     centres = np.stack([mem.records["s2"][mem.true_room == t].mean(0) for t in types])
     nearest = types[((s2_next[:, None] - centres[None]) ** 2).sum(-1).argmin(1)]
     went = rec["opened"][known]
     return {"f2_heldout_steps": int(known.sum()),
             "f2_open_accuracy": float((opened == went).mean()),
+            "f2_open_share": float(went.mean()),  # the majority-class baseline is max(share, 1 - share)
             "f2_next_room_accuracy": float((nearest[went] == held_out.true_room_next[known][went]).mean())
             if went.any() else float("nan")}
+
+
+def f2_report(ctx: Context, lower: Lower, layout: Layout, planner: Planner) -> dict[str, float]:
+    """f2 as it is: scored on a second, independent exploration; with s2 zeroed (the place embedding alone);
+    and, fit on a short exploration (2 higher-level steps per room), on the exits that exploration never tried."""
+    p = ctx.params
+    held_out = explore_world(ctx, lower, layout, p.seed + 100)
+    full = f2_scores(planner, held_out)
+    zeroed = f2_scores(planner, held_out, zero_s2=True)
+    short = learn_planner(lower, explore_world(ctx, lower, layout, p.seed, steps=2 * layout.n_slots), p.seed)
+    untried = f2_scores(short, held_out, untried_only=True)
+    return {**full,
+            "f2_open_accuracy_s2_zeroed": zeroed["f2_open_accuracy"],
+            "f2_next_room_accuracy_s2_zeroed": zeroed["f2_next_room_accuracy"],
+            "f2_untried_steps": untried["f2_heldout_steps"],
+            "f2_untried_open_accuracy": untried["f2_open_accuracy"],
+            "f2_untried_open_share": untried["f2_open_share"],
+            "f2_untried_next_room_accuracy": untried["f2_next_room_accuracy"]}
 
 
 def room_distances(layout: Layout) -> np.ndarray:
@@ -153,7 +182,7 @@ def query_costs(planner: Planner, layout: Layout, table: np.ndarray, coords: np.
         slot, pos, n, done = planner.execute(layout, plan, s_slot, start)
         ok = bool(done and state_id(layout, slot, pos) == gid)
         steps = float(n) if ok else float("nan")
-    return {**out, "success": ok, "apc_path_steps": steps,
+    return {**out, "success": ok, "apc_path_steps": steps, "apc_found": plan is not None,
             "apc_cost": plan.evaluations if plan is not None else float("nan"),
             "apc_astar_cost": fast.evaluations if fast is not None else float("nan"),
             "apc_astar_found": fast is not None}

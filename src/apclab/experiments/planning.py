@@ -18,7 +18,7 @@ from apclab.experiments.common import Context, write_results
 from apclab.experiments.hierarchy_common import (
     HierarchyParams,
     explore_world,
-    f2_scores,
+    f2_report,
     learn_lower,
     learn_planner,
     load_layout,
@@ -56,7 +56,7 @@ def run(ctx: Context) -> dict:
     lower, policy_metrics = learn_lower(ctx, world)
     memory = explore_world(ctx, lower, layout, p.seed)
     planner = learn_planner(lower, memory, p.seed)
-    f2m = f2_scores(planner, explore_world(ctx, lower, layout, p.seed + 100))
+    f2m = f2_report(ctx, lower, layout, planner)
     table, coords = world_table(layout), world_coords(layout)
     dist = room_distances(layout)
     rng = np.random.default_rng([p.seed, 5])

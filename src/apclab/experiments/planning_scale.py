@@ -46,14 +46,19 @@ class Params(HierarchyParams):
     wall_share: float = 0.2  # share of interior cells drawn as walls in a random room type
     queries: int = 12  # planning queries per (room side, world size)
     train_episodes: int = 32_000
-    explore_per_room: int = 8  # higher-level steps of each world's exploration, per room
+    explore_per_room: int = 20  # most higher-level steps of each world's exploration, per room (it stops
+    # by itself once every exit of every place it found has been tried)
 
 
 def params_for(preset: str) -> Params:
+    """`small` runs room sides 5 and 7 (about 11 minutes on 2 cores); side 9 needs a longer-trained lower level
+    than a 10-minute budget allows: `paper` runs all three sides on 64,000 walks each."""
     if preset == "debug":
         return Params(room_sides=(5,), world_sides=(2, 3), train_episodes=6_400, walks_per_room=8,
                       policy_fit_steps=300, queries=4, n_basis=16)
-    return Params()
+    if preset == "paper":
+        return Params(train_episodes=64_000)
+    return Params(room_sides=(5, 7))
 
 
 def room_types(p: Params, side: int) -> dict:
@@ -101,6 +106,8 @@ def run(ctx: Context) -> dict:
                                                     if s)) if any(ok) else float("nan"),
                    **{k: float(np.nanmean([q[k] for q in qs])) for k in COSTS},
                    "optimal_path_steps": float(np.mean([q["optimal_path_steps"] for q in qs])),
+                   "plan_found_rate": float(np.mean([q["apc_found"] for q in qs])),  # else the learned
+                   # models (f2's open exits, the places explored) give no way to the goal
                    "places_found": len(memory.places),
                    "explore_primitive_steps": memory.primitive_steps,
                    "policy_model_evaluations": policy["policy_model_evaluations"],
@@ -157,14 +164,16 @@ def _grows(rows: list[dict], fixed: str, along: str) -> bool:
 def _plot(ctx: Context, rows: list[dict]) -> None:
     sides = sorted({r["room_side"] for r in rows})
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    styles = {"graph_cost": ("graph search (true dynamics)", "^-"), "astar_cost": ("A*, Manhattan (true dynamics)", "v-"),
+    styles = {"graph_cost": ("graph search (true dynamics)", "^-"),
+              "astar_cost": ("A*, Manhattan (true dynamics)", "v-"),
               "apc_cost": ("APC, abstract actions", "o-"), "apc_astar_cost": ("APC + heuristic", "D--")}
     ax = axes[0]
     for i, side in enumerate(sides):
         rs = sorted((r for r in rows if r["room_side"] == side), key=lambda r: r["rooms"])
         for key, (label, style) in styles.items():
             ax.plot([r["rooms"] for r in rs], [r[key] for r in rs], style, color=f"C{list(styles).index(key)}",
-                    alpha=0.4 + 0.6 * (i + 1) / len(sides), label=f"{label}, side {side}" if side == sides[-1] else None)
+                    alpha=0.4 + 0.6 * (i + 1) / len(sides),
+                    label=f"{label}, side {side}" if side == sides[-1] else None)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("rooms in the world")
