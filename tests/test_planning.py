@@ -191,7 +191,15 @@ def test_changing_goals_debug(hierarchy_runs):
 def test_new_world_debug(hierarchy_runs):
     m = hierarchy_runs["new-world"]
     assert m["final_success_rate"] == 1.0
-    assert m["reuse_primitive_steps_to_solve"] < m["scratch_primitive_steps_to_solve"]
+    runs = m["scratch_by_budget"]  # the from-scratch learner was run, budget by budget, until it matched
+    assert runs and all(r["primitive_steps"] == r["lower_level_transitions"] + r["explore_primitive_steps"]
+                        for r in runs)
+    if m["scratch_reached_target"]:
+        assert m["scratch_primitive_steps"] == runs[-1]["primitive_steps"]
+        assert runs[-1]["success_rate"] >= m["scratch_target_success_rate"]
+        assert m["reuse_primitive_steps_to_solve"] < m["scratch_primitive_steps"]
+    else:
+        assert m["scratch_primitive_steps"] is None and len(runs) == 2
 
 
 def test_planning_scale_debug(tmp_path):

@@ -42,6 +42,7 @@ class GoalSeeker:
         free = reachable(tables, doors) | reachable(tables, np.full(len(tables), int(pl.lower.doors[2])))
         self._prior = {place: np.flatnonzero(free[i]).tolist() for i, place in enumerate(pl.memory.places)}
         self._flat = FlatPlanner(pl) if self.flat else None
+        self._rng = np.random.default_rng([len(pl.memory.places), 5])
 
     def candidates(self) -> dict[tuple[int, int], list[int]]:
         """The cells the goal may still be on: the prior less what has been crossed off."""
@@ -101,7 +102,12 @@ class GoalSeeker:
                     return s, p, place, steps, False  # not the exit planned: plan again from here
             else:
                 self.ruled_out.update((place, c) for c in trace)
-            if (int(s[0]), int(p[0, 0] * lower.shape[1] + p[0, 1])) == goal or not done[0] or steps >= max_steps:
+            if (int(s[0]), int(p[0, 0] * lower.shape[1] + p[0, 1])) == goal or steps >= max_steps:
+                return s, p, place, steps, False
+            if not done[0]:  # the action failed: the room's s2 is suspect, infer it again (one walk)
+                if place in self.planner._ids and crossed[0] < 0:
+                    s, p, walk = self.planner.refresh(layout, s, p, place, self._rng)
+                    steps += walk
                 return s, p, place, steps, False
         return s, p, place, steps, True
 

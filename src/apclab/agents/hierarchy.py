@@ -209,7 +209,9 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
     """Explore the world by abstract actions: an untried exit of the current place if there is one, else the way
     to the nearest place that has one; stops when every exit of every place found has been tried (or after
     `high_steps`). On entering a room the agent infers its s2 by a short walk; each exit taken is one
-    higher-level step."""
+    higher-level step. An exit that neither the policy nor the learned table brings to its door is not recorded
+    (nothing was learned of it), the room's s2 is inferred again from a fresh walk, and the exit is tried again
+    later, from wherever the agent then stands, up to three times."""
     s = np.array([slot])
     p = np.array([pos])
     s2, s, p, prim = lower.infer_s2(layout, s, p, rng)
@@ -218,6 +220,7 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
     ids: dict[tuple[int, int], int] = {place: 0}
     seen_s2: dict[int, list[np.ndarray]] = {0: [s2[0]]}
     tried: set[tuple[int, int]] = set()
+    failed: dict[tuple[int, int], int] = {}  # attempts at each (place, exit)
     graph: dict[int, dict[int, int]] = {0: {}}  # place id -> {exit: place id} for the exits found open
     for _ in range(high_steps):
         here = ids[place]
@@ -232,9 +235,18 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
         n_cells = lower.shape[0] * lower.shape[1]
         s, p, steps, done, crossed = lower.run_exit(layout, s, p, np.array([a2]), s2, 4 * n_cells)
         prim += int(steps[0])
-        tried.add((here, a2))
+        failed[here, a2] = failed.get((here, a2), 0) + 1
         if not done[0] and crossed[0] < 0:
-            continue  # neither the policy nor the learned table reached the door: nothing learned of this exit
+            if failed[here, a2] >= 3:  # tried from three cells and never reached the door: give up on it
+                tried.add((here, a2))
+            # Neither the policy nor the learned table reached the door: nothing is learned of this exit, and
+            # the room's s2 is suspect. Infer it again from a fresh walk (the walk that gave it may have told
+            # too little), and go on with that.
+            s2, s, p, walk = lower.infer_s2(layout, s, p, rng)
+            prim += walk
+            seen_s2[here].append(s2[0])
+            continue
+        tried.add((here, a2))
         s2_next = s2
         went = int(crossed[0])
         if went >= 0:  # through a door: the one tried, or (rarely) another the walk stepped through
@@ -335,6 +347,16 @@ class Planner:
         # each remembered place's transition function, as generated from its s2 (read lazily by `plan`: only
         # the cells and actions a search reads count as model evaluations)
         self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
+
+    def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
+                rng: np.random.Generator):
+        """An abstract action failed in `place`: infer its s2 again from a fresh walk there and remember that
+        one (and its generated table). Returns (slot, pos, steps walked)."""
+        s2, slot, pos, walk = self.lower.infer_s2(layout, slot, pos, rng)
+        i = self._ids[place]
+        self.memory.place_s2[i] = s2[0]
+        self._tables[i] = model_table(self.lower.model, s2, self.lower.shape)[0]
+        return slot, pos, walk
 
     def table(self, place: tuple[int, int]) -> np.ndarray:
         """(n, 4) the learned lower-level table of a remembered place."""
@@ -443,10 +465,12 @@ class Planner:
         """Run the plan in the true world: (slot, pos, primitive steps, goal reached by completed actions).
 
         `max_steps` bounds each abstract action (0: four times the room's cells). When an action fails (it
-        times out, or a step goes through a door it did not plan), the agent plans again from where it finds
-        itself, up to `replans` times; each new plan's model evaluations are added to `plan.evaluations`."""
+        times out, or a step goes through a door it did not plan), the agent infers the room's s2 again
+        (`refresh`; the walk counts in the steps) and plans again from where it finds itself, up to `replans`
+        times; each new plan's model evaluations are added to `plan.evaluations`."""
         max_steps = max_steps or 4 * self.lower.shape[0] * self.lower.shape[1]
         w = self.lower.shape[1]
+        rng = np.random.default_rng([slot, *pos, len(plan.a2)])  # the re-inference walks'
         goal_place, goal_cell = plan.places[-1], plan.targets[-1]
         s, p = np.array([slot]), np.array([pos])
         place, total, current = plan.places[0], 0, plan
@@ -462,6 +486,9 @@ class Planner:
                     break
             if ok or attempt == replans:
                 break
+            if place in self._ids:  # the room's s2 is suspect: infer it again before planning again
+                s, p, walk = self.refresh(layout, s, p, place, rng)
+                total += walk
             again = self.plan(place, int(p[0, 0] * w + p[0, 1]), goal_place, goal_cell)
             if again is None:
                 break

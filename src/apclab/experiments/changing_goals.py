@@ -14,6 +14,7 @@ the reward (+1 on reaching it, -0.01 per step). In one run, on the same goals an
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import matplotlib.pyplot as plt
@@ -131,7 +132,8 @@ def run(ctx: Context) -> dict:
     lower, policy_metrics = learn_lower(ctx, world)
     memory = explore_world(ctx, lower, layout, p.seed)
     planner = learn_planner(lower, memory, p.seed)
-    apc, flat = GoalSeeker(planner), GoalSeeker(planner, flat=True)
+    # each model-based agent on its own copy: what one re-infers of a room (Planner.refresh) is its own
+    apc, flat = GoalSeeker(planner), GoalSeeker(copy.deepcopy(planner), flat=True)
     table = world_table(layout)
     a2c = A2CAgent(table, A2CConfig(envs=p.ac_envs), seed=p.seed)
     valid, run_options, option_goal = option_runner(planner, layout)
