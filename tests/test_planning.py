@@ -93,7 +93,9 @@ def test_astar_and_room_legs_find_shortest_paths():
         assert astar_dist == dist == distances_to(table, b)[a]
         assert astar_cost <= 4 * len(free)
     # A* expands only towards the goal: far cheaper than breadth-first search on a long query
-    a, b = state_id(layout, 0, (3, 3)), state_id(layout, layout.n_slots - 1, (3, 3))
+    last = layout.n_slots - 1
+    a = state_id(layout, 0, tuple(int(v) for v in layout.free_cells(0)[0]))
+    b = state_id(layout, last, tuple(int(v) for v in layout.free_cells(last)[-1]))
     assert astar_search(table, coords, a, b)[1] * 2 < graph_search(table, a, b)[1]
     # one room's legs: breadth-first distances to several cells at once, and what they read
     room = world_table(Layout.from_rooms([rooms["r7-0"]]))

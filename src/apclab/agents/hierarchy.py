@@ -495,3 +495,71 @@ class Planner:
             plan.evaluations += again.evaluations
             current = again
         return int(s[0]), (int(p[0, 0]), int(p[0, 1])), total, ok
+
+
+@dataclass
+class FlatPlan:
+    actions: list[int]  # primitive actions in order
+    states: list[tuple[tuple[int, int], int]]  # the (place, cell) predicted after each
+    predicted_steps: float
+    evaluations: int  # model evaluations: (state, action) successors asked for, and f2's exit calls
+
+
+@dataclass
+class FlatPlanner:
+    """The flat control of the hierarchy: the same learned lower level (each remembered place's generated
+    table), the same map (f2's open exits between remembered places), searched over primitive actions by
+    breadth-first search with duplicate detection over (place, cell)."""
+
+    planner: Planner
+
+    def plan_nearest(self, start_place: tuple[int, int], start_cell: int,
+                     goals: dict[tuple[int, int], list[int]]) -> FlatPlan | None:
+        """The shortest predicted action sequence to whichever of `goals` ({place: cells}) is nearest."""
+        pl = self.planner
+        ids, doors = pl._ids, pl.lower.doors
+        targets = {(p, int(c)) for p, cs in goals.items() if p in ids for c in cs}
+        start = (start_place, start_cell)
+        if start_place not in ids or not targets:
+            return None
+        opened_of: dict[tuple[int, int], np.ndarray] = {}
+        evals = 0
+        parent: dict = {start: None}
+        frontier = [start]
+        hit = start if start in targets else None
+        while frontier and hit is None:
+            nxt = []
+            for node in frontier:
+                place, cell = node
+                if place not in opened_of:
+                    opened_of[place] = pl.f2.predict(np.full(4, ids[place]),
+                                                     pl.memory.place_s2[ids[place]][None].repeat(4, 0),
+                                                     np.arange(4))[0]
+                    evals += 4
+                table = pl.table(place)
+                for a in range(len(EXITS)):
+                    evals += 1
+                    nplace = (place[0] + int(MOVES[a][0]), place[1] + int(MOVES[a][1]))
+                    if cell == doors[a] and opened_of[place][a] and nplace in ids:
+                        y = (nplace, int(doors[a ^ 1]))
+                    else:
+                        y = (place, int(table[cell, a]))
+                    if y in parent:
+                        continue
+                    parent[y] = (node, a)
+                    if y in targets:
+                        hit = y
+                        break
+                    nxt.append(y)
+                if hit is not None:
+                    break
+            frontier = nxt
+        if hit is None:
+            return None
+        actions, states, node = [], [], hit
+        while parent[node] is not None:
+            prev, a = parent[node]
+            actions.append(a)
+            states.append(node)
+            node = prev
+        return FlatPlan(actions[::-1], states[::-1], float(len(actions)), evals)
