@@ -28,6 +28,28 @@ class A2CConfig:
     envs: int = 16
 
 
+def a2c_update(opt: torch.optim.Optimizer, c: A2CConfig, bootstrap: torch.Tensor, live: np.ndarray, rewards: list,
+               discounts: list, alive: list, values: list, logps: list, entropies: list) -> None:
+    """One A2C step on a rollout of n decisions: n-step returns (each decision's discount: gamma, or gamma^k
+    for an option of k steps), bootstrapped from the value of the copies still live; an ended copy's return
+    stops at its goal step. Policy gradient with the advantage, value regression, entropy bonus."""
+    g = bootstrap * torch.as_tensor(live, dtype=torch.float32)
+    returns = []
+    for r, dsc, m in zip(reversed(rewards), reversed(discounts), reversed(alive), strict=True):
+        g = r + dsc * g * m
+        returns.append(g)
+    returns.reverse()
+    ret_t, v_t = torch.stack(returns), torch.stack(values)
+    mask, logp_t = torch.stack(alive), torch.stack(logps)
+    adv = (ret_t - v_t).detach()
+    n = mask.sum().clamp(min=1)
+    loss = (-(logp_t * adv * mask).sum() + c.value_coef * (((ret_t - v_t) ** 2) * mask).sum()
+            - c.entropy * (torch.stack(entropies) * mask).sum()) / n
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
 class ActorCritic(nn.Module):
     def __init__(self, n_states: int, hidden: int):
         super().__init__()
@@ -83,21 +105,8 @@ class A2CAgent:
                 t += 1
             with torch.no_grad():
                 _, bootstrap = self.net(torch.as_tensor(state))
-            g = bootstrap * torch.as_tensor(live, dtype=torch.float32)
-            returns = []
-            for r, m in zip(reversed(rewards), reversed(alive), strict=True):
-                g = r + c.gamma * g * m  # an ended copy's return stops at its goal step
-                returns.append(g)
-            returns.reverse()
-            ret_t, v_t = torch.stack(returns), torch.stack(values)
-            mask, logp_t = torch.stack(alive), torch.stack(logps)
-            adv = (ret_t - v_t).detach()
-            n = mask.sum().clamp(min=1)
-            loss = (-(logp_t * adv * mask).sum() + c.value_coef * (((ret_t - v_t) ** 2) * mask).sum()
-                    - c.entropy * (torch.stack(entropies) * mask).sum()) / n
-            self.opt.zero_grad()
-            loss.backward()
-            self.opt.step()
+            a2c_update(self.opt, c, bootstrap, live, rewards, [c.gamma] * len(rewards), alive, values, logps,
+                       entropies)
         return float(ret.mean())
 
 
@@ -154,19 +163,5 @@ class OptionA2C:
                 live = live & ~reached & (t < max_steps) & (steps > 0)
             with torch.no_grad():
                 _, bootstrap = self.net(torch.as_tensor(state_of(slot, pos)))
-            g = bootstrap * torch.as_tensor(live, dtype=torch.float32)
-            returns = []
-            for r, dsc, m in zip(reversed(rewards), reversed(discounts), reversed(alive), strict=True):
-                g = r + dsc * g * m
-                returns.append(g)
-            returns.reverse()
-            ret_t, v_t = torch.stack(returns), torch.stack(values)
-            mask, logp_t = torch.stack(alive), torch.stack(logps)
-            adv = (ret_t - v_t).detach()
-            n = mask.sum().clamp(min=1)
-            loss = (-(logp_t * adv * mask).sum() + c.value_coef * (((ret_t - v_t) ** 2) * mask).sum()
-                    - c.entropy * (torch.stack(entropies) * mask).sum()) / n
-            self.opt.zero_grad()
-            loss.backward()
-            self.opt.step()
+            a2c_update(self.opt, c, bootstrap, live, rewards, discounts, alive, values, logps, entropies)
         return float(ret.mean())

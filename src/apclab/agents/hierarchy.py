@@ -99,21 +99,11 @@ class Lower:
             if (done | halted).all():
                 break
             act = self.policy.act(cell, a2, s2)
-            new_slot, new_pos = layout.step(slot, pos, act)
             live = ~done & ~halted
-            new_cell = new_pos[:, 0] * w + new_pos[:, 1]
             exit_move = live & is_exit & (cell == self.doors[np.minimum(a2, 3)]) & (act == a2)
-            cross = live & self.crossing(cell, new_cell, act)
-            crossed = np.where(cross, act, crossed)
-            halted |= cross
-            slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
-            steps += live
-            cell = pos[:, 0] * w + pos[:, 1]
-            if trace is not None and live[0]:
-                trace.append(int(cell[0]))
+            slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
+                                                     stop, trace)
             done |= exit_move | (live & ~is_exit & (cell == target))
-            if stop is not None:  # the environment's episode is over for an agent on its goal
-                halted |= live & (slot == stop[0]) & (cell == stop[1])
         return slot, pos, steps, done, crossed
 
     def run_exit(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
@@ -148,6 +138,24 @@ class Lower:
         crossed[retry] = np.where(go & self.crossing(door, new_cell, a2[retry]), a2[retry], rcross)
         return slot, pos, steps, done, crossed
 
+    def _advance(self, layout: Layout, slot, pos, cell, act, live, crossed, halted, steps, stop, trace):
+        """One step of the `live` agents by `act`, shared by `run_subgoal` and `run_to_cell`: a step through a
+        door is noted in `crossed` and halts the agent; `steps` counts; `trace` gets agent 0's cell; an agent on
+        `stop` halts. `halted` and `steps` are updated in place. Returns (slot, pos, cell, crossed)."""
+        w = self.shape[1]
+        new_slot, new_pos = layout.step(slot, pos, act)
+        cross = live & self.crossing(cell, new_pos[:, 0] * w + new_pos[:, 1], act)
+        crossed = np.where(cross, act, crossed)
+        halted |= cross
+        slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
+        steps += live
+        cell = pos[:, 0] * w + pos[:, 1]
+        if trace is not None and live[0]:
+            trace.append(int(cell[0]))
+        if stop is not None:  # the environment's episode is over for an agent on its goal
+            halted |= live & (slot == stop[0]) & (cell == stop[1])
+        return slot, pos, cell, crossed
+
     def crossing(self, cell: np.ndarray, new_cell: np.ndarray, act: np.ndarray) -> np.ndarray:
         """Whether a step from `cell` by `act` to `new_cell` went through a door: from the door cell of that
         edge to the opposite edge's door cell, a jump no move inside a room of side >= 3 makes."""
@@ -173,19 +181,10 @@ class Lower:
             if (done | halted).all():
                 break
             act = np.take_along_axis(v, table[np.arange(b), cell], axis=1).argmin(1)  # (B,)
-            new_slot, new_pos = layout.step(slot, pos, act)
             live = ~done & ~halted
-            cross = live & self.crossing(cell, new_pos[:, 0] * w + new_pos[:, 1], act)
-            crossed = np.where(cross, act, crossed)
-            halted |= cross
-            slot, pos = np.where(live, new_slot, slot), np.where(live[:, None], new_pos, pos)
-            steps += live
-            cell = pos[:, 0] * w + pos[:, 1]
-            if trace is not None and live[0]:
-                trace.append(int(cell[0]))
+            slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
+                                                     stop, trace)
             done |= live & (cell == target)
-            if stop is not None:  # the environment's episode is over for an agent on its goal
-                halted |= live & (slot == stop[0]) & (cell == stop[1])
         return slot, pos, steps, done, crossed
 
 
