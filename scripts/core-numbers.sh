@@ -14,15 +14,15 @@ run() {  # name, train-data, test-data, extra train args...
 m['train_seconds']=$secs; print(json.dumps({'$name': m}))" | tee -a "$out/results.jsonl"
 }
 : > "$out/results.jsonl"
-$A collect --episodes 20000 --length 15 --seed 1 --out "$out/builtin-train.npz"
-$A collect --episodes 2000 --length 15 --seed 2 --out "$out/builtin-test.npz"
+$A collect --episodes 20000 --length 15 --seed 1 --force --out "$out/builtin-train.npz"
+$A collect --episodes 2000 --length 15 --seed 2 --force --out "$out/builtin-test.npz"
 run builtin-basis "$out/builtin-train.npz" "$out/builtin-test.npz"
 run builtin-rnn "$out/builtin-train.npz" "$out/builtin-test.npz" --set model.variant=rnn
-$A collect --obs patch --episodes 20000 --length 15 --seed 1 --out "$out/patch-train.npz"
-$A collect --obs patch --episodes 2000 --length 15 --seed 2 --out "$out/patch-test.npz"
+$A collect --obs patch --episodes 20000 --length 15 --seed 1 --force --out "$out/patch-train.npz"
+$A collect --obs patch --episodes 2000 --length 15 --seed 2 --force --out "$out/patch-test.npz"
 run builtin-patch "$out/patch-train.npz" "$out/patch-test.npz"
-$A collect --rooms examples/office.rooms --episodes 20000 --length 15 --seed 1 --out "$out/office-train.npz"
-$A collect --rooms examples/office.rooms --episodes 2000 --length 15 --seed 2 --out "$out/office-test.npz"
+$A collect --rooms examples/office.rooms --episodes 20000 --length 15 --seed 1 --force --out "$out/office-train.npz"
+$A collect --rooms examples/office.rooms --episodes 2000 --length 15 --seed 2 --force --out "$out/office-test.npz"
 run office-basis "$out/office-train.npz" "$out/office-test.npz"
 $A collect --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --episodes 4000 --length 10 --seed 1 \
   --out "$out/minigrid-train.npz" 2>/dev/null

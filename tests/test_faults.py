@@ -269,7 +269,8 @@ def test_sigterm_during_reproduce_keeps_the_experiment_resumable(tmp_path):
     assert proc.poll() is None, "clusters finished before it could be interrupted"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 128 + signal.SIGTERM, err  # 143, as a scheduler expects
+    assert err.rstrip("\n").split("\n")[-1] == "apclab: interrupted by SIGTERM"
     stamp = json.loads((out / "clusters" / "stamp.json").read_text())
     assert stamp["status"] == "running"
     assert 'class="status status-failed">interrupted' in (out / "index.html").read_text()
@@ -330,7 +331,7 @@ def test_a_full_disk_during_collect_keeps_the_previous_dataset(tmp_path):
                                capture_output=True, text=True)
         assert small.returncode == 0, small.stderr
         before = out.read_bytes()
-        big = subprocess.run(_cli("collect", "--episodes", "20000", "--length", "15", "--out", str(out)),
+        big = subprocess.run(_cli("collect", "--episodes", "20000", "--length", "15", "--out", str(out), "--force"),
                              capture_output=True, text=True)
         assert big.returncode == 2
         assert big.stderr.strip().splitlines()[-1] == f"apclab: error: {out}: cannot write (No space left on device)"
@@ -338,3 +339,97 @@ def test_a_full_disk_during_collect_keeps_the_previous_dataset(tmp_path):
         assert sorted(p.name for p in disk.iterdir()) == ["d.npz"]  # no temporary file left behind
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_sigterm_during_reproduce_with_jobs_stops_every_worker_and_the_rerun_continues(tmp_path):
+    """`--jobs 2`: the SIGTERM a scheduler sends the main process is handed on to the workers; each experiment that
+    was training checkpoints and keeps its `running` stamp; reproduce exits 143 within seconds; the rerun finishes
+    them in place."""
+    out = tmp_path / "out"
+    cmd = _cli("reproduce", "--preset", "debug", "--only", "clusters", "one-shot", "--jobs", "2",
+               "--out", str(out))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    runs = out / "clusters" / "runs" / "tau10"
+    t0 = time.monotonic()
+    while latest_checkpoint(runs) is None and proc.poll() is None and time.monotonic() - t0 < 180:
+        time.sleep(0.02)
+    assert proc.poll() is None, "clusters finished before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=120)
+    assert time.monotonic() - t0 < 30, "the workers were waited for, not stopped"
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert json.loads((out / "clusters" / "stamp.json").read_text())["status"] == "running"
+    assert latest_checkpoint(runs) is not None
+    again = subprocess.run(cmd, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    stamps = {n: json.loads((out / n / "stamp.json").read_text()) for n in ("clusters", "one-shot")}
+    assert all(st["status"] == "ok" for st in stamps.values())
+    assert stamps["clusters"]["resumed"] is True
+
+
+def test_a_full_disk_during_reproduce_is_one_line_and_the_rerun_on_a_larger_disk_continues(tmp_path):
+    """A 400 KiB tmpfs holds one debug checkpoint (272 KiB) of `clusters` but not two: exit 2 with the disk-full
+    line; only complete files, no temporary one; the experiment's stamp stays `running`; moved to a larger disk,
+    the rerun continues it in place and finishes."""
+    disk = tmp_path / "small-disk"
+    if not _mount_tmpfs(disk, "400k"):
+        pytest.skip("cannot mount a tmpfs here (needs root and a kernel that allows it)")
+    cmd = ("reproduce", "--preset", "debug", "--only", "clusters", "--out")
+    try:
+        full = subprocess.run(_cli(*cmd, str(disk / "out")), capture_output=True, text=True)
+        assert full.returncode == 2, full.stderr
+        line = full.stderr.strip().splitlines()[-1]
+        assert line.startswith(f"apclab: error: {disk / 'out' / 'clusters' / 'runs' / 'tau10' / 'checkpoints'}/step-")
+        assert "the disk is full" in line
+        assert not [p for p in disk.rglob(".*")], "a temporary file was left behind"
+        assert json.loads((disk / "out" / "clusters" / "stamp.json").read_text())["status"] == "running"
+        moved = tmp_path / "big-disk-out"
+        shutil.copytree(disk / "out", moved)
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+    again = subprocess.run(_cli(*cmd, str(moved)), capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    stamp = json.loads((moved / "clusters" / "stamp.json").read_text())
+    assert stamp["status"] == "ok" and stamp["resumed"] is True
+
+
+def test_a_full_disk_while_writing_frames_keeps_the_previous_dataset(tmp_path, capsys):
+    """The frames writer (collect --home) on a 300 KiB tmpfs that holds a one-episode dataset but not a 20-episode
+    one: one line, the previous dataset intact and still loadable, no temporary directory."""
+    from apclab.vision.frames import frames_hash, open_frames
+
+    disk = tmp_path / "small-disk"
+    if not _mount_tmpfs(disk, "300k"):
+        pytest.skip("cannot mount a tmpfs here (needs root and a kernel that allows it)")
+    try:
+        out = disk / "frames"
+        assert main(["collect", "--home", "builtin", "--episodes", "1", "--length", "2", "--out", str(out)]) == 0
+        before = frames_hash(out)
+        capsys.readouterr()
+        argv = ["collect", "--home", "builtin", "--episodes", "20", "--length", "10", "--out", str(out)]
+        assert main(argv) == 2  # without --force: refused, the dataset is an input of runs
+        assert "pass --force to replace it" in capsys.readouterr().err
+        assert main([*argv, "--force"]) == 2
+        line = capsys.readouterr().err.strip().splitlines()[-1]
+        assert line.startswith(f"apclab: error: {disk}/") and "the disk is full" in line
+        assert frames_hash(out) == before and open_frames(out, verify=True).n_episodes == 1
+        assert sorted(p.name for p in disk.iterdir()) == ["frames"]  # no temporary directory left behind
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_collect_refuses_to_replace_a_dataset_unless_forced(tmp_path, capsys):
+    """A dataset is an input of the runs trained on it: `collect --out` over one asks for --force and touches
+    nothing; with --force it is replaced."""
+    out = tmp_path / "d.npz"
+    assert main(["collect", "--episodes", "5", "--length", "3", "--out", str(out)]) == 0
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert main(["collect", "--episodes", "7", "--length", "3", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"apclab: error: --out {out}: a dataset is already there; runs trained on it would no longer match their "
+        f"data (evaluate checks its sha256); pass --force to replace it, or choose another path\n")
+    assert out.read_bytes() == before
+    assert main(["collect", "--episodes", "7", "--length", "3", "--out", str(out), "--force"]) == 0
+    assert data.load(out).n_episodes == 7

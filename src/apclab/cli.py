@@ -129,6 +129,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from apclab.envs.layouts import load_rooms, load_world, select_rooms
 
     _check_counts(args)
+    _refuse_to_replace(Path(args.out), args.force)
     if args.home:  # the egocentric 3D home: a chunked frames dataset (vision/cli.py)
         from apclab.vision.cli import collect_home_cmd
 
@@ -167,6 +168,17 @@ def cmd_collect(args: argparse.Namespace) -> int:
     print(f"wrote {out}: {ds.n_episodes} episodes x {ds.tau} steps, {len(ds.label_names)} contexts "
           f"({', '.join(ds.label_names)}), obs {ds.obs_dim} values, {dt:.1f}s")
     return 0
+
+
+def _refuse_to_replace(out: Path, force: bool) -> None:
+    """A dataset is an input of the runs trained on it (their run.json holds its sha256): collect replaces one only
+    when told to."""
+    from apclab.vision.frames import is_frames_dataset
+
+    if force or not (out.is_file() or is_frames_dataset(out)):
+        return
+    raise ApclabError(f"--out {out}: a dataset is already there; runs trained on it would no longer match their "
+                      f"data (evaluate checks its sha256); pass --force to replace it, or choose another path")
 
 
 def _bar(unit: str, scale: int = 1, leave: bool = True):
@@ -413,6 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=1, help="processes that collect, each a share of the episodes; "
                    "the dataset is the same for any number (default 1)")
     c.add_argument("--out", required=True, help="dataset file to write (.npz; with --home, a directory)")
+    c.add_argument("--force", action="store_true", help="replace a dataset already at --out (runs trained on it "
+                   "then no longer match their data; without --force collect refuses)")
     c.set_defaults(func=cmd_collect)
 
     keys = "\n".join(f"  {k} (default {v!r}): {h}" for k, v, h in describe())
@@ -514,9 +528,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"apclab: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("apclab: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM where a command turns it into an interrupt (`Stopped`)
+        import signal
+
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"apclab: interrupted by {signal.Signals(signum).name}", file=sys.stderr)
+        return 128 + signum
 
 
 if __name__ == "__main__":

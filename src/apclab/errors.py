@@ -21,3 +21,11 @@ class Interrupted(ApclabError):
     def __init__(self, message: str, signum: int):
         super().__init__(message)
         self.signum = signum
+
+
+class Stopped(KeyboardInterrupt):
+    """A signal (SIGTERM from a scheduler) turned into an interrupt, as Ctrl-C is: the CLI exits 128 + `signum`."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum

@@ -18,6 +18,7 @@ failed in the report. Library code: no printing; the caller passes progress call
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import signal
@@ -29,7 +30,7 @@ from pathlib import Path
 
 from apclab.config import Config
 from apclab.config import preset as preset_config
-from apclab.errors import ApclabError, Interrupted
+from apclab.errors import ApclabError, Interrupted, Stopped
 from apclab.experiments import EXPERIMENTS, run_experiment
 from apclab.reproduce.records import (
     RUN_RECORD,
@@ -96,7 +97,7 @@ def _sigterm_interrupts():
         return
 
     def handle(signum, frame):
-        raise KeyboardInterrupt
+        raise Stopped(signum)
 
     old = signal.signal(signal.SIGTERM, handle)
     try:
@@ -106,7 +107,7 @@ def _sigterm_interrupts():
 
 
 def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started, outcomes):
-    interrupted = False
+    interrupted: KeyboardInterrupt | None = None
     try:
         if jobs > 1:
             _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done, seeds)
@@ -114,17 +115,17 @@ def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, job
             if name not in outcomes:
                 outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log, seeds)
                 done(outcomes[name])
-    except KeyboardInterrupt:  # the report still shows what finished; a rerun continues where this stopped
-        interrupted = True
+    except KeyboardInterrupt as e:  # the report still shows what finished; a rerun continues where this stopped
+        interrupted = e
     for name in EXPERIMENTS:  # the unselected ones: their earlier results, where current, else `not run`
         if name not in outcomes:
             outcomes[name] = _earlier(out, name, preset, cfg, code, selected=name in names, seeds=seeds)
     result = Reproduction(out, preset, list(only or []), [outcomes[n] for n in EXPERIMENTS],
-                          time.perf_counter() - t0, host, code, started, interrupted=interrupted)
+                          time.perf_counter() - t0, host, code, started, interrupted=interrupted is not None)
     write_json(out / RUN_RECORD, result.to_dict())
     result.report = write_report(result)
-    if interrupted:
-        raise KeyboardInterrupt
+    if interrupted is not None:
+        raise interrupted
     return result
 
 
@@ -149,8 +150,12 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
     try:
         run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log, seeds=seeds)
         status, error, tb = "ok", "", ""
-    except Interrupted:  # training stopped by a signal, its checkpoint written: the stamp stays `running`
-        raise KeyboardInterrupt from None
+    except Interrupted as e:  # training stopped by a signal, its checkpoint written: the stamp stays `running`
+        raise Stopped(e.signum) from None
+    except OSError as e:
+        if e.errno == errno.ENOSPC:  # not the experiment's failure: the stamp stays `running`, a rerun continues it
+            raise
+        status, error, tb = "failed", one_line(e), traceback.format_exc()
     except Exception as e:  # noqa: BLE001 - recorded and shown as failed; the other experiments still run
         status, error, tb = "failed", one_line(e), traceback.format_exc()
     seconds = time.perf_counter() - t0
@@ -162,12 +167,19 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
     return Outcome(name, status, seconds=seconds, error=error, stamp=stamp)
 
 
-def _one_thread() -> None:
-    """Each process of `--jobs`: one torch thread, so that N processes share N cores without oversubscribing."""
+def _worker_init() -> None:
+    """Each process of `--jobs`: one torch thread, so that N processes share N cores without oversubscribing; the
+    SIGTERM the main process hands on stops it as in one process (training checkpoints, then the stamp stays
+    `running`)."""
     import torch
 
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
+
+    def handle(signum, frame):
+        raise Stopped(signum)
+
+    signal.signal(signal.SIGTERM, handle)
 
 
 def _no_progress(name: str) -> None:
@@ -185,12 +197,16 @@ def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: d
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_one_thread)
+                               initializer=_worker_init)
     try:
         futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet, seeds): n for n in names}
         for f in as_completed(futures):
             outcomes[futures[f]] = f.result()
             done(outcomes[futures[f]])
+    except KeyboardInterrupt:  # hand the stop on: each worker checkpoints and ends, then the pool is shut down
+        for p in multiprocessing.active_children():
+            p.terminate()
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 

@@ -18,8 +18,10 @@ temporary name and renamed into place: a directory with the final name is comple
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -193,7 +195,12 @@ def write_chunk(folder: Path, c: int, arrays: dict[str, np.ndarray]) -> dict[str
     hashes = {}
     for a, (dtype, _) in ARRAYS.items():
         f = folder / chunk_name(c, a)
-        np.save(f, np.ascontiguousarray(arrays[a], dtype=dtype))
+        try:
+            np.save(f, np.ascontiguousarray(arrays[a], dtype=dtype))
+        except OSError as e:
+            if e.errno is None:  # numpy's short write ("N requested and M written") on a full disk has no errno
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(f)) from None
+            raise
         hashes[a] = sha256_file(f)
     return hashes
 
