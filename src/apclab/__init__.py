@@ -3,6 +3,29 @@
 Rao et al., "Learning Hierarchical Abstractions of Complex Dynamics using Active Predictive Coding":
 a higher-level abstract state `s2` generates, through a hypernetwork, the lower-level transition
 function, and is itself inferred from the prediction errors of that function.
+
+## Public modules
+
+The Python API (`make docs` builds this reference; docs/api.md):
+
+- `apclab.config`: frozen config dataclasses and the presets (`preset("small")`).
+- `apclab.errors`: `ApclabError`, raised on every bad input, and the signals' interrupts.
+- `apclab.envs.layouts`: rooms and world files (`load_rooms`, `load_world`).
+- `apclab.envs.gridworld`: the vectorized gridworld (`Layout`) and its Gymnasium env `GridEnv`, registered as
+  `apclab/GridRoom-v0` and `apclab/GridWorld-v0`.
+- `apclab.data`: the `.npz` dataset of random walks.
+- `apclab.collect`: random walks from rooms, worlds, Gymnasium envs and the 3D home.
+- `apclab.models.apc`: the two-level APC world model.
+- `apclab.models.abstract`: abstract actions, the subgoal policy and the abstract transition model f2.
+- `apclab.inference`: `s2` from prediction errors, batched and online (`OnlineInference`).
+- `apclab.training`: learning into a run directory (`train`, `load_run`).
+- `apclab.evaluation`: the metrics of `apclab evaluate`.
+- `apclab.agents.learn`: the subgoal policy, learned through the model.
+- `apclab.agents.hierarchy`: exploration and planning over abstract actions (`explore`, `Planner`).
+- `apclab.wrappers`: `S2Observation`, a Gymnasium wrapper that appends the online `s2` to each observation.
+- `apclab.vision.frames`: the frames dataset of the image model.
+- `apclab.vision.training`: the image model's trainer.
+- `apclab.reproduce`: every paper experiment and the HTML report.
 """
 
 import os

@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +36,11 @@ from apclab.data import Dataset
 from apclab.envs.gridworld import Layout, obs_spec, observe, random_walks
 from apclab.envs.layouts import Room, World, rooms_to_text
 from apclab.errors import ApclabError
+
+if TYPE_CHECKING:
+    from gymnasium import Env
+
+    from apclab.envs.homes import Home
 
 Progress = Callable[[int, int, dict | None], None]
 MAX_RETRIES = 20  # gym: episode attempts per wanted episode before giving up on an env that ends too early
@@ -286,7 +291,7 @@ class HomeJob:
     folder: str
 
 
-def home_episode(env, i: int, n_rooms: int, tau: int, seed: int) -> dict[str, np.ndarray]:
+def home_episode(env: Env, i: int, n_rooms: int, tau: int, seed: int) -> dict[str, np.ndarray]:
     """Episode i: reset in room i % n_rooms, then tau random actions. Arrays as in frames.ARRAYS, without n."""
     from apclab.envs.egocentric import ACTION_NAMES
 
@@ -335,8 +340,8 @@ class HomeResult:
         return self.frames / max(self.seconds, 1e-9)
 
 
-def home(home, episodes: int, tau: int, out: str | Path, seed: int = 0, workers: int = 1, chunk_size: int = 64,
-         size: int = 64, progress: Progress | None = None) -> HomeResult:
+def home(home: Home | str | Path | None, episodes: int, tau: int, out: str | Path, seed: int = 0, workers: int = 1,
+         chunk_size: int = 64, size: int = 64, progress: Progress | None = None) -> HomeResult:
     """Collect `episodes` random walks of `tau` steps in `home` (a `Home`, a home file, or None for the built-in
     one) into the frames dataset `out`, with `workers` processes; `out` appears whole or not at all."""
     from apclab.envs.egocentric import ACTION_NAMES

@@ -159,7 +159,9 @@ class OnlineInference:
     def s2(self) -> np.ndarray:
         return self._state.s2[0].numpy().copy()
 
-    def observe(self, s_t, a_t: int, s_next) -> np.ndarray:
+    def observe(self, s_t: np.ndarray, a_t: int, s_next: np.ndarray) -> np.ndarray:
+        """One transition `(s_t, a_t, s_next)` (observations as arrays, or anything `np.asarray` takes):
+        `steps_per_transition` inference steps on its prediction error. Returns the updated s2, (d,)."""
         dtype = self._state.s2.dtype
         s = torch.as_tensor(np.asarray(s_t), dtype=dtype).reshape(1, -1)
         s1 = torch.as_tensor(np.asarray(s_next), dtype=dtype).reshape(1, -1)

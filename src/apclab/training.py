@@ -45,8 +45,10 @@ def learning_loss(model: APC, s2: torch.Tensor, obs: torch.Tensor, actions: torc
     return episode_losses(model, s2, obs, actions).mean()
 
 
-def train_step(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor):
-    """One update: inference over the tau transitions (eq. 1-2), then learning (eq. 3-4). Returns the loss."""
+def train_step(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One update: inference over the tau transitions (eq. 1-2), then learning (eq. 3-4). Returns the loss
+    (detached) and the inferred s2 (B, d)."""
     s2 = infer(model, obs, actions, cfg.inference)
     loss = learning_loss(model, s2, obs, actions)
     opt.zero_grad(set_to_none=True)

@@ -36,6 +36,10 @@ from apclab.models.abstract import (
 )
 from apclab.models.apc import APC
 
+OptionOutcome = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""What running an abstract action returns, per agent: (slot (B,), pos (B, 2), steps (B,), done (B,),
+crossed (B,)); `Lower.run_subgoal` says what each means."""
+
 
 @dataclass
 class Lower:
@@ -51,7 +55,8 @@ class Lower:
     def doors(self) -> np.ndarray:
         return door_cells(self.shape) @ np.array([self.shape[1], 1])  # (4,) door cell indices
 
-    def infer_s2(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, rng: np.random.Generator):
+    def infer_s2(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """A random walk of `walk` steps that never steps over the frame's edge, inferring s2 as it goes.
 
         Returns (s2 (B, d), slot, pos, steps taken)."""
@@ -72,7 +77,7 @@ class Lower:
 
     def run_subgoal(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
                     target: np.ndarray, max_steps: int = 30, stop: tuple[int, int] | None = None,
-                    trace: list[int] | None = None, budget: np.ndarray | None = None):
+                    trace: list[int] | None = None, budget: np.ndarray | None = None) -> OptionOutcome:
         """Execute abstract action a2 (B,) with the policy under each room's s2 (B, d) until it completes.
 
         `target` (B,) is the goal cell index for goal subgoals (ignored for exits). Returns
@@ -108,7 +113,7 @@ class Lower:
 
     def run_exit(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
                  max_steps: int, stop: tuple[int, int] | None = None, trace: list[int] | None = None,
-                 budget: np.ndarray | None = None):
+                 budget: np.ndarray | None = None) -> OptionOutcome:
         """Exit `a2` (B,) by the policy; where the policy does not complete it, by the room's learned table
         generated from the same s2 (walk to the door cell, then the exit move), with what is left of the
         budget. Same returns as `run_subgoal`; `done` False only where neither reached the door."""
@@ -163,7 +168,7 @@ class Lower:
 
     def run_to_cell(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, table: np.ndarray,
                     target: np.ndarray, max_steps: int, stop: tuple[int, int] | None = None,
-                    trace: list[int] | None = None, budget: np.ndarray | None = None):
+                    trace: list[int] | None = None, budget: np.ndarray | None = None) -> OptionOutcome:
         """Walk to cell `target` (B,) of the current room, greedily on value iteration over the room's learned
         table (B, n, 4), re-read from the observed cell at every step (closed loop). Same returns as
         `run_subgoal` (a step through a door, which the table does not foresee, ends the walk there)."""
@@ -348,7 +353,7 @@ class Planner:
         self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
 
     def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
-                rng: np.random.Generator):
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
         """An abstract action failed in `place`: infer its s2 again from a fresh walk there and remember that
         one (and its generated table). Returns (slot, pos, steps walked)."""
         s2, slot, pos, walk = self.lower.infer_s2(layout, slot, pos, rng)
@@ -450,7 +455,7 @@ class Planner:
 
     def run_option(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: int, s2: np.ndarray,
                    target: int, place: tuple[int, int], max_steps: int, stop: tuple[int, int] | None = None,
-                   trace: list[int] | None = None):
+                   trace: list[int] | None = None) -> OptionOutcome:
         """One abstract action of a plan in the true world, for a batch of one: an exit by the policy, GOTO by
         the learned table of `place` (an exit the policy fails falls back on the table: `Lower.run_exit`).
         Returns what `Lower.run_subgoal` returns."""
@@ -460,7 +465,7 @@ class Planner:
         return self.lower.run_exit(layout, slot, pos, np.array([a2]), s2[None], max_steps, stop, trace)
 
     def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0,
-                replans: int = 3):
+                replans: int = 3) -> tuple[int, tuple[int, int], int, bool]:
         """Run the plan in the true world: (slot, pos, primitive steps, goal reached by completed actions).
 
         `max_steps` bounds each abstract action (0: four times the room's cells). When an action fails (it

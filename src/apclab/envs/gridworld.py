@@ -10,6 +10,7 @@ off the edge at a door (the middle cell of an edge shared with a neighbouring ro
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -200,33 +201,33 @@ class GridEnv(gym.Env):
         s = int(self._slot[0])
         return {"slot": s, "room": self.layout.room_names[self.layout.slot_room[s]], "pos": tuple(self._pos[0])}
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self._slot = self.np_random.integers(0, self.layout.n_slots, size=1)
         self._pos = self.layout.random_starts(self.np_random, self._slot)
         self._t = 0
         return self._obs(), self._info()
 
-    def step(self, action):
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._slot, self._pos = self.layout.step(self._slot, self._pos, np.array([int(action)]))
         self._t += 1
         reached = self.goal is not None and (int(self._slot[0]), *map(int, self._pos[0])) == tuple(self.goal)
         return self._obs(), float(reached), bool(reached), self._t >= self.max_steps, self._info()
 
-    def render(self):
+    def render(self) -> str:
         s, (r, c) = int(self._slot[0]), self._pos[0]
         grid = [["." if f else "#" for f in row] for row in self.layout.free[s]]
         grid[r][c] = "A"
         return "\n".join("".join(row) for row in grid)
 
 
-def make_room_env(rooms_file: str | None = None, room: str | None = None, **kwargs) -> GridEnv:
+def make_room_env(rooms_file: str | None = None, room: str | None = None, **kwargs: Any) -> GridEnv:
     """`apclab/GridRoom-v0`: one room (default: the first built-in room)."""
     rooms = load_rooms(rooms_file)
     chosen = select_rooms(rooms, [room] if room else None, rooms_file or "<builtin>")[:1]
     return GridEnv(Layout.from_rooms(chosen), **kwargs)
 
 
-def make_world_env(rooms_file: str | None = None, world_file: str | None = None, **kwargs) -> GridEnv:
+def make_world_env(rooms_file: str | None = None, world_file: str | None = None, **kwargs: Any) -> GridEnv:
     """`apclab/GridWorld-v0`: a world of rooms (default: the built-in world)."""
     return GridEnv(Layout.from_world(load_world(world_file, load_rooms(rooms_file))), **kwargs)

@@ -31,6 +31,10 @@ N_GOALS = 4
 N_SUBGOALS = len(EXITS) + N_GOALS  # 8, as in the paper
 UNREACHABLE = 10**6
 
+PolicyExamples = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""The policy's training examples, as `policy_targets` gives and `fit_policy` takes: (s2 index, cell, a2,
+optimal-action mask (N, 4), steps to the subgoal), one row per example."""
+
 
 def door_cells(shape: tuple[int, int]) -> np.ndarray:
     """(4, 2) the door cell of each edge (up, down, left, right): the middle cell, where worlds join rooms."""
@@ -138,7 +142,7 @@ class SubgoalPolicy(nn.Module):
         return dur.numpy()
 
 
-def policy_targets(model: APC, s2: np.ndarray, shape: tuple[int, int]):
+def policy_targets(model: APC, s2: np.ndarray, shape: tuple[int, int]) -> tuple[PolicyExamples, int]:
     """Training examples for the policy from the learned model: for each s2, subgoal and reachable cell,
     the set of optimal actions (multi-hot, (N, 4)) and the steps to the subgoal.
 
@@ -162,7 +166,7 @@ def policy_targets(model: APC, s2: np.ndarray, shape: tuple[int, int]):
     return (pi, ci, gi, best[pi, gi, ci], steps[pi, gi, ci]), p * n * N_ACTIONS
 
 
-def fit_policy(policy: SubgoalPolicy, s2: np.ndarray, examples, steps: int = 1500, lr: float = 3e-3,
+def fit_policy(policy: SubgoalPolicy, s2: np.ndarray, examples: PolicyExamples, steps: int = 1500, lr: float = 3e-3,
                seed: int = 0, batch: int = 8192) -> dict[str, float]:
     """Fit the policy (cross-entropy to the uniform distribution over optimal actions) and its duration head,
     on minibatches of `batch` examples drawn at random (all of them when there are fewer)."""
@@ -202,7 +206,8 @@ class AbstractTransition(nn.Module):
         self.open_logit = nn.Linear(hidden, 1)
         self.next_s2 = nn.Linear(hidden, d)
 
-    def forward(self, place: torch.Tensor, s2: torch.Tensor, a2: torch.Tensor):
+    def forward(self, place: torch.Tensor, s2: torch.Tensor, a2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """place (B,), s2 (B, d), a2 (B,) exit -> the exit's open logit (B,), the next s2 (B, d)."""
         x = torch.cat([self.place(place), s2, nn.functional.one_hot(a2, len(EXITS)).float()], dim=-1)
         h = self.body(x)
         return self.open_logit(h)[:, 0], s2 + self.next_s2(h)  # residual: a blocked exit keeps s2

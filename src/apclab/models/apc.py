@@ -38,17 +38,20 @@ class APC(nn.Module):
         """The part of each transition that does not depend on s2: (B, T, n), (B, T) -> (B, T, ...)."""
         return self.transition.lower_inputs(s, a)
 
-    def step(self, top: torch.Tensor, u_t: torch.Tensor, h: torch.Tensor | None = None):
+    def step(self, top: torch.Tensor, u_t: torch.Tensor, h: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One transition under the generated function: -> (s_hat_{t+1} (B, n), h_t or None)."""
         return self.transition.step(top, u_t, h)
 
-    def predict_from_inputs(self, top: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
+    def predict_from_inputs(self, top: torch.Tensor, u: torch.Tensor,
+                            h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Teacher-forced predictions of all T transitions: u (B, T, ...) -> (B, T, n), h_T."""
         if isinstance(self.transition, RNNTransition):
             return self.transition.unroll(top, u, h)
         return self.transition.step(top, u, h)
 
-    def predict(self, s2: torch.Tensor, s: torch.Tensor, a: torch.Tensor, h: torch.Tensor | None = None):
+    def predict(self, s2: torch.Tensor, s: torch.Tensor, a: torch.Tensor,
+                h: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """s_hat_{t+1} for every transition of each episode under its s2: (B, d), (B, T, n), (B, T)."""
         if isinstance(self.transition, BasisTransition):  # in the cheaper contraction order
             return self.transition.predict(self.top_down(s2), s, a), h

@@ -39,7 +39,8 @@ def device_of(name: str) -> torch.device:
     return torch.device(name)
 
 
-def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.device):
+def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.device
+               ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     """Episodes idx from disk: x (B, T+1, 4, S, S) float in [0, 1], actions (B, T) int64, rooms (B, T+1)."""
     b = ds.read(idx)
     x = frames_to_input(torch.from_numpy(b["rgb"]), torch.from_numpy(b["depth"].astype(np.int32)),
@@ -67,7 +68,7 @@ def updates_for(cfg: Config, n_episodes: int) -> int:
     return max(1, math.ceil(cfg.vision.epochs * n_episodes / cfg.vision.batch_size))
 
 
-def build(cfg: Config, size: int, n_actions: int, device: torch.device):
+def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple[VisionAPC, torch.optim.Optimizer]:
     torch.manual_seed(cfg.train.seed)
     model = VisionAPC(cfg, size, n_actions).to(device)
     return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
