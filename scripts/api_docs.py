@@ -24,6 +24,7 @@ PUBLIC_MODULES: dict[str, str] = {
     "apclab.errors": "`ApclabError` (every bad input), `ApclabWarning`, `Interrupted`, `Stopped`",
     "apclab.envs.layouts": "rooms and world files (`load_rooms`, `load_world`, `select_rooms`, `Room`, `World`)",
     "apclab.envs.gridworld": "the vectorized gridworld (`Layout`) and its Gymnasium env (`GridEnv`)",
+    "apclab.envs.context_goal": "a goal whose side depends on a room the observation does not show (`ContextGoalEnv`)",
     "apclab.data": "the `.npz` dataset of random walks (`Dataset`)",
     "apclab.collect": "random walks from rooms, worlds, Gymnasium envs and the 3D home (`rooms`, `world`, `gym`, "
                       "`home`)",

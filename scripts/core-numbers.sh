@@ -25,7 +25,7 @@ $A collect --rooms examples/office.rooms --episodes 20000 --length 15 --seed 1 -
 $A collect --rooms examples/office.rooms --episodes 2000 --length 15 --seed 2 --force --out "$out/office-test.npz"
 run office-basis "$out/office-train.npz" "$out/office-test.npz"
 $A collect --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --episodes 4000 --length 10 --seed 1 \
-  --out "$out/minigrid-train.npz" 2>/dev/null
+  --force --out "$out/minigrid-train.npz" 2>/dev/null
 $A collect --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --episodes 400 --length 10 --seed 2 \
-  --out "$out/minigrid-test.npz" 2>/dev/null
+  --force --out "$out/minigrid-test.npz" 2>/dev/null
 run minigrid "$out/minigrid-train.npz" "$out/minigrid-test.npz" --set train.episodes=32000

@@ -31,10 +31,7 @@ PUBLIC = list(API_DOCS.PUBLIC_MODULES)
 
 # Public callables not yet annotated, each in a file another change owns at the moment. The test fails on any
 # offender not listed here, and on an entry here that is annotated now (remove it then).
-KNOWN_GAPS = {
-    "apclab.wrappers.S2Observation.reset: return",
-    "apclab.wrappers.S2Observation.step: action, return",
-}
+KNOWN_GAPS: set[str] = set()
 
 
 def _public_members(mod: ModuleType) -> list[tuple[str, object]]:

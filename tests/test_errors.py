@@ -257,7 +257,11 @@ ROWS: list[Row] = [
         "gym env Pendulum-v1: action space Box(-2.0, 2.0, (1,), float32) is not Discrete"),
     Row("collect", "--gym-env: observation not an array", f"collect --gym-env Blackjack-v1 {C}",
         "gym env Blackjack-v1: observation space Tuple(Discrete(32), Discrete(11), Discrete(2)) is not an "
-        "array (Box)"),
+        "array (Box); register the env wrapped in gymnasium.wrappers.FlattenObservation (one flat Box) and collect "
+        "from that id"),
+    Row("collect", "--gym-env: observation a Discrete state", f"collect --gym-env FrozenLake-v1 {C}",
+        "gym env FrozenLake-v1: observation space Discrete(16) is not an array (Box); register the env wrapped in "
+        "gymnasium.wrappers.FlattenObservation (a one-hot Box) and collect from that id"),
     Row("collect", "--gym-env: envs of different sizes", f"collect --gym-env CartPole-v1 --gym-env MountainCar-v0 {C}",
         "gym envs CartPole-v1, MountainCar-v0: disagree on observation size [2, 4] or number of actions [2, 3]; "
         "one dataset needs one of each"),

@@ -100,3 +100,34 @@ def test_final_steps_settle_on_the_whole_walk(variant):
         return ((pred - obs[:, 1:]) ** 2).sum(-1).mean(-1)
 
     assert walk_error(path[:, -1]).mean() < walk_error(path[:, -2]).mean()
+
+
+@pytest.mark.parametrize("variant", ["basis", "rnn"])
+def test_online_for_many_agents_equals_each_alone_when_they_restart_at_different_steps(variant):
+    """`OnlineInference(agents=N)`: N agents in one batch, some restarted (new episodes) while the others go on:
+    each agent's s2 is the one it has alone, restarted at the same steps (per-row Adam step counts)."""
+    cfg, ds, model = _setup(variant, steps=2, episodes=4, tau=10)
+    restarts = {1: {4}, 2: {2, 7}}  # agent -> steps at which its episode starts again
+    many = OnlineInference(model, cfg.inference, agents=4)
+    alone = [OnlineInference(model, cfg.inference) for _ in range(4)]
+    for t in range(ds.tau):
+        rows = [i for i in range(4) if t in restarts.get(i, ())]
+        many.reset(rows)
+        for i in rows:
+            alone[i].reset()
+        got = many.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1])
+        want = np.stack([alone[i].observe(ds.obs[i, t], ds.actions[i, t], ds.obs[i, t + 1]) for i in range(4)])
+        np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+    assert not np.allclose(got[1], got[3])
+
+
+def test_restarting_some_agents_needs_the_current_window():
+    from apclab.errors import ApclabError
+
+    cfg, ds, model = _setup("basis", window="seen")
+    many = OnlineInference(model, cfg.inference, agents=3)
+    many.observe(ds.obs[:3, 0], ds.actions[:3, 0], ds.obs[:3, 1])
+    with pytest.raises(ApclabError, match=r"^S2Inference.restart: needs inference.window = 'current'"):
+        many.reset([1])
+    with pytest.raises(ApclabError, match=r"^OnlineInference.reset\(agents\): this inference is for one agent"):
+        OnlineInference(model, cfg.inference).reset([0])

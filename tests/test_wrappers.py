@@ -78,3 +78,43 @@ def test_from_run(tiny_run):
     env = S2Observation.from_run(_env(), tiny_run.run)
     assert env.reset(seed=0)[0].shape == (25 + env.model.cfg.d,)
     assert isinstance(env.unwrapped.layout, Layout)
+
+
+def test_the_sb3_vec_wrapper_equals_one_wrapper_per_env_across_episode_ends(model_cfg):
+    """S2VecObservation (one batched inference for all envs) against S2Observation in each env of a DummyVecEnv:
+    the same observations, rewards, ends and terminal observations over episodes that end at different steps."""
+    from dataclasses import replace
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from apclab.wrappers import S2VecObservation
+
+    model, cfg = model_cfg
+    inf = replace(cfg.inference, window="current")
+    batched = S2VecObservation(DummyVecEnv([lambda: _env(max_steps=5)] * 3), model, inf)
+    each = DummyVecEnv([lambda: S2Observation(_env(max_steps=5), model, inf)] * 3)
+    batched.seed(4)
+    each.seed(4)
+    np.testing.assert_allclose(batched.reset(), each.reset(), atol=1e-6)
+    rng, ends = np.random.default_rng(0), 0
+    for _ in range(17):
+        actions = rng.integers(0, 4, size=3)
+        a, b = batched.step(actions), each.step(actions)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-5)
+        assert (a[1] == b[1]).all() and (a[2] == b[2]).all()
+        for i in np.flatnonzero(a[2]):
+            ends += 1
+            np.testing.assert_allclose(a[3][i]["terminal_observation"], b[3][i]["terminal_observation"], atol=1e-5)
+    assert ends == 9  # every env ended three episodes (max_steps 5): restarts while the others go on
+
+
+def test_the_sb3_vec_wrapper_refuses_the_seen_window(model_cfg):
+    from dataclasses import replace
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from apclab.wrappers import S2VecObservation
+
+    model, cfg = model_cfg
+    with pytest.raises(ApclabError, match=r"^S2VecObservation: needs inference.window = 'current'"):
+        S2VecObservation(DummyVecEnv([_env]), model, replace(cfg.inference, window="seen"))

@@ -13,6 +13,8 @@ The Python API (`make docs` builds this reference; docs/api.md):
 - `apclab.envs.layouts`: rooms and world files (`load_rooms`, `load_world`).
 - `apclab.envs.gridworld`: the vectorized gridworld (`Layout`) and its Gymnasium env `GridEnv`, registered as
   `apclab/GridRoom-v0` and `apclab/GridWorld-v0`.
+- `apclab.envs.context_goal`: a goal whose side depends on a room the observation does not show
+  (`ContextGoalEnv`).
 - `apclab.data`: the `.npz` dataset of random walks.
 - `apclab.collect`: random walks from rooms, worlds, Gymnasium envs and the 3D home.
 - `apclab.models.apc`: the two-level APC world model.

@@ -14,7 +14,10 @@ from pathlib import Path
 
 from apclab.errors import ApclabError
 
-EPILOG_TRAIN = "Config keys (--set section.key=value):\n"
+DEFAULT_PRESET = "small"  # of every command that takes --preset (train, experiment, reproduce, demo)
+
+EPILOG_TRAIN = ("Config keys (--set section.key=value). The defaults shown are the paper's values; a preset "
+                "changes some of them (docs/config.md), `small`: {small}.\n")
 
 
 def _config(args: argparse.Namespace, kind: str = "episodes"):
@@ -31,7 +34,7 @@ def _config(args: argparse.Namespace, kind: str = "episodes"):
         cfg = from_dict(table, preset("paper"), source=str(args.config))
         check_applies(given_keys(table), kind, str(args.config))
     else:
-        cfg = preset(args.preset or "paper")
+        cfg = preset(args.preset or DEFAULT_PRESET)
     table = set_table(args.set or [])
     cfg = from_dict(table, cfg, source="--set")
     check_applies(given_keys(table), kind, "--set")
@@ -276,7 +279,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ApclabError(f"{args.data}: episodes of {ds.obs_dim} values per observation and {ds.n_actions} "
                           f"actions; the run {args.run} was trained on {model.obs_dim} and {model.n_actions}")
     train_path = training_dataset(args.run, state, Path.is_file, sha256_file)
-    _print_metrics(evaluate(model, cfg, data.load(train_path), ds), args.json, 28)
+    bar = _bar("episodes", leave=False) if sys.stderr.isatty() else None  # on a terminal; logs stay clean
+    try:
+        metrics = evaluate(model, cfg, data.load(train_path), ds, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    _print_metrics(metrics, args.json, 28)
     return 0
 
 
@@ -402,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Collect random walks in the five built-in rooms, train the `small` preset, "
                        "evaluate on fresh held-out episodes; writes metrics.json and a PCA figure of s2.")
     d.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
-    d.add_argument("--preset", default="small", choices=sorted(PRESETS),
+    d.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                    help="model preset (default: small, about 3.5 minutes on 2 cores; debug: seconds, for checks)")
     d.set_defaults(func=cmd_demo)
 
@@ -434,10 +443,16 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Alternate inference of s2 over each episode (eq. 1-2) and learning with s2 "
                        "frozen (eq. 3-4). Writes config.toml, metrics.jsonl and checkpoints/ into --out.",
-                       epilog=EPILOG_TRAIN + keys)
-    t.add_argument("--data", required=True, help="dataset (.npz) from `apclab collect`")
-    t.add_argument("--preset", choices=sorted(PRESETS), help="named config (default: paper)")
-    t.add_argument("--config", help="TOML config file (over the paper preset)")
+                       epilog=EPILOG_TRAIN.format(small=", ".join(
+                           f"{sec}.{k}={v!r}" for sec, kv in PRESETS["small"].items() if sec != "vision"
+                           for k, v in kv.items())) + keys)
+    t.add_argument("--data", required=True, help="dataset from `apclab collect`: a .npz of walks (the APC "
+                   "model of eq. 1-4), or a frames dataset directory of `collect --home` (the image model, "
+                   "scaled APC on RGB-D frames; its keys are the vision.* ones)")
+    t.add_argument("--preset", choices=sorted(PRESETS), help=f"named config (default: {DEFAULT_PRESET}, as for "
+                   f"experiment, reproduce and demo; paper: the paper's values, one inference step per transition; "
+                   f"debug: seconds, for checks)")
+    t.add_argument("--config", help="TOML config file (over the paper's values; a run's config.toml is one)")
     t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one config key")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -455,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("name", nargs="?", help="experiment name")
     x.add_argument("--list", action="store_true", help="list the experiments")
     x.add_argument("--out", help="output directory")
-    x.add_argument("--preset", default="small", choices=sorted(PRESETS),
+    x.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                    help="model preset (default: small; paper = one inference step per transition)")
     x.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key or exp.PARAM")
     x.add_argument("--seeds", type=int, default=1, help="training seeds (train.seed + 0..N-1), each run into "
@@ -472,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "experiment does not stop the others; it is shown as failed and the exit status is 1. "
                        "docs/reproduce.md")
     r.add_argument("--out", required=True, help="output directory (made if missing)")
-    r.add_argument("--preset", default="small", choices=sorted(PRESETS),
+    r.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                    help="model preset and experiment sizes (default: small; debug runs everything in minutes)")
     r.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments (apclab experiment "
                    "--list); the report still shows the others' current results")
@@ -486,9 +501,13 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",
                        description="Infers s2 for every episode and reports room_accuracy (5-NN on the training "
                        "episodes' s2), ari, silhouette, next_state_accuracy, future_next_state_accuracy, "
-                       "prediction_mse, n_episodes and, for gridworld rooms data, bayes_room_accuracy.")
+                       "prediction_mse, n_episodes and, for gridworld rooms data, bayes_room_accuracy. For a run "
+                       "of the image model (trained on a frames dataset of `collect --home`): room_accuracy, ari, "
+                       "psnr_model and psnr_model_depth (the next frame's RGB and depth) beside "
+                       "psnr_copy_last_frame(_depth), psnr_model_other_room_s2, n_episodes.")
     e.add_argument("--run", required=True, help="run directory of `apclab train`")
-    e.add_argument("--data", required=True, help="dataset (.npz) to evaluate on (held-out episodes)")
+    e.add_argument("--data", required=True, help="held-out episodes: a dataset (.npz), or a frames dataset "
+                   "directory for a run of the image model")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
     return p

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -20,12 +22,16 @@ from apclab.training import to_tensors
 CHUNK = 4096  # episodes inferred at once: bounds memory on big datasets
 
 
-def infer_dataset(model: APC, ds: Dataset, cfg: Config, trajectory: bool = False) -> np.ndarray:
-    """Final s2 (N, d) of every episode, or the whole path (N, T+1, d)."""
+def infer_dataset(model: APC, ds: Dataset, cfg: Config, trajectory: bool = False,
+                  progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """Final s2 (N, d) of every episode, or the whole path (N, T+1, d). `progress(k)` after each chunk of k
+    episodes."""
     out = []
     for i in range(0, ds.n_episodes, CHUNK):
         obs, act = to_tensors(ds, np.arange(i, min(i + CHUNK, ds.n_episodes)))
         out.append(infer(model, obs, act, cfg.inference, trajectory=trajectory).numpy())
+        if progress is not None:
+            progress(len(obs))
     return np.concatenate(out)
 
 
@@ -142,9 +148,11 @@ def reference_s2(model: APC, cfg: Config, train_ds: Dataset) -> np.ndarray:
 
 
 def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: bool = True,
-             ref_s2: np.ndarray | None = None) -> dict[str, float]:
+             ref_s2: np.ndarray | None = None,
+             progress: Callable[[int, int, dict | None], None] | None = None) -> dict[str, float]:
     """Every metric of `apclab evaluate` on `ds`, the kNN room classifier fit on `train_ds`'s first episodes
-    (their s2 `ref_s2`, inferred here unless given: `reference_s2`).
+    (their s2 `ref_s2`, inferred here unless given: `reference_s2`). `progress(done, total, None)` counts the
+    episodes whose s2 is inferred (those of `ds`, then the reference ones), the bulk of the time.
     `test_walks_in_training_share` is the share of `ds`'s walks that occur verbatim in `train_ds`; above
     OVERLAP_REPORTED, the scores on the other walks follow as `unseen_*`."""
     if ds.obs_dim != model.obs_dim:
@@ -161,9 +169,17 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
     if unknown and set(map_labels(train_ds.label_names, ds)) == {-1}:
         warn(f"evaluate: none of the dataset's contexts ({', '.join(unknown)}) was trained on; room_accuracy is "
              f"null (the other metrics hold)")
-    s2 = infer_dataset(model, ds, cfg)
+    total = ds.n_episodes + (n_ref if ref_s2 is None else 0)
+    done = [0]
+
+    def count(k: int) -> None:
+        done[0] += k
+        if progress is not None:
+            progress(done[0], total, None)
+
+    s2 = infer_dataset(model, ds, cfg, progress=count)
     ref = train_ds.subset(np.arange(n_ref))
-    ref_s2 = reference_s2(model, cfg, train_ds) if ref_s2 is None else ref_s2
+    ref_s2 = infer_dataset(model, ref, cfg, progress=count) if ref_s2 is None else ref_s2
     labels = map_labels(train_ds.label_names, ds)
     known = labels >= 0
     metrics: dict[str, float] = {"n_episodes": int(ds.n_episodes)}

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from apclab.config import InferenceConfig
+from apclab.errors import ApclabError
 from apclab.kernels import linear
 from apclab.models.apc import APC
 
@@ -42,16 +43,42 @@ class S2Inference:
         self._v = torch.zeros_like(self.s2)  # Adam second moment
         self._k = 0  # Adam step count
         self._step = torch.zeros((), device=device, dtype=dtype)  # the same, for torch._fused_adam_
+        self._row_k: torch.Tensor | None = None  # (B, 1) per-episode step counts, once `restart` has been used
         self._h: torch.Tensor | None = None  # RNN state h_{t-1} (rnn variant, window "current")
         self._u: list[torch.Tensor] = []  # s2-independent inputs of the transitions seen (window "seen")
         self._targets: list[torch.Tensor] = []
         self.analytic = cfg.gradient == "analytic" and not model.recurrent
+
+    def restart(self, rows: torch.Tensor) -> None:
+        """New episodes in `rows` (indices or a (B,) bool mask): their s2 back to the prior 0 and their Adam state
+        to none, the other episodes going on; each row then follows exactly the path it would follow alone (to
+        rounding: its own step count in Adam's bias corrections). Window `current` only: with `seen` the
+        episodes' histories would differ in length."""
+        if self.cfg.window != "current" or self.cfg.final_steps:
+            raise ApclabError("S2Inference.restart: needs inference.window = 'current' and no final_steps; the "
+                              "episodes of one batch would otherwise have histories of different lengths")
+        if self._row_k is None:
+            self._row_k = torch.full((len(self.s2), 1), float(self._k), dtype=self.s2.dtype, device=self.s2.device)
+        self.s2 = self.s2.clone()
+        for t in (self.s2, self._m, self._v, self._row_k):
+            t[rows] = 0
+        if self._h is not None:
+            self._h = self._h.clone()
+            self._h[rows] = 0  # the RNN's initial state (transition.py)
 
     def _adam(self, g: torch.Tensor) -> None:
         """torch.optim.Adam's update, written out so that it runs on a (B, d) batch of independent s2."""
         c = self.cfg
         self._k += 1
         s2 = self.s2.clone()  # a new tensor: the s2 returned before stays as it was
+        if self._row_k is not None:  # episodes restarted at different times: per-row bias corrections
+            self._row_k += 1
+            self._m.mul_(c.adam_beta1).add_(g, alpha=1 - c.adam_beta1)
+            self._v.mul_(c.adam_beta2).addcmul_(g, g, value=1 - c.adam_beta2)
+            bias1 = 1 - c.adam_beta1**self._row_k
+            denom = (self._v.sqrt() / (1 - c.adam_beta2**self._row_k).sqrt()).add_(c.adam_eps)
+            self.s2 = s2.addcdiv_(self._m, denom * bias1 / c.eta, value=-1.0)
+            return
         if c.fused_adam:
             self._step += 1
             torch._fused_adam_([s2], [g], [self._m], [self._v], [], [self._step], lr=c.eta, beta1=c.adam_beta1,
@@ -141,29 +168,52 @@ def infer(
 
 
 class OnlineInference:
-    """s2 for one agent inside a control loop: `observe(s_t, a_t, s_next)` updates and returns s2.
+    """s2 inside a control loop: `observe(s_t, a_t, s_next)` updates and returns s2, for one agent or, with
+    `agents=N`, for N agents at once (a vector env), each on its own episode.
 
     >>> online = OnlineInference(model, cfg.inference)
     >>> s2 = online.observe(obs, action, next_obs)   # numpy (d,)
+    >>> many = OnlineInference(model, cfg.inference, agents=8)
+    >>> s2 = many.observe(obs, actions, next_obs)    # (8, n), (8,), (8, n) -> numpy (8, d)
+    >>> many.reset([3])                               # agent 3 starts a new episode; the others go on
+
+    With N agents every agent's s2 is the one it would have alone (to rounding), whenever each started.
+    Restarting some agents while the others go on needs `window = "current"` (S2Inference.restart).
     """
 
-    def __init__(self, model: APC, cfg: InferenceConfig):
-        self.model, self.cfg = model, cfg
+    def __init__(self, model: APC, cfg: InferenceConfig, agents: int | None = None):
+        if agents is not None and agents < 1:
+            raise ApclabError(f"OnlineInference: agents must be >= 1, got {agents}")
+        self.model, self.cfg, self.agents = model, cfg, agents
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the episode: s2 back to the prior 0 (e.g. on entering a new room)."""
-        self._state = S2Inference(self.model, self.cfg, 1, next(self.model.parameters()).device)
+    def reset(self, agents: np.ndarray | list[int] | None = None) -> None:
+        """Forget the episode: s2 back to the prior 0 (e.g. on entering a new room); with `agents` (indices, or a
+        bool mask over the N agents) only theirs."""
+        if agents is None:
+            self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)
+            return
+        if self.agents is None:
+            raise ApclabError("OnlineInference.reset(agents): this inference is for one agent; make it with "
+                              "agents=N to restart some of N")
+        rows = torch.as_tensor(np.asarray(agents))
+        if rows.numel():
+            self._state.restart(rows)
 
     @property
     def s2(self) -> np.ndarray:
-        return self._state.s2[0].numpy().copy()
+        """The current s2: (d,) for one agent, (N, d) for N."""
+        s2 = self._state.s2.numpy().copy()
+        return s2[0] if self.agents is None else s2
 
-    def observe(self, s_t: np.ndarray, a_t: int, s_next: np.ndarray) -> np.ndarray:
-        """One transition `(s_t, a_t, s_next)` (observations as arrays, or anything `np.asarray` takes):
-        `steps_per_transition` inference steps on its prediction error. Returns the updated s2, (d,)."""
+    def observe(self, s_t: np.ndarray, a_t: int | np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        """One transition `(s_t, a_t, s_next)` per agent (observations as arrays, or anything `np.asarray`
+        takes; for N agents their rows): `steps_per_transition` inference steps on its prediction error.
+        Returns the updated s2, (d,) or (N, d)."""
+        n = self.agents or 1
         dtype = self._state.s2.dtype
-        s = torch.as_tensor(np.asarray(s_t), dtype=dtype).reshape(1, -1)
-        s1 = torch.as_tensor(np.asarray(s_next), dtype=dtype).reshape(1, -1)
-        self._state.observe_batch(s, torch.tensor([int(a_t)]), s1)
+        s = torch.as_tensor(np.asarray(s_t), dtype=dtype).reshape(n, -1)
+        s1 = torch.as_tensor(np.asarray(s_next), dtype=dtype).reshape(n, -1)
+        a = torch.as_tensor(np.asarray(a_t, dtype=np.int64).reshape(n))
+        self._state.observe_batch(s, a, s1)
         return self.s2

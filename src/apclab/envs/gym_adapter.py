@@ -7,6 +7,10 @@ flattened; all env ids of one dataset must agree on observation size and number 
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+
 import gymnasium as gym
 import numpy as np
 
@@ -23,14 +27,30 @@ def make(env_id: str) -> gym.Env:
         except gym.error.Error as e:
             raise ApclabError(f"gym env {env_id}: {e}") from None
     try:
-        env = gym.make(env_id)
+        with _cwd_importable(env_id):
+            env = gym.make(env_id)
     except gym.error.Error as e:
         raise ApclabError(f"gym env {env_id}: {e}") from None
     except ModuleNotFoundError as e:  # `module:EnvId`, where the module does not import
         module = env_id.partition(":")[0]
         raise ApclabError(f"gym env {env_id}: cannot import module {module!r} ({e}); install it, or run from the "
-                          f"directory that holds it") from None
+                          f"directory that holds it (or add that directory to PYTHONPATH)") from None
     return env
+
+
+@contextlib.contextmanager
+def _cwd_importable(env_id: str):
+    """`module:EnvId` imports `module` as `python -m` would, from the current directory too: a console script
+    (`apclab`) does not put it on sys.path, so a package beside the user would not import without PYTHONPATH."""
+    cwd = os.getcwd()
+    add = ":" in env_id and cwd not in sys.path and "" not in sys.path
+    if add:
+        sys.path.insert(0, cwd)
+    try:
+        yield
+    finally:
+        if add and cwd in sys.path:
+            sys.path.remove(cwd)
 
 
 def check_envs(env_ids: list[str], envs: list[gym.Env]) -> tuple[int, int]:
@@ -42,8 +62,12 @@ def check_envs(env_ids: list[str], envs: list[gym.Env]) -> tuple[int, int]:
     for env_id, env in zip(env_ids, envs, strict=True):
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ApclabError(f"gym env {env_id}: action space {env.action_space} is not Discrete")
-        if not isinstance(env.observation_space, gym.spaces.Box):
-            raise ApclabError(f"gym env {env_id}: observation space {env.observation_space} is not an array (Box)")
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Box):
+            how = {gym.spaces.Discrete: "a one-hot Box", gym.spaces.MultiDiscrete: "one-hot Boxes side by side",
+                   gym.spaces.MultiBinary: "a Box of 0/1"}.get(type(space), "one flat Box")
+            raise ApclabError(f"gym env {env_id}: observation space {space} is not an array (Box); register the env "
+                              f"wrapped in gymnasium.wrappers.FlattenObservation ({how}) and collect from that id")
     shapes = {int(np.prod(env.observation_space.shape)) for env in envs}
     n_act = {int(env.action_space.n) for env in envs}
     if len(shapes) > 1 or len(n_act) > 1:

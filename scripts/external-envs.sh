@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The external-environments table of docs/core.md: Gymnasium envs nobody in this project wrote, one context per
+# env id, collect -> train (small preset) -> evaluate on held-out walks (another seed), as a user would run them.
+# Usage: bash scripts/external-envs.sh [OUTDIR]   (about 10 minutes on 2 CPU cores)
+set -euo pipefail
+out=${1:-runs/external}
+mkdir -p "$out"
+A=${APCLAB:-.venv/bin/apclab}
+MINIGRID=(MiniGrid-Empty-8x8-v0 MiniGrid-FourRooms-v0 MiniGrid-DoorKey-8x8-v0 MiniGrid-LavaGapS7-v0
+          MiniGrid-SimpleCrossingS9N1-v0)
+ids=()
+for e in "${MINIGRID[@]}"; do ids+=(--gym-env "$e"); done
+t0=$SECONDS
+$A collect "${ids[@]}" --episodes 5000 --length 10 --seed 1 --force --out "$out/minigrid5-train.npz" 2>/dev/null
+$A collect "${ids[@]}" --episodes 1000 --length 10 --seed 2 --force --out "$out/minigrid5-test.npz" 2>/dev/null
+collect_s=$((SECONDS - t0))
+t0=$SECONDS
+$A train --data "$out/minigrid5-train.npz" --preset small --set train.episodes=40000 --out "$out/minigrid5" \
+  2>/dev/null
+train_s=$((SECONDS - t0))
+$A evaluate --run "$out/minigrid5" --data "$out/minigrid5-test.npz" --json | python3 -c "import json,sys; \
+m=json.load(sys.stdin); m['collect_seconds']=$collect_s; m['train_seconds']=$train_s; \
+print(json.dumps({'minigrid5': m}))" | tee "$out/results.jsonl"
