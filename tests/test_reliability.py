@@ -60,7 +60,7 @@ def test_sigkilled_collect_leaves_no_dataset_that_looks_complete(tmp_path):
         return glob.glob(str(tmp_path / ".d.npz.*.tmp"))
 
     def killed(seed: int, while_writing: bool) -> None:
-        proc = subprocess.Popen(_cli("collect", "--episodes", "40000", "--length", "15", "--seed", str(seed),
+        proc = subprocess.Popen(_cli("collect", "--episodes", "40000", "--length", "15", "--seed", str(seed), "--force",
                                      "--out", str(out)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         before = set(strays())
         deadline = time.monotonic() + 60

@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from apclab.envs.gridworld import GridEnv, Layout
+from apclab.envs.gridworld import N_ACTIONS, GridEnv, Layout
 from apclab.envs.layouts import Room, load_rooms, select_rooms
 from apclab.errors import ApclabError
 
@@ -78,14 +78,27 @@ class ContextGoalEnv(GridEnv):
     def optimal_return(self) -> float:
         """The expected return of the best policy that knows the room: exact, over the uniform room and start
         (breadth-first distances in each room)."""
-        from apclab.agents.search import distances_to, state_id, world_table
-
-        table, bottom = world_table(self.layout), self.layout.room_shape[0] - 1
         values = []
         for slot, (goal, starts) in enumerate(zip(self.goals, self._starts, strict=True)):
-            dist = distances_to(table, state_id(self.layout, slot, tuple(goal)))
-            values.append(np.mean([_return(int(dist[state_id(self.layout, slot, (bottom, c))])) for c in starts]))
+            dist = self._distances_to(slot, (int(goal[0]), int(goal[1])))
+            values.append(np.mean([_return(dist[(self.layout.room_shape[0] - 1, int(c))]) for c in starts]))
         return float(np.mean(values))
+
+
+    def _distances_to(self, slot: int, goal: tuple[int, int]) -> dict[tuple[int, int], int]:
+        """Steps from every cell of room `slot` to `goal`, breadth-first over the moves (grid moves reverse)."""
+        dist, frontier = {goal: 0}, [goal]
+        actions = np.arange(N_ACTIONS)
+        while frontier:
+            nxt = []
+            for cell in frontier:
+                _, to = self.layout.step(np.full(N_ACTIONS, slot), np.tile(cell, (N_ACTIONS, 1)), actions)
+                for c in map(tuple, to.tolist()):
+                    if c not in dist:
+                        dist[c] = dist[cell] + 1
+                        nxt.append(c)
+            frontier = nxt
+        return dist
 
 
 def _return(steps: int) -> float:
