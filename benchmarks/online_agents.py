@@ -1,0 +1,66 @@
+"""Online inference of s2 for N agents at once (`OnlineInference(agents=N)`), and the SB3 vector wrapper.
+
+    python benchmarks/online_agents.py [--preset small] [--agents 1,16,64,256] [--kernels auto|torch]
+                                       [--steps-per-transition 1]
+
+Times one `observe` of N agents (one transition each, one torch thread; median of `--steps` calls after a
+warm-up), per call and per agent, on a freshly initialised model of the preset (weights do not change the
+time). Prints one JSON object; docs/performance.md quotes it with the machine."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from apclab.config import preset
+from apclab.inference import OnlineInference
+from apclab.models.apc import APC
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--agents", default="1,16,64,256")
+    ap.add_argument("--kernels", default="auto", choices=["auto", "torch"],
+                    help="the model's matmul: auto (oneDNN for 2+ rows) or torch (MKL)")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps-per-transition", type=int, default=1, help="Adam steps per transition (default 1, "
+                    "as context-rl's online inference)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = preset(args.preset)
+    cfg = replace(cfg, model=replace(cfg.model, matmul=args.kernels),
+                  inference=replace(cfg.inference, window="current", steps_per_transition=args.steps_per_transition))
+    n = 25
+    model = APC(cfg.model, n, 4).eval()
+    rows = {}
+    for agents in (int(x) for x in args.agents.split(",")):
+        online = OnlineInference(model, cfg.inference, agents=agents)
+        rng = np.random.default_rng(0)
+        obs = np.eye(n, dtype=np.float32)[rng.integers(0, n, size=(args.steps + 20, agents))]
+        act = rng.integers(0, 4, size=(args.steps + 20, agents))
+        times = []
+        for t in range(args.steps + 19):
+            if t % 15 == 0:
+                online.reset(np.arange(0, agents, 3))  # some agents start new episodes, as in a vector env
+            t0 = time.perf_counter()
+            online.observe(obs[t], act[t], obs[t + 1])
+            if t >= 19:
+                times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        rows[agents] = {"per_call_us": med * 1e6, "per_agent_us": med * 1e6 / agents}
+    print(json.dumps({"preset": args.preset, "kernels": args.kernels, "window": "current",
+                      "steps_per_transition": cfg.inference.steps_per_transition, "agents": rows,
+                      "cpu": platform.processor() or platform.machine(), "torch": torch.__version__}))
+
+
+if __name__ == "__main__":
+    main()
