@@ -29,6 +29,18 @@ class BasisTransition(nn.Module):
         # M: (K, A, n, n); row i of M_k[a] is the k-th basis prediction of the next state from state i.
         self.M = nn.Parameter(torch.randn(n_basis, n_actions, obs_dim, obs_dim) / math.sqrt(obs_dim))
         self.matmul = matmul  # kernels of the frozen-model products (kernels.py)
+        self._regrouped: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A, n, K*n), while M is unchanged
+
+    def _by_action(self) -> torch.Tensor:
+        """M regrouped as (A, n, K*n), one product per action; without autograd the copy is kept until M changes
+        (its version counter or storage), so inference on a frozen model does not copy M on every call."""
+        k, n = self.n_basis, self.obs_dim
+        if torch.is_grad_enabled() and self.M.requires_grad:
+            return self.M.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n)
+        key = (self.M._version, self.M.data_ptr())
+        if self._regrouped is None or self._regrouped[0] != key:
+            self._regrouped = (key, self.M.detach().permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n))
+        return self._regrouped[1]
 
     def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """u[b, t, k] = s_t^T M_k[a_t]: (B, T, n), (B, T) -> (B, T, K, n)."""
@@ -37,7 +49,7 @@ class BasisTransition(nn.Module):
         flat_s, flat_a = s.reshape(b * t, n), a.reshape(b * t)
         if b * t == 1:  # one transition (online inference): K products s^T M_k[a], no regrouping of M
             return torch.matmul(flat_s, self.M[:, int(flat_a)]).view(b, t, k, n)
-        by_action = self.M.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n)  # (A, n, K*n): M[:, a] per row
+        by_action = self._by_action()  # (A, n, K*n): M[:, a] per row
         grad = torch.is_grad_enabled() and self.M.requires_grad
         out = s.new_zeros(b * t, k, n) if grad else s.new_empty(b * t, k, n)
         covered = 0
