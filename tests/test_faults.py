@@ -263,9 +263,7 @@ def test_sigterm_during_reproduce_keeps_the_experiment_resumable(tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     runs = out / "clusters" / "runs" / "tau10"
-    t0 = time.monotonic()
-    while latest_checkpoint(runs) is None and proc.poll() is None and time.monotonic() - t0 < 120:
-        time.sleep(0.02)
+    _wait_for_checkpoint(runs, proc)
     assert proc.poll() is None, "clusters finished before it could be interrupted"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
@@ -350,9 +348,7 @@ def test_sigterm_during_reproduce_with_jobs_stops_every_worker_and_the_rerun_con
                "--out", str(out))
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     runs = out / "clusters" / "runs" / "tau10"
-    t0 = time.monotonic()
-    while latest_checkpoint(runs) is None and proc.poll() is None and time.monotonic() - t0 < 180:
-        time.sleep(0.02)
+    _wait_for_checkpoint(runs, proc, timeout=180)
     assert proc.poll() is None, "clusters finished before it could be interrupted"
     proc.send_signal(signal.SIGTERM)
     t0 = time.monotonic()

@@ -412,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "evaluate on fresh held-out episodes; writes metrics.json and a PCA figure of s2.")
     d.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
     d.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
-                   help="model preset (default: small, about 3.5 minutes on 2 cores; debug: seconds, for checks)")
+                   help="model preset (default: small, 3.3 to 17 minutes on 2 cores by CPU; debug: seconds)")
     d.set_defaults(func=cmd_demo)
 
     c = sub.add_parser("collect", help="random-policy trajectories into a dataset (.npz)",

@@ -141,10 +141,11 @@ def map_labels(train_names: list[str], ds: Dataset) -> np.ndarray:
     return table[ds.labels]
 
 
-def reference_s2(model: APC, cfg: Config, train_ds: Dataset) -> np.ndarray:
+def reference_s2(model: APC, cfg: Config, train_ds: Dataset,
+                 progress: Callable[[int], None] | None = None) -> np.ndarray:
     """The final s2 of the reference episodes the room classifier is fit on (`train_ds`'s first ones)."""
     n_ref = min(cfg.eval.reference_episodes, train_ds.n_episodes)
-    return infer_dataset(model, train_ds.subset(np.arange(n_ref)), cfg)
+    return infer_dataset(model, train_ds.subset(np.arange(n_ref)), cfg, progress=progress)
 
 
 def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: bool = True,
@@ -179,7 +180,7 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
 
     s2 = infer_dataset(model, ds, cfg, progress=count)
     ref = train_ds.subset(np.arange(n_ref))
-    ref_s2 = infer_dataset(model, ref, cfg, progress=count) if ref_s2 is None else ref_s2
+    ref_s2 = reference_s2(model, cfg, train_ds, progress=count) if ref_s2 is None else ref_s2
     labels = map_labels(train_ds.label_names, ds)
     known = labels >= 0
     metrics: dict[str, float] = {"n_episodes": int(ds.n_episodes)}

@@ -71,15 +71,7 @@ class S2Inference:
         c = self.cfg
         self._k += 1
         s2 = self.s2.clone()  # a new tensor: the s2 returned before stays as it was
-        if self._row_k is not None:  # episodes restarted at different times: per-row bias corrections
-            self._row_k += 1
-            self._m.mul_(c.adam_beta1).add_(g, alpha=1 - c.adam_beta1)
-            self._v.mul_(c.adam_beta2).addcmul_(g, g, value=1 - c.adam_beta2)
-            bias1 = 1 - c.adam_beta1**self._row_k
-            denom = (self._v.sqrt() / (1 - c.adam_beta2**self._row_k).sqrt()).add_(c.adam_eps)
-            self.s2 = s2.addcdiv_(self._m, denom * bias1 / c.eta, value=-1.0)
-            return
-        if c.fused_adam:
+        if c.fused_adam and self._row_k is None:
             self._step += 1
             torch._fused_adam_([s2], [g], [self._m], [self._v], [], [self._step], lr=c.eta, beta1=c.adam_beta1,
                                beta2=c.adam_beta2, weight_decay=0.0, eps=c.adam_eps, amsgrad=False, maximize=False)
@@ -87,10 +79,18 @@ class S2Inference:
             return
         self._m.mul_(c.adam_beta1).add_(g, alpha=1 - c.adam_beta1)
         self._v.mul_(c.adam_beta2).addcmul_(g, g, value=1 - c.adam_beta2)
-        bias1 = 1 - c.adam_beta1**self._k
-        bias2 = 1 - c.adam_beta2**self._k
+        if self._row_k is not None:  # episodes restarted at different times: each row's own step count
+            self._row_k += 1
+            k = self._row_k
+        else:
+            k = self._k
+        bias1 = 1 - c.adam_beta1**k
+        bias2 = 1 - c.adam_beta2**k
         denom = (self._v.sqrt() / (bias2**0.5)).add_(c.adam_eps)
-        self.s2 = s2.addcdiv_(self._m, denom, value=-c.eta / bias1)
+        if self._row_k is not None:
+            self.s2 = s2.addcdiv_(self._m, denom * (bias1 / c.eta), value=-1.0)
+        else:
+            self.s2 = s2.addcdiv_(self._m, denom, value=-c.eta / bias1)
 
     def _errors(self, top: torch.Tensor, u: torch.Tensor, target: torch.Tensor, seen: bool) -> torch.Tensor:
         """Prediction error per episode (B,) under the current s2: eq. 1's first term. u, target are the newest

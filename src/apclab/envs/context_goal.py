@@ -26,6 +26,11 @@ CUE_ROOMS = "cue.rooms"
 CUE_GOALS = {"west": (0, 0), "east": (0, 4)}
 
 
+def cue_rooms() -> list[Room]:
+    """The built-in rooms of the task, `west` and `east` (`cue.rooms`)."""
+    return select_rooms(load_rooms(builtin=CUE_ROOMS), list(CUE_GOALS), f"<builtin>/{CUE_ROOMS}")
+
+
 class ContextGoalEnv(GridEnv):
     """
     ## Description
@@ -42,7 +47,7 @@ class ContextGoalEnv(GridEnv):
 
     def __init__(self, rooms: list[Room] | None = None, goals: dict[str, tuple[int, int]] | None = None,
                  obs: str = "position", patch: int = 3, max_steps: int = 30, render_mode: str | None = None):
-        rooms = rooms or select_rooms(load_rooms(builtin=CUE_ROOMS), list(CUE_GOALS), f"<builtin>/{CUE_ROOMS}")
+        rooms = rooms or cue_rooms()
         goals = goals or CUE_GOALS
         missing = [r.name for r in rooms if r.name not in goals]
         if missing:
@@ -83,7 +88,6 @@ class ContextGoalEnv(GridEnv):
             dist = self._distances_to(slot, (int(goal[0]), int(goal[1])))
             values.append(np.mean([_return(dist[(self.layout.room_shape[0] - 1, int(c))]) for c in starts]))
         return float(np.mean(values))
-
 
     def _distances_to(self, slot: int, goal: tuple[int, int]) -> dict[tuple[int, int], int]:
         """Steps from every cell of room `slot` to `goal`, breadth-first over the moves (grid moves reverse)."""

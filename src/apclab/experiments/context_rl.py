@@ -28,8 +28,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from apclab.envs.context_goal import CUE_GOALS, CUE_ROOMS, GOAL_REWARD, STEP_REWARD, TRAP_REWARD, ContextGoalEnv
-from apclab.envs.layouts import load_rooms, select_rooms
+from apclab.envs.context_goal import GOAL_REWARD, STEP_REWARD, TRAP_REWARD, ContextGoalEnv, cue_rooms
 from apclab.experiments.common import Context, train_rooms, write_results
 from apclab.experiments.seeds import interval
 from apclab.wrappers import S2Observation, S2VecObservation
@@ -73,9 +72,9 @@ def params_for(preset: str) -> Params:
 
 def run(ctx: Context) -> dict:
     p = ctx.params
-    rooms = select_rooms(load_rooms(builtin=CUE_ROOMS), list(CUE_GOALS), f"<builtin>/{CUE_ROOMS}")
+    rooms = cue_rooms()
     cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes))  # one pass over the walks
-    model, _, _ = train_rooms(ctx, "cue", rooms, p.tau, p.train_episodes, cfg)
+    train_rooms(ctx, "cue", rooms, p.tau, p.train_episodes, cfg)  # the PPO jobs load it from runs/cue
     online = replace(ctx.cfg.inference, steps_per_transition=1, window="current")  # eq. 1-2 as the paper runs it
     optimal = ContextGoalEnv(rooms, max_steps=p.max_steps).optimal_return()
     jobs = [(agent, seed) for seed in range(p.ppo_seeds) for agent in AGENTS]
@@ -128,15 +127,16 @@ def _one_thread() -> None:
 
 def _job(agent: str, seed: int, p: Params, run_dir, online) -> dict:
     """One agent and seed: PPO trained and scored (the APC model loaded from `run_dir` for `ppo_s2`)."""
-    rooms = select_rooms(load_rooms(builtin=CUE_ROOMS), list(CUE_GOALS), f"<builtin>/{CUE_ROOMS}")
-
     def make() -> gym.Env:
-        return ContextGoalEnv(rooms, max_steps=p.max_steps)
+        return ContextGoalEnv(max_steps=p.max_steps)
+
+    def stacked() -> gym.Env:
+        return _stacked(make(), p.stack)
 
     if agent == "ppo_raw":
         return _train_and_score(make, p, seed, None, make)
     if agent == "ppo_stack":
-        return _train_and_score(lambda: _stacked(make(), p.stack), p, seed, None, lambda: _stacked(make(), p.stack))
+        return _train_and_score(stacked, p, seed, None, stacked)
     from apclab.training import load_run
 
     model, _, _ = load_run(run_dir)

@@ -88,6 +88,10 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
                     outcomes)
 
 
+def _stop(signum, frame) -> None:
+    raise Stopped(signum)  # SIGTERM as an interrupt that remembers its signal (the CLI exits 128 + signum)
+
+
 @contextlib.contextmanager
 def _sigterm_interrupts():
     """SIGTERM (a scheduler) raises KeyboardInterrupt in the main thread, as SIGINT does: the experiment running
@@ -96,10 +100,7 @@ def _sigterm_interrupts():
         yield
         return
 
-    def handle(signum, frame):
-        raise Stopped(signum)
-
-    old = signal.signal(signal.SIGTERM, handle)
+    old = signal.signal(signal.SIGTERM, _stop)
     try:
         yield
     finally:
@@ -152,11 +153,9 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
         status, error, tb = "ok", "", ""
     except Interrupted as e:  # training stopped by a signal, its checkpoint written: the stamp stays `running`
         raise Stopped(e.signum) from None
-    except OSError as e:
-        if e.errno == errno.ENOSPC:  # not the experiment's failure: the stamp stays `running`, a rerun continues it
-            raise
-        status, error, tb = "failed", one_line(e), traceback.format_exc()
     except Exception as e:  # noqa: BLE001 - recorded and shown as failed; the other experiments still run
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:  # not the experiment's failure: the stamp stays
+            raise  # `running`, and a rerun with space continues it
         status, error, tb = "failed", one_line(e), traceback.format_exc()
     seconds = time.perf_counter() - t0
     stamp = {"status": status, "key": key, "seconds": seconds, "finished": now(), "machine": host,
@@ -175,11 +174,7 @@ def _worker_init() -> None:
 
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
-
-    def handle(signum, frame):
-        raise Stopped(signum)
-
-    signal.signal(signal.SIGTERM, handle)
+    signal.signal(signal.SIGTERM, _stop)
 
 
 def _no_progress(name: str) -> None:
