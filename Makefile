@@ -18,7 +18,8 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -n 2  # pytest-xdist: the suite on two processes (CI machines have 2 cores)
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup  # pytest-xdist: two processes (CI machines have 2 cores); a
+	# module fixture shared by an xdist_group's tests is built once
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The wheel outside the repository: build it, install it into a fresh venv, and from an empty directory run
-# `apclab --version`, `apclab demo --preset debug`, `apclab reproduce --preset debug --only clusters` and the
-# README's library example (debug preset). .ci/run calls it after `make test`; it needs `make test`'s .venv.
+# `apclab --version`, `apclab demo --preset debug` and `apclab reproduce --preset debug --only clusters` (the
+# README's library example runs in tests/test_readme.py). .ci/run calls it after `make test`; it needs its .venv.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 work=$(mktemp -d)
@@ -20,10 +20,4 @@ test "$("$A" --version)" = "apclab $("$root/.venv/bin/python" -c 'import apclab;
 test -s demo/metrics.json && test -s demo/s2_pca.png
 "$A" reproduce --preset debug --only clusters --out repro >/dev/null 2>&1
 grep -q '"status": "ok"' repro/clusters/stamp.json
-"$work/venv/bin/python" - "$root/README.md" <<'PY'
-import re, sys
-text = open(sys.argv[1]).read()
-code = re.search(r"```python\n(.*?)```", text[text.index("## The library"):], re.S).group(1)
-exec(compile(code.replace('preset("small")', 'preset("debug")'), "README.md", "exec"), {"__name__": "__main__"})
-PY
-echo "wheel: installed in a fresh venv, demo, reproduce --only clusters and the README example ran from an empty directory"
+echo "wheel: installed in a fresh venv; --version, demo and reproduce --only clusters ran from an empty directory"

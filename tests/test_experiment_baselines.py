@@ -29,6 +29,8 @@ from apclab.models.baselines import (
     n_params,
 )
 
+pytestmark = pytest.mark.xdist_group("baselines")  # one worker runs the debug experiment the tests share
+
 
 @pytest.fixture(scope="module")
 def debug_run(tmp_path_factory):

@@ -81,6 +81,7 @@ def uninterrupted(dataset, tmp_path_factory) -> Path:
     return full
 
 
+@pytest.mark.xdist_group("uninterrupted")  # one worker trains the shared run (make test: --dist loadgroup)
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_leaves_a_checkpoint_at_the_update_reached_and_resume_matches(dataset, tmp_path, signum,
                                                                               uninterrupted):

@@ -146,7 +146,8 @@ def test_actor_critic_learns_a_fixed_goal_in_one_room():
 
 @pytest.fixture(scope="module")
 def hierarchy_runs(tmp_path_factory):
-    """Run the three experiments on debug, sharing the trained lower-level model (runs/rooms)."""
+    """Run the three experiments on debug, sharing the trained lower-level model (runs/rooms). Its tests are one
+    xdist_group, so under `-n 2 --dist loadgroup` one worker builds it, once."""
     root = tmp_path_factory.mktemp("hierarchy")
     out = {}
     for name in ("planning", "changing-goals", "new-world"):
@@ -159,6 +160,7 @@ def hierarchy_runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.xdist_group("hierarchy")
 def test_planning_debug(hierarchy_runs):
     m = hierarchy_runs["planning"]
     assert m["goal_cells"] == "any"
@@ -175,6 +177,7 @@ def test_planning_debug(hierarchy_runs):
         assert row["apc_path_steps"] >= row["optimal_path_steps"]
 
 
+@pytest.mark.xdist_group("hierarchy")
 def test_changing_goals_debug(hierarchy_runs):
     m = hierarchy_runs["changing-goals"]
     assert m["goal_cells"] == "any"
@@ -190,6 +193,7 @@ def test_changing_goals_debug(hierarchy_runs):
     assert len(m["returns"]["apc"]) == len(m["returns"]["a2c_options"]) == len(m["optimal_returns"]) == 12
 
 
+@pytest.mark.xdist_group("hierarchy")
 def test_new_world_debug(hierarchy_runs):
     m = hierarchy_runs["new-world"]
     assert m["final_success_rate"] == 1.0

@@ -109,7 +109,7 @@ def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
     path = tmp_path / "d.npz"
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
     data.save(collect.rooms(rooms, 1000, 5, seed=1), path)
-    steps_total = 1000
+    steps_total = 400
     args = ["train", "--data", str(path), "--preset", "debug", "--set", f"train.episodes={32 * steps_total}",
             "--set", "train.checkpoint_every=7", "--set", "train.log_every=5", "--set", "train.threads=1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

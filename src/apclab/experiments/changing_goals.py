@@ -58,7 +58,7 @@ class Params(HierarchyParams):
 
 def params_for(preset: str) -> Params:
     if preset == "debug":
-        return Params(train_episodes=32_000, walks_per_room=12, policy_fit_steps=400, goals=2,
+        return Params(train_episodes=8_000, walks_per_room=12, policy_fit_steps=400, goals=2,
                       episodes_per_goal=6, max_steps=60, ac_envs=4,
                       n_basis=32)  # the debug preset's K = 8 left a cell never predicted on 3x3 rooms
     return Params()

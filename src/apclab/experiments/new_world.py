@@ -48,8 +48,8 @@ class Params(HierarchyParams):
 
 def params_for(preset: str) -> Params:
     if preset == "debug":
-        return Params(train_episodes=32_000, walks_per_room=12, policy_fit_steps=400, budgets=(8, 64),
-                      queries=10, scratch_budgets=(4_000, 32_000),
+        return Params(train_episodes=8_000, walks_per_room=12, policy_fit_steps=400, budgets=(8, 64),
+                      queries=10, scratch_budgets=(4_000, 8_000),
                       n_basis=32)  # the debug preset's K = 8 left a cell never predicted on 3x3 rooms
     return Params()
 

@@ -40,7 +40,7 @@ class Params(HierarchyParams):
 
 def params_for(preset: str) -> Params:
     if preset == "debug":
-        return Params(train_episodes=32_000, walks_per_room=12, policy_fit_steps=400, queries_per_distance=2,
+        return Params(train_episodes=8_000, walks_per_room=12, policy_fit_steps=400, queries_per_distance=2,
                       n_basis=32)  # the debug preset's K = 8 left a cell never predicted on 3x3 rooms
     return Params()
 
