@@ -35,7 +35,21 @@ def test_inference_trajectories(tmp_path):
     assert np.all(np.diff(ceiling) >= -1e-12) and ceiling[-1] >= 0.9  # the built-in rooms' ceiling at tau = 15
     acc = np.array(m["room_accuracy_by_t"])
     assert acc[-1] > 0.2 + 0.1  # five rooms: chance is 0.2 (the debug model: 0.42 at t = 15)
-    assert np.all(acc <= ceiling + 0.1)  # 200 walks: within sampling noise of the ceiling, never far above
+    band = np.array(m["room_accuracy_by_t_binomial_ci95"])  # (15, 2): each t's interval holds its accuracy
+    assert band.shape == (15, 2) and np.all(band[:, 0] <= acc) and np.all(acc <= band[:, 1])
+    assert m["within_ceiling"] is True and np.all(band[:, 0] <= ceiling + 1e-12)
+    assert len(m["val_room_accuracy_by_t"]) == 15 and 0.9 <= m["val_bayes_room_accuracy"] <= 1.0
+    assert m["val_room_accuracy"] != m["room_accuracy"] or m["val_room_accuracy_by_t"] != m["room_accuracy_by_t"]
+
+
+def test_within_ceiling_is_false_for_a_curve_above_the_ceiling_beyond_its_noise():
+    from apclab.analysis import wilson_ci95
+    from apclab.experiments.inference_trajectories import within_ceiling
+
+    ceiling = [0.5, 0.8, 0.9]
+    assert within_ceiling([wilson_ci95(a, 200) for a in (0.5, 0.82, 0.9)], ceiling)  # 0.82 of 200: noise
+    assert not within_ceiling([wilson_ci95(a, 2000) for a in (0.5, 0.86, 0.9)], ceiling)  # beyond it
+    assert wilson_ci95(0.5, 100) == pytest.approx([0.40383, 0.59617], abs=1e-5)  # a worked Wilson interval
 
 
 def test_rises_is_false_for_a_model_whose_s2_does_not_move(tmp_path, monkeypatch):
@@ -100,6 +114,8 @@ def test_reconstruct_recovers_a_room_from_its_true_transition_table():
 def test_sweep_dim(tmp_path):
     m = _run("sweep-dim", tmp_path)
     assert [r["d"] for r in m["by_d"]] == [2, 8]
+    best = max(m["by_d"], key=lambda r: r["val_ari"] - r["val_prediction_mse"])  # chosen on validation walks
+    assert m["best_d_by_ari_minus_mse"] == best["d"] and m["best_d_test_ari"] == best["ari"]
     for r in m["by_d"]:
         assert r["state_action_dependence"] > 0.01  # the tabular form cannot ignore s_t
         assert r["next_state_accuracy"] > 0.2  # 25 cells: chance 0.04 (the debug models: 0.30, 0.33)
@@ -110,6 +126,8 @@ def test_sweep_length(tmp_path):
     rows = m["by_tau"]
     assert [r["tau"] for r in rows] == [2, 5]
     assert rows[1]["bayes_room_accuracy"] > rows[0]["bayes_room_accuracy"]  # more evidence, higher ceiling
+    assert rows[0]["test_walks_in_training_share"] > 0.9  # tau = 2 walks in 5x5 rooms: nearly all seen in training
+    assert all(0 <= r["val_room_accuracy"] <= 1 for r in rows)
 
 
 def test_variants(tmp_path):

@@ -22,12 +22,17 @@ def test_interval_is_students_t_on_a_hand_worked_case():
 
 
 def test_aggregate_averages_headline_metrics_and_keeps_the_rest():
-    m = aggregate([{"acc": 0.5, "rises": True, "n_episodes": 200, "train_x_seconds": 3.0, "by_t": [1]},
-                   {"acc": 0.7, "rises": False, "n_episodes": 200, "train_x_seconds": 4.0, "by_t": [2]}])
+    m = aggregate([{"acc": 0.5, "rises": True, "n_episodes": 200, "train_x_seconds": 3.0, "by_t": [0.2, 0.5],
+                    "alphas": [0.0, 1.0], "names": ["a"]},
+                   {"acc": 0.7, "rises": False, "n_episodes": 200, "train_x_seconds": 4.0, "by_t": [0.4, 0.5],
+                    "alphas": [0.0, 1.0], "names": ["b"]}])
     assert m["acc"] == pytest.approx(0.6) and m["acc_seeds"] == [0.5, 0.7] and len(m["acc_ci95"]) == 2
     assert m["rises"] is False and m["rises_seeds"] == [True, False]  # a flag holds only if it held for every seed
     assert m["n_episodes"] == 200 and "n_episodes_seeds" not in m and m["train_x_seconds"] == 3.0
-    assert m["by_t"] == [1] and m["seeds"] == 2
+    # a curve is aggregated point by point; a list the seeds share (a grid) and other lists are kept as they are
+    assert m["by_t"] == pytest.approx([0.3, 0.5]) and m["by_t_seeds"] == [[0.2, 0.5], [0.4, 0.5]]
+    assert m["by_t_ci95"][0] == pytest.approx(interval([0.2, 0.4])) and m["by_t_ci95"][1] == pytest.approx([0.5, 0.5])
+    assert m["alphas"] == [0.0, 1.0] and "alphas_seeds" not in m and m["names"] == ["a"] and m["seeds"] == 2
 
 
 def test_an_experiment_over_three_seeds(tmp_path):
@@ -47,7 +52,8 @@ def test_an_experiment_over_three_seeds(tmp_path):
     assert row["next_state_accuracy"] == pytest.approx(sum(accs) / 3)
     low, high = row["next_state_accuracy_ci95"]
     assert low < row["next_state_accuracy"] < high
-    assert list(tmp_path.glob("*.png"))  # seed 0's figure stands for the run
+    assert (tmp_path / "sweep_length.png").stat().st_size != (tmp_path / "seed-0" / "sweep_length.png").stat().st_size
+    # ... drawn again over the seeds (plot_seeds: error bars), in place of seed 0's
     assert m == {k: v for k, v in on_disk.items() if k in m}
 
 

@@ -29,6 +29,14 @@ def state_matches(pred: torch.Tensor, true: torch.Tensor, spec: list[dict]) -> t
     return ok
 
 
+def wilson_ci95(share: float, n: int) -> list[float]:
+    """The 95% Wilson score interval of a share observed on `n` independent trials (a binomial proportion)."""
+    z = 1.959963984540054
+    centre = (share + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(share * (1 - share) / n + z * z / (4 * n * n))
+    return [float(centre - half), float(centre + half)]
+
+
 def knn_accuracy(ref_s2: np.ndarray, ref_labels: np.ndarray, s2: np.ndarray, labels: np.ndarray, k: int) -> float:
     """Room accuracy: a k-NN classifier fit on reference s2 (the training episodes), scored on `s2`."""
     knn = KNeighborsClassifier(n_neighbors=min(k, len(ref_s2)))

@@ -64,4 +64,5 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     out.mkdir(parents=True, exist_ok=True)
     if seeds == 1:
         return module.run(Context(cfg, preset, out, params, progress, log))
-    return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log)), out, cfg, seeds)
+    return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log)), out, cfg, seeds,
+                     plot=getattr(module, "plot_seeds", None))

@@ -45,7 +45,7 @@ from apclab.data import Dataset
 from apclab.envs.gridworld import MOVES, N_ACTIONS
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import infer_dataset, prediction_scores
-from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.experiments.common import TEST_SEED, Context, train_rooms, write_results
 from apclab.inference import infer
 from apclab.models.apc import APC
 from apclab.models.baselines import ContextEncoderModel, GRUWorldModel, gru_hidden_for_budget, n_params
@@ -221,8 +221,8 @@ def run(ctx: Context) -> dict:
         model.eval()
 
     t0 = time.perf_counter()
-    sets = {"seen": collect.rooms(rooms, p.eval_episodes, p.tau, seed=2),
-            "unseen": collect.rooms(office, p.eval_episodes, p.tau, seed=3)}
+    sets = {"seen": collect.rooms(rooms, p.eval_episodes, p.tau, seed=TEST_SEED),  # walks no choice was made on
+            "unseen": collect.rooms(office, p.eval_episodes, p.tau, seed=TEST_SEED)}
     gru_predict, enc_predict = _no_grad(gru.predict_after), _no_grad(encoder.predict_after)
     predictors = {"apc": apc_predictor(apc, cfg), "gru": gru_predict, "encoder": enc_predict}
     online = {"apc": apc_online(apc, cfg), "gru": _no_grad(gru.predict_online),

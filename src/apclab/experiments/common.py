@@ -46,6 +46,12 @@ class Context:
 VALIDATION_SEED = 2
 TEST_SEED = 5
 
+def held_out(rooms: list[Room], episodes: int, tau: int, obs: str = "position") -> tuple[Dataset, Dataset]:
+    """(validation, test): `episodes` walks in `rooms` drawn with VALIDATION_SEED and with TEST_SEED."""
+    return (collect.rooms(rooms, episodes, tau, seed=VALIDATION_SEED, obs=obs),
+            collect.rooms(rooms, episodes, tau, seed=TEST_SEED, obs=obs))
+
+
 COUNTS = re.compile(r"\d+(,\d+)*")  # a string parameter listing counts: "2,5,15,25,50"
 
 

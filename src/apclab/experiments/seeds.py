@@ -4,9 +4,11 @@ of the mean, Student's t over the seeds; null for one seed).
 
 Seed K trains with `train.seed` = the config's + K (weight initialisation and minibatch order); the walks an
 experiment collects are the same for every K, so the interval is over the learner's seeds, not over data sets.
-The figures of `seed-0/` are copied into `DIR/` to stand for the run. A headline metric is a top-level number
-or flag of the experiment's metrics, less timings (`*_seconds`) and counts (`n_*`); a flag's mean is whether it
-held for every seed.
+The figures of `seed-0/` are copied into `DIR/` to stand for the run, and an experiment whose module has
+`plot_seeds(out, metrics) -> [figure]` draws its curves again over the seeds (mean and interval as a band or error
+bars), in place of seed 0's. A headline metric is a top-level number or flag of the experiment's metrics, less
+timings (`*_seconds`) and counts (`n_*`); a flag's mean is whether it held for every seed. A list of numbers that
+differs between seeds (a curve such as `room_accuracy_by_t`) is aggregated point by point the same way.
 """
 
 from __future__ import annotations
@@ -48,6 +50,13 @@ def aggregate(per_seed: list[dict]) -> dict:
     first = per_seed[0]
     out: dict[str, Any] = {}
     for key, value in first.items():
+        if _curve(value) and all(_curve(m.get(key)) and len(m[key]) == len(value) for m in per_seed) and \
+                any(m[key] != value for m in per_seed):
+            points = [[float(m[key][i]) for m in per_seed] for i in range(len(value))]
+            out[key] = [sum(v) / len(v) for v in points]
+            out[f"{key}_seeds"] = [[float(x) for x in m[key]] for m in per_seed]
+            out[f"{key}_ci95"] = [interval(v) for v in points]
+            continue
         if _rows(value) and all(_rows(m.get(key)) and len(m[key]) == len(value) for m in per_seed):
             out[key] = [_row(list(rows)) for rows in zip(*(m[key] for m in per_seed), strict=True)]
             continue
@@ -69,6 +78,10 @@ def aggregate(per_seed: list[dict]) -> dict:
     return out
 
 
+def _curve(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+
+
 def _rows(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(r, dict) for r in v)
 
@@ -80,8 +93,10 @@ def _row(rows: list[dict]) -> dict:
     return row
 
 
-def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, seeds: int) -> dict:
-    """`run_one(dir, cfg)` for each seed into `out/seed-K`, then `out/metrics.json` with the aggregate."""
+def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, seeds: int,
+              plot: Callable[[Path, dict], list[str]] | None = None) -> dict:
+    """`run_one(dir, cfg)` for each seed into `out/seed-K`, then `out/metrics.json` with the aggregate and,
+    given `plot`, the figures it draws from the aggregate into `out`."""
     per_seed = []
     for k in range(seeds):
         d = out / f"seed-{k}"
@@ -90,6 +105,8 @@ def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, s
     metrics = aggregate(per_seed)
     for fig in sorted((out / "seed-0").glob("*.png")):  # the figures of seed 0 stand for the run
         shutil.copy(fig, out / fig.name)
+    if plot is not None:
+        plot(out, metrics)
     full = json.loads((out / "seed-0" / "metrics.json").read_text())
     hidden = {k: v for k, v in full.items() if k not in per_seed[0]}  # config, params, preset
     atomic_write_text(out / "metrics.json", json.dumps({**metrics, **hidden, "seed_dirs":

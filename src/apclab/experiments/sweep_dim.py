@@ -3,6 +3,8 @@
 Latent collapse (the paper, after Dawid and LeCun): a transition function that ignores s_t and a_t and pushes
 everything into s2. `state_action_dependence` measures how much predictions change when (s_t, a_t) is
 replaced by another transition's, under the same s2: relative squared change, 0 for a fully collapsed model.
+Scored on test walks (`TEST_SEED`); `best_d_by_ari_minus_mse` is chosen on the validation walks
+(`VALIDATION_SEED`: `val_ari`, `val_prediction_mse` in each row), and its test scores reported beside it.
 """
 
 from __future__ import annotations
@@ -13,11 +15,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from apclab import collect
 from apclab.data import Dataset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
-from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.experiments.common import Context, held_out, train_rooms, write_results
 from apclab.models.apc import APC
 from apclab.training import to_tensors
 
@@ -54,21 +55,24 @@ def state_action_dependence(model: APC, ds: Dataset, s2: np.ndarray, seed: int =
 def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    ev = collect.rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    val, ev = held_out(rooms, p.eval_episodes, p.tau)
     rows = []
     for d in [int(x) for x in p.dims.split(",")]:
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, d=d),
                       train=replace(ctx.cfg.train, episodes=p.train_episodes))
         model, train_ds, seconds = train_rooms(ctx, f"d{d}", rooms, p.tau, p.data_episodes, cfg=cfg)
         m = evaluate(model, cfg, train_ds, ev)
+        on_val = evaluate(model, cfg, train_ds, val, overlap=False)
         s2 = infer_dataset(model, ev, cfg)
         rows.append({"d": d, **{k: m[k] for k in ("prediction_mse", "next_state_accuracy", "room_accuracy",
                                                  "ari", "silhouette", "bayes_room_accuracy")},
                      "state_action_dependence": state_action_dependence(model, ev, s2),
+                     "val_ari": on_val["ari"], "val_prediction_mse": on_val["prediction_mse"],
                      "train_seconds": seconds})
     figure = _plot(ctx, rows)
-    best = max(rows, key=lambda r: r["ari"] - r["prediction_mse"])
-    metrics = {"by_d": rows, "best_d_by_ari_minus_mse": best["d"]}
+    best = max(rows, key=lambda r: r["val_ari"] - r["val_prediction_mse"])  # chosen on validation walks
+    metrics = {"by_d": rows, "best_d_by_ari_minus_mse": best["d"], "best_d_test_ari": best["ari"],
+               "best_d_test_prediction_mse": best["prediction_mse"]}
     return write_results(ctx, NAME, CLAIM, metrics, [figure])
 
 

@@ -1,5 +1,6 @@
 """`variants` (paper Sec. VI-A): the basis-mixture transition (eq. 8-10) against the embedding RNN
-(eq. 11-13) on the same data: accuracy, its ceiling, training time."""
+(eq. 11-13) on the same data: accuracy, its ceiling, training time. Scored on test walks (`TEST_SEED`); room and
+next-state accuracy on the validation walks (`VALIDATION_SEED`) beside them as `val_<variant>_*`."""
 
 from __future__ import annotations
 
@@ -8,10 +9,9 @@ from dataclasses import dataclass, replace
 import matplotlib.pyplot as plt
 import numpy as np
 
-from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate
-from apclab.experiments.common import Context, train_rooms, write_results
+from apclab.experiments.common import Context, held_out, train_rooms, write_results
 
 NAME = "variants"
 CLAIM = ("Paper Sec. VI-A: the embedding approach (an RNN fed H(s2)) with decoders gave results comparable to "
@@ -33,13 +33,15 @@ def params_for(preset: str) -> Params:
 def run(ctx: Context) -> dict:
     p = ctx.params
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
-    ev = collect.rooms(rooms, p.eval_episodes, p.tau, seed=2)
+    val, ev = held_out(rooms, p.eval_episodes, p.tau)
     metrics: dict = {}
     for variant in ("basis", "rnn"):
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, variant=variant))
         model, train_ds, seconds = train_rooms(ctx, variant, rooms, p.tau, p.data_episodes, cfg=cfg)
         m = evaluate(model, cfg, train_ds, ev)
+        on_val = evaluate(model, cfg, train_ds, val, overlap=False)
         metrics.update({f"{variant}_{k}": m[k] for k in KEYS})
+        metrics.update({f"val_{variant}_{k}": on_val[k] for k in ("room_accuracy", "next_state_accuracy")})
         metrics[f"{variant}_params"] = sum(x.numel() for x in model.parameters())
         metrics[f"{variant}_train_seconds"] = seconds
     return write_results(ctx, NAME, CLAIM, metrics, [_plot(ctx, metrics)])
