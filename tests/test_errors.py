@@ -498,6 +498,11 @@ ROWS: list[Row] = [
         "p.npz: episodes of 34 values per observation and 4 actions; the run run was trained on 25 and 4",
         setup=trained_run(lambda d: data.save(collect.rooms(
             [load_rooms()["kitchen"]], 5, 3, obs="position+patch"), d / "p.npz"))),
+    Row("evaluate", "--val-data does not exist", "evaluate --run run --data other.npz --val-data nope.npz",
+        "nope.npz: no such file", setup=trained_run(other_dataset)),
+    Row("evaluate", "--val-data the same walks as --data", "evaluate --run run --data other.npz --val-data o.npz",
+        "--val-data o.npz: the same walks as --data other.npz; collect the validation walks with another --seed",
+        setup=trained_run(other_dataset, lambda d: shutil.copy(d / "other.npz", d / "o.npz"))),
     Row("evaluate", "the run's training dataset is gone", "evaluate --run run --data other.npz",
         "run: its training dataset {cwd}/d.npz is gone; room_accuracy needs it",
         setup=trained_run(other_dataset, remove("d.npz"))),

@@ -26,13 +26,13 @@ from apclab.training import load_run, to_tensors, train
 
 
 @pytest.fixture(scope="module")
-def five_rooms():
+def five_room_walks():
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
     return collect.rooms(rooms, 2000, 5, seed=1), collect.rooms(rooms, 400, 5, seed=2)
 
 
-def test_debug_training_lowers_the_loss_threefold(five_rooms, tmp_path):
-    ds, _ = five_rooms
+def test_debug_training_lowers_the_loss_threefold(five_room_walks, tmp_path):
+    ds, _ = five_room_walks
     result = train(ds, preset("debug"), tmp_path / "run")
     assert result.first_loss / result.final_loss > 2.5, (result.first_loss, result.final_loss)
 
@@ -47,8 +47,8 @@ def test_learns_two_small_rooms_to_threshold(tmp_path):
     assert m["next_state_accuracy"] >= 0.85
 
 
-def test_same_seed_same_metrics(five_rooms, tmp_path):
-    ds, ev = five_rooms
+def test_same_seed_same_metrics(five_room_walks, tmp_path):
+    ds, ev = five_room_walks
     cfg = parse_set(["train.episodes=640"], preset("debug"))
     a = evaluate(train(ds, cfg, tmp_path / "a").model, cfg, ds, ev)
     b = evaluate(train(ds, cfg, tmp_path / "b").model, cfg, ds, ev)
@@ -57,8 +57,8 @@ def test_same_seed_same_metrics(five_rooms, tmp_path):
     assert c != a
 
 
-def test_save_load_gives_identical_predictions(five_rooms, tmp_path):
-    ds, ev = five_rooms
+def test_save_load_gives_identical_predictions(five_room_walks, tmp_path):
+    ds, ev = five_room_walks
     cfg = parse_set(["train.episodes=640"], preset("debug"))
     model = train(ds, cfg, tmp_path / "run").model
     loaded, loaded_cfg, state = load_run(tmp_path / "run")
@@ -69,8 +69,8 @@ def test_save_load_gives_identical_predictions(five_rooms, tmp_path):
         assert torch.equal(model.predict(s2, obs[:, :-1], act)[0], loaded.predict(s2, obs[:, :-1], act)[0])
 
 
-def test_stopped_and_resumed_run_equals_uninterrupted(five_rooms, tmp_path):
-    ds, _ = five_rooms
+def test_stopped_and_resumed_run_equals_uninterrupted(five_room_walks, tmp_path):
+    ds, _ = five_room_walks
     cfg = parse_set(["train.episodes=1600", "train.checkpoint_every=7"], preset("debug"))
     full = train(ds, cfg, tmp_path / "full").model.state_dict()
     for _ in range(4):  # stop after 13 updates each time (not a checkpoint multiple), then resume
@@ -82,8 +82,8 @@ def test_stopped_and_resumed_run_equals_uninterrupted(five_rooms, tmp_path):
         assert torch.equal(full[k], parts[k]), k
 
 
-def test_existing_run_needs_resume_and_the_same_config(five_rooms, tmp_path):
-    ds, _ = five_rooms
+def test_existing_run_needs_resume_and_the_same_config(five_room_walks, tmp_path):
+    ds, _ = five_room_walks
     cfg = parse_set(["train.episodes=320"], preset("debug"))
     train(ds, cfg, tmp_path / "run")
     with pytest.raises(ApclabError, match="--resume"):
@@ -145,11 +145,29 @@ def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
                         (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]).all()
 
 
-def test_tensorboard_event_files_beside_the_jsonl_log(five_rooms, tmp_path):
-    ds, _ = five_rooms
+def test_tensorboard_event_files_beside_the_jsonl_log(five_room_walks, tmp_path):
+    ds, _ = five_room_walks
     cfg = parse_set(["train.episodes=320", "train.tensorboard=true"], preset("debug"))
     train(ds, cfg, tmp_path / "run")
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == [10]
     assert set(json.loads(lines[0])) == {"step", "episodes", "train/loss", "train/episodes_per_s"}
+
+
+def test_evaluate_with_validation_walks_reports_them_beside_the_test_walks(tiny_run, tmp_path, capsys):
+    from apclab.cli import main
+
+    rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "t")
+    data.save(collect.rooms(rooms, 20, 4, seed=5), tmp_path / "test.npz")
+    data.save(collect.rooms(rooms, 20, 4, seed=2), tmp_path / "val.npz")
+    args = ["evaluate", "--run", str(tiny_run.run), "--data", str(tmp_path / "test.npz"), "--json"]
+    assert main(args) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert main([*args, "--val-data", str(tmp_path / "val.npz")]) == 0
+    both = json.loads(capsys.readouterr().out)
+    assert {k: v for k, v in both.items() if not k.startswith("val_")} == alone  # the test metrics are unchanged
+    assert main(["evaluate", "--run", str(tiny_run.run), "--data", str(tmp_path / "val.npz"), "--json"]) == 0
+    val = json.loads(capsys.readouterr().out)
+    shown = {k: val[k] for k in ("room_accuracy", "next_state_accuracy", "bayes_room_accuracy", "n_episodes")}
+    assert {k: both[f"val_{k}"] for k in shown} == shown  # and the validation ones are the val set's own

@@ -265,27 +265,47 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if is_vision_run(args.run):  # the image model (vision/cli.py)
         from apclab.vision.cli import evaluate_frames
 
+        if args.val_data is not None:
+            raise ApclabError(f"--val-data {args.val_data}: for runs of the gridworld model; a run of the image "
+                              f"model is evaluated on one frames dataset at a time")
+
         _print_metrics(evaluate_frames(args), args.json, 36)
         return 0
     from apclab import data
-    from apclab.evaluation import evaluate
+    from apclab.evaluation import evaluate, reference_s2
     from apclab.fileio import sha256_file
     from apclab.runloop import training_dataset
     from apclab.training import load_run
 
     model, cfg, state = load_run(args.run)
-    ds = data.load(args.data)
-    if ds.obs_dim != model.obs_dim or ds.n_actions > model.n_actions:
-        raise ApclabError(f"{args.data}: episodes of {ds.obs_dim} values per observation and {ds.n_actions} "
-                          f"actions; the run {args.run} was trained on {model.obs_dim} and {model.n_actions}")
+
+    def walks(path: str):
+        ds = data.load(path)
+        if ds.obs_dim != model.obs_dim or ds.n_actions > model.n_actions:
+            raise ApclabError(f"{path}: episodes of {ds.obs_dim} values per observation and {ds.n_actions} "
+                              f"actions; the run {args.run} was trained on {model.obs_dim} and {model.n_actions}")
+        return ds
+
+    ds = walks(args.data)
+    val = None
+    if args.val_data is not None:
+        val = walks(args.val_data)
+        if sha256_file(Path(args.val_data)) == sha256_file(Path(args.data)):
+            raise ApclabError(f"--val-data {args.val_data}: the same walks as --data {args.data}; collect the "
+                              f"validation walks with another --seed")
     train_path = training_dataset(args.run, state, Path.is_file, sha256_file)
+    train_ds = data.load(train_path)
     bar = _bar("episodes", leave=False) if sys.stderr.isatty() else None  # on a terminal; logs stay clean
     try:
-        metrics = evaluate(model, cfg, data.load(train_path), ds, progress=bar)
+        ref_s2 = reference_s2(model, cfg, train_ds) if val is not None else None  # one inference for both sets
+        metrics = evaluate(model, cfg, train_ds, ds, progress=bar, ref_s2=ref_s2)
+        if val is not None:
+            on_val = evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2)
+            metrics |= {f"val_{k}": v for k, v in on_val.items()}
     finally:
         if bar is not None:
             bar.close()
-    _print_metrics(metrics, args.json, 28)
+    _print_metrics(metrics, args.json, 32)
     return 0
 
 
@@ -493,9 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "--list); the report still shows the others' current results")
     r.add_argument("--jobs", type=int, default=1, help="experiments run at once, each in its own process with one "
                    "torch thread (default 1; 2 on a 2-core machine halves the wall time)")
-    r.add_argument("--seeds", type=int, default=1, help="training seeds per experiment: each headline metric M "
-                   "becomes the mean, with M_seeds and the 95%% interval M_ci95 (default 1; N seeds take N times "
-                   "as long)")
+    r.add_argument("--seeds", type=int, default=None, help="training seeds per experiment: each headline metric M "
+                   "becomes the mean, with M_seeds and the 95%% interval M_ci95 (default 3, 1 with --preset debug; "
+                   "N seeds take N times as long: docs/reproduce.md)")
     r.set_defaults(func=cmd_reproduce)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset",
@@ -508,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--run", required=True, help="run directory of `apclab train`")
     e.add_argument("--data", required=True, help="held-out episodes: a dataset (.npz), or a frames dataset "
                    "directory for a run of the image model")
+    e.add_argument("--val-data", help="validation walks (a .npz collected with another --seed): the walks settings "
+                   "are chosen on; their metrics are printed beside --data's as val_<metric>, so --data stays the "
+                   "test set no choice has seen")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
     return p

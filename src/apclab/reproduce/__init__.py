@@ -12,6 +12,7 @@ from apclab.reproduce.records import (
     check_out,
     code_version,
     command,
+    default_seeds,
     experiment_key,
     is_current,
     machine,
@@ -20,4 +21,4 @@ from apclab.reproduce.records import (
 from apclab.reproduce.runner import reproduce
 
 __all__ = ["RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_out", "code_version", "command",
-           "experiment_key", "is_current", "machine", "reproduce", "select"]
+           "default_seeds", "experiment_key", "is_current", "machine", "reproduce", "select"]

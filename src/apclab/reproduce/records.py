@@ -92,6 +92,12 @@ def code_version() -> dict:
     return {"apclab_version": apclab.__version__, "code_hash": h.hexdigest(), "files": len(files)}
 
 
+def default_seeds(preset: str) -> int:
+    """Training seeds per experiment when `--seeds` is not given: 3 (a mean and an interval for every headline
+    metric), 1 for `debug`, whose numbers are not results."""
+    return 1 if preset == "debug" else 3
+
+
 def experiment_key(name: str, preset: str, cfg: Config, code: dict, seeds: int = 1) -> dict:
     """What a run of `name` depends on, as JSON (tuples as lists): two runs with equal keys give equal results."""
     module = import_module(module_name(name))

@@ -40,6 +40,7 @@ from apclab.reproduce.records import (
     check_out,
     code_version,
     command,
+    default_seeds,
     experiment_key,
     is_current,
     machine,
@@ -58,16 +59,18 @@ from apclab.runloop import RunLock
 def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = None,
               progress_for: Callable[[str], Callable | None] = lambda name: None,
               done: Callable[[Outcome], None] = lambda outcome: None,
-              log: Callable[[str], None] = lambda s: None, jobs: int = 1, seeds: int = 1) -> Reproduction:
+              log: Callable[[str], None] = lambda s: None, jobs: int = 1, seeds: int | None = None) -> Reproduction:
     """Run every experiment (or those in `only`) into `out/<name>/` unless current, then write `out/index.html`.
 
     `progress_for(name)` is called before an experiment runs and returns its progress callback (or None);
     `done(outcome)` after each selected experiment, run or skipped. Bad input (unknown names, an output
     directory that cannot be used) raises `ApclabError` before anything is written; a failing experiment
     does not: it is recorded and the next one runs. With `jobs` > 1, that many experiments run at once, each in
-    a process of its own with one torch thread (no progress or log callbacks from those processes).
+    a process of its own with one torch thread (no progress or log callbacks from those processes). `seeds`
+    training seeds per experiment (default: `default_seeds(preset)`).
     """
     out = Path(out)
+    seeds = default_seeds(preset) if seeds is None else seeds
     if jobs < 1:
         raise ApclabError(f"--jobs: must be >= 1, got {jobs}")
     if seeds < 1:
