@@ -1,31 +1,39 @@
 #!/usr/bin/env bash
 # The numbers of docs/core.md: collect -> train (small preset) -> evaluate, as a user would run them.
-# Usage: bash scripts/core-numbers.sh [OUTDIR]   (about 12 minutes on 2 CPU cores)
+# Held-out walks: validation (seed 2, the walks the small preset was chosen on) and test (seed 5, no choice saw
+# them); evaluate scores the test walks and prints the validation ones beside them as val_*.
+# Usage: bash scripts/core-numbers.sh [OUTDIR] [RUN ...]   (RUN: builtin-basis builtin-rnn builtin-patch
+# office-basis minigrid; default all, about 12 minutes on 2 AMD EPYC cores)
 set -euo pipefail
 out=${1:-runs/core}
 mkdir -p "$out"
 A=${APCLAB:-.venv/bin/apclab}
-run() {  # name, train-data, test-data, extra train args...
-  local name=$1 tr=$2 te=$3; shift 3
+shift || true
+want=" ${*:-builtin-basis builtin-rnn builtin-patch office-basis minigrid} "
+run() {  # name, data prefix, extra train args...
+  local name=$1 d=$2; shift 2
+  [[ $want == *" $name "* ]] || return 0
   local t0=$SECONDS
-  $A train --data "$tr" --preset small --out "$out/$name" "$@" 2>/dev/null
+  $A train --data "$d-train.npz" --preset small --out "$out/$name" "$@" 2>/dev/null
   local secs=$((SECONDS - t0))
-  $A evaluate --run "$out/$name" --data "$te" --json | python3 -c "import json,sys; m=json.load(sys.stdin); \
-m['train_seconds']=$secs; print(json.dumps({'$name': m}))" | tee -a "$out/results.jsonl"
+  $A evaluate --run "$out/$name" --data "$d-test.npz" --val-data "$d-val.npz" --json | python3 -c "import json,sys; \
+m=json.load(sys.stdin); m['train_seconds']=$secs; print(json.dumps({'$name': m}))" | tee -a "$out/results.jsonl"
+}
+walks() {  # data prefix, training walks, held-out walks, collect args...
+  local d=$1 n=$2 m=$3; shift 3
+  $A collect "$@" --episodes "$n" --seed 1 --force --out "$d-train.npz" 2>/dev/null
+  $A collect "$@" --episodes "$m" --seed 2 --force --out "$d-val.npz" 2>/dev/null
+  $A collect "$@" --episodes "$m" --seed 5 --force --out "$d-test.npz" 2>/dev/null
 }
 : > "$out/results.jsonl"
-$A collect --episodes 20000 --length 15 --seed 1 --force --out "$out/builtin-train.npz"
-$A collect --episodes 2000 --length 15 --seed 2 --force --out "$out/builtin-test.npz"
-run builtin-basis "$out/builtin-train.npz" "$out/builtin-test.npz"
-run builtin-rnn "$out/builtin-train.npz" "$out/builtin-test.npz" --set model.variant=rnn
-$A collect --obs patch --episodes 20000 --length 15 --seed 1 --force --out "$out/patch-train.npz"
-$A collect --obs patch --episodes 2000 --length 15 --seed 2 --force --out "$out/patch-test.npz"
-run builtin-patch "$out/patch-train.npz" "$out/patch-test.npz"
-$A collect --rooms examples/office.rooms --episodes 20000 --length 15 --seed 1 --force --out "$out/office-train.npz"
-$A collect --rooms examples/office.rooms --episodes 2000 --length 15 --seed 2 --force --out "$out/office-test.npz"
-run office-basis "$out/office-train.npz" "$out/office-test.npz"
-$A collect --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --episodes 4000 --length 10 --seed 1 \
-  --force --out "$out/minigrid-train.npz" 2>/dev/null
-$A collect --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --episodes 400 --length 10 --seed 2 \
-  --force --out "$out/minigrid-test.npz" 2>/dev/null
-run minigrid "$out/minigrid-train.npz" "$out/minigrid-test.npz" --set train.episodes=32000
+if [[ $want == *" builtin-basis "* || $want == *" builtin-rnn "* ]]; then walks "$out/builtin" 20000 2000 --length 15; fi
+run builtin-basis "$out/builtin"
+run builtin-rnn "$out/builtin" --set model.variant=rnn
+if [[ $want == *" builtin-patch "* ]]; then walks "$out/patch" 20000 2000 --obs patch --length 15; fi
+run builtin-patch "$out/patch"
+if [[ $want == *" office-basis "* ]]; then walks "$out/office" 20000 2000 --rooms examples/office.rooms --length 15; fi
+run office-basis "$out/office"
+if [[ $want == *" minigrid "* ]]; then
+  walks "$out/minigrid" 4000 400 --gym-env MiniGrid-Empty-5x5-v0 --gym-env MiniGrid-FourRooms-v0 --length 10
+fi
+run minigrid "$out/minigrid" --set train.episodes=32000

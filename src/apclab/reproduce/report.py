@@ -117,7 +117,9 @@ def _machine(m: dict | None) -> str:
 # --- one experiment -------------------------------------------------------------------------------------------
 
 
-BAR_FLAGS = ("meets_bars", "rises")  # metrics an experiment computes to say whether its claim's bar was met
+# metrics an experiment computes to say whether its claim's bar was met (within_ceiling: a check of the score itself)
+BAR_FLAGS = ("meets_bars", "rises", "within_ceiling", "s2_beats_raw", "ratio_grows_with_rooms",
+             "ratio_grows_with_room_side")
 
 
 def bar_status(metrics: dict) -> str:
