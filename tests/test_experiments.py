@@ -38,6 +38,7 @@ def test_inference_trajectories(tmp_path):
     band = np.array(m["room_accuracy_by_t_binomial_ci95"])  # (15, 2): each t's interval holds its accuracy
     assert band.shape == (15, 2) and np.all(band[:, 0] <= acc) and np.all(acc <= band[:, 1])
     assert m["within_ceiling"] is True and np.all(band[:, 0] <= ceiling + 1e-12)
+    assert 0.0 <= m["test_walks_in_training_share"] < 0.1  # walks of 15 steps rarely repeat
     assert len(m["val_room_accuracy_by_t"]) == 15 and 0.9 <= m["val_bayes_room_accuracy"] <= 1.0
     assert m["val_room_accuracy"] != m["room_accuracy"] or m["val_room_accuracy_by_t"] != m["room_accuracy_by_t"]
 

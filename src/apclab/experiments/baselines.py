@@ -44,7 +44,7 @@ from apclab.config import Config, ConfigError, to_dict
 from apclab.data import Dataset
 from apclab.envs.gridworld import MOVES, N_ACTIONS
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import infer_dataset, prediction_scores
+from apclab.evaluation import infer_dataset, prediction_scores, seen_in_training
 from apclab.experiments.common import TEST_SEED, Context, train_rooms, write_results
 from apclab.inference import infer
 from apclab.models.apc import APC
@@ -235,7 +235,8 @@ def run(ctx: Context) -> dict:
     curves: dict[str, list[float]] = {}
     for split, ev in sets.items():
         m_split, c_split = _score(split, ev, apc, cfg, predictors, online, p)
-        metrics |= m_split | {f"no_context_future_{split}": no_context_accuracy(train_ds, ev, rooms[0].shape)}
+        metrics |= m_split | {f"no_context_future_{split}": no_context_accuracy(train_ds, ev, rooms[0].shape),
+                              f"test_walks_in_training_share_{split}": float(seen_in_training(train_ds, ev).mean())}
         curves |= c_split
     metrics["ks"] = list(p.ks)
     metrics |= {f"{key}_curve": curve for key, curve in curves.items()}

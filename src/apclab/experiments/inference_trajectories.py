@@ -19,7 +19,7 @@ from apclab import plots  # noqa: F401  (selects the Agg backend)
 from apclab.analysis import knn_accuracy, pca_2d, wilson_ci95
 from apclab.data import Dataset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import bayes_ceiling, infer_dataset
+from apclab.evaluation import bayes_ceiling, infer_dataset, seen_in_training
 from apclab.experiments.common import Context, held_out, train_rooms, write_results
 
 NAME = "inference-trajectories"
@@ -71,6 +71,7 @@ def run(ctx: Context) -> dict:
         "within_ceiling": within_ceiling(band, ceiling.tolist()),
         "val_room_accuracy_by_t": val_acc, "val_room_accuracy": val_acc[-1],
         "val_bayes_room_accuracy": float(bayes_ceiling(val)[-1]),
+        "test_walks_in_training_share": float(seen_in_training(train_ds, ev).mean()),  # tau = 15: walks rarely repeat
         "n_episodes": ev.n_episodes,
     }
     return write_results(ctx, NAME, CLAIM, metrics, figures)
