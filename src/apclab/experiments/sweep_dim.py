@@ -65,7 +65,8 @@ def run(ctx: Context) -> dict:
         on_val = evaluate(model, cfg, train_ds, val, overlap=False)
         s2 = infer_dataset(model, ev, cfg)
         rows.append({"d": d, **{k: m[k] for k in ("prediction_mse", "next_state_accuracy", "room_accuracy",
-                                                 "ari", "silhouette", "bayes_room_accuracy")},
+                                                 "ari", "silhouette", "bayes_room_accuracy",
+                                                 "copy_next_state_accuracy", "raw_walk_knn_room_accuracy")},
                      "state_action_dependence": state_action_dependence(model, ev, s2),
                      "val_ari": on_val["ari"], "val_prediction_mse": on_val["prediction_mse"],
                      "train_seconds": seconds})

@@ -49,7 +49,8 @@ def run(ctx: Context) -> dict:
         m = evaluate(model, cfg, train_ds, ev)
         on_val = evaluate(model, cfg, train_ds, val, overlap=False)
         rows.append({"tau": tau, **{k: m[k] for k in ("room_accuracy", "bayes_room_accuracy", "room_accuracy_ratio",
-                                                     "next_state_accuracy", "future_next_state_accuracy", "ari")},
+                                                     "next_state_accuracy", "future_next_state_accuracy", "ari",
+                                                     "copy_next_state_accuracy", "raw_walk_knn_room_accuracy")},
                      **{k: m[k] for k in OVERLAP_KEYS if k in m},
                      "val_room_accuracy": on_val["room_accuracy"],
                      "val_bayes_room_accuracy": on_val["bayes_room_accuracy"], "train_seconds": seconds})

@@ -44,6 +44,7 @@ def run(ctx: Context) -> dict:
         metrics.update({f"val_{variant}_{k}": on_val[k] for k in ("room_accuracy", "next_state_accuracy")})
         metrics[f"{variant}_params"] = sum(x.numel() for x in model.parameters())
         metrics[f"{variant}_train_seconds"] = seconds
+    metrics.update({k: m[k] for k in ("copy_next_state_accuracy", "raw_walk_knn_room_accuracy")})  # no model
     return write_results(ctx, NAME, CLAIM, metrics, [_plot(ctx, metrics)])
 
 
