@@ -24,7 +24,7 @@ from apclab.errors import ApclabError
 from apclab.experiments import EXPERIMENTS, module_name
 from apclab.experiments import sweep_length as sweep_length_module
 from apclab.reproduce import runner
-from apclab.reproduce.report import figure_files, format_value
+from apclab.reproduce.report import _metrics_tables, figure_files, format_value, with_interval
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
@@ -224,6 +224,16 @@ def test_metric_values_are_shortened():
     assert format_value([1, 2, 3]) == "[1, 2, 3]"
     assert format_value(list(range(10))) == "[0, 1, 2, …, 8, 9] (10 values)"
     assert format_value(True) == "true" and format_value(None) == "-"
+
+
+def test_a_mean_over_seeds_is_shown_with_its_interval_and_seeds_in_one_row():
+    m = {"acc": 0.56, "acc_seeds": [0.63, 0.555, 0.495], "acc_ci95": [0.392, 0.728], "by_t": [0.5, 0.6],
+         "by_t_seeds": [[0.5, 0.6], [0.5, 0.6]], "one": 0.9, "one_ci95": None}
+    assert with_interval(m, "acc") == "0.56 ± 0.168 [0.392, 0.728] (seeds 0.63, 0.555, 0.495)"
+    assert with_interval(m, "one") == "0.9"  # one seed: no interval
+    table, _ = _metrics_tables(m)
+    assert "acc_seeds" not in table and "acc_ci95" not in table and "one_ci95" not in table
+    assert "by_t_seeds" in table  # a curve's seeds are not a scalar's: they keep their row
 
 
 def test_cli_reproduce_prints_where_the_report_is(copy, capsys):

@@ -211,14 +211,36 @@ def _metrics_tables(metrics: dict) -> tuple[str, str]:
     """The scalar metrics (lists shortened) as one table; each list-of-rows metric as a table of its own."""
     rows, tables = [], []
     for key, value in metrics.items():
-        if key in HIDDEN:
+        if key in HIDDEN or _beside_its_mean(key, metrics):
             continue
         if _is_rows(value):
             tables.append(f"<p><b>{_e(key)}</b></p>{_rows_table(value)}")
         else:
-            rows.append(f'<tr><td>{_e(key)}</td><td class="num">{_e(format_value(value, key))}</td></tr>')
+            rows.append(f'<tr><td>{_e(key)}</td><td class="num">{_e(with_interval(metrics, key))}</td></tr>')
     table = f'<table class="metrics"><tr><th>metric</th><th>value</th></tr>{"".join(rows)}</table>' if rows else ""
     return table, "".join(tables)
+
+
+def _beside_its_mean(key: str, metrics: dict) -> bool:
+    """`M_seeds` and `M_ci95` of a scalar `M` over seeds: shown in M's row (`with_interval`), not in rows of
+    their own."""
+    for suffix in ("_seeds", "_ci95"):
+        mean = key.removesuffix(suffix)
+        if key.endswith(suffix) and isinstance(metrics.get(mean), int | float) and not isinstance(metrics[mean], bool):
+            return True
+    return False
+
+
+def with_interval(metrics: dict, key: str) -> str:
+    """Metric `key` formatted, and for a mean over seeds its 95% interval and the seeds' values beside it:
+    `0.56 ± 0.17 [0.39, 0.73] (seeds 0.63, 0.555, 0.495)`."""
+    text = format_value(metrics[key], key)
+    ci, seeds = metrics.get(f"{key}_ci95"), metrics.get(f"{key}_seeds")
+    if isinstance(ci, list) and len(ci) == 2 and all(isinstance(x, int | float) for x in ci):
+        text += f" ± {format_value((ci[1] - ci[0]) / 2)} [{format_value(ci[0])}, {format_value(ci[1])}]"
+    if isinstance(seeds, list) and seeds and isinstance(metrics[key], int | float):
+        text += f" (seeds {', '.join(format_value(x) for x in seeds)})"
+    return text
 
 
 def _is_rows(v: Any) -> bool:
