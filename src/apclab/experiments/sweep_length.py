@@ -60,7 +60,7 @@ def run(ctx: Context) -> dict:
 
 def plot_seeds(out: Path, m: dict) -> list[str]:
     """The sweep over the training seeds: each point their mean, with the 95% interval of the mean as error bars."""
-    return [_plot(out, m["by_tau"], f" (mean of {m['seeds']} training seeds, 95% intervals)")]
+    return [_plot(out, m["by_tau"], f"\n(mean of {m['seeds']} training seeds, error bars: 95% intervals)")]
 
 
 def _plot(out: Path, rows: list[dict], over: str = "") -> str:
