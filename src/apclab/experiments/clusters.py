@@ -9,10 +9,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from apclab import collect
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import evaluate, infer_dataset, reference_s2
-from apclab.experiments.common import TEST_SEED, VALIDATION_SEED, Context, train_rooms, write_results
+from apclab.evaluation import infer_dataset
+from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
 from apclab.plots import scatter_by_label
 
 NAME = "clusters"
@@ -40,14 +39,11 @@ def run(ctx: Context) -> dict:
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
     model, train_ds, _ = train_rooms(ctx, "tau10", rooms, p.tau, p.train_episodes)
     # final_steps was chosen on the validation walks; the metrics are those of the test walks, no choice saw them
-    val = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=VALIDATION_SEED)
-    ev = collect.rooms(rooms, p.per_room * len(rooms), p.tau, seed=TEST_SEED)
+    val, ev = held_out(rooms, p.per_room * len(rooms), p.tau)  # VALIDATION_SEED, TEST_SEED
     # Scored after `final_steps` more Adam steps on the whole walk: with inference stopped at the last step, s2
     # lies on a band from the prior outwards whose length is the evidence seen, and KMeans cuts bands poorly.
     cfg = replace(ctx.cfg, inference=replace(ctx.cfg.inference, final_steps=p.final_steps))
-    ref_s2 = reference_s2(model, cfg, train_ds)  # one inference of the reference walks for both sets
-    metrics = evaluate(model, cfg, train_ds, ev, ref_s2=ref_s2)
-    on_val = evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2)
+    metrics, on_val = evaluate_held_out(model, cfg, train_ds, val, ev)
     metrics.update({f"val_{k}": on_val[k] for k in VALIDATED if k in on_val})
     s2 = infer_dataset(model, ev, cfg)
     scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",

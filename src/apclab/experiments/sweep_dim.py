@@ -17,8 +17,8 @@ import torch
 
 from apclab.data import Dataset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import evaluate, infer_dataset
-from apclab.experiments.common import Context, held_out, train_rooms, write_results
+from apclab.evaluation import infer_dataset
+from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
 from apclab.models.apc import APC
 from apclab.training import to_tensors
 
@@ -61,8 +61,7 @@ def run(ctx: Context) -> dict:
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, d=d),
                       train=replace(ctx.cfg.train, episodes=p.train_episodes))
         model, train_ds, seconds = train_rooms(ctx, f"d{d}", rooms, p.tau, p.data_episodes, cfg=cfg)
-        m = evaluate(model, cfg, train_ds, ev)
-        on_val = evaluate(model, cfg, train_ds, val, overlap=False)
+        m, on_val = evaluate_held_out(model, cfg, train_ds, val, ev)
         s2 = infer_dataset(model, ev, cfg)
         rows.append({"d": d, **{k: m[k] for k in ("prediction_mse", "next_state_accuracy", "room_accuracy",
                                                  "ari", "silhouette", "bayes_room_accuracy",

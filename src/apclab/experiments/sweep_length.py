@@ -14,8 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import evaluate
-from apclab.experiments.common import Context, held_out, train_rooms, write_results
+from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
 
 NAME = "sweep-length"
 CLAIM = "Paper Sec. VII: longer episodes perform better, since the data available about the room increases."
@@ -46,8 +45,7 @@ def run(ctx: Context) -> dict:
         model, train_ds, seconds = train_rooms(ctx, f"tau{tau}", rooms, tau, max(50, p.data_transitions // tau),
                                                cfg=cfg)
         val, ev = held_out(rooms, p.eval_episodes, tau)
-        m = evaluate(model, cfg, train_ds, ev)
-        on_val = evaluate(model, cfg, train_ds, val, overlap=False)
+        m, on_val = evaluate_held_out(model, cfg, train_ds, val, ev)
         rows.append({"tau": tau, **{k: m[k] for k in ("room_accuracy", "bayes_room_accuracy", "room_accuracy_ratio",
                                                      "next_state_accuracy", "future_next_state_accuracy", "ari",
                                                      "copy_next_state_accuracy", "raw_walk_knn_room_accuracy")},

@@ -10,8 +10,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import evaluate
-from apclab.experiments.common import Context, held_out, train_rooms, write_results
+from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
 
 NAME = "variants"
 CLAIM = ("Paper Sec. VI-A: the embedding approach (an RNN fed H(s2)) with decoders gave results comparable to "
@@ -38,8 +37,7 @@ def run(ctx: Context) -> dict:
     for variant in ("basis", "rnn"):
         cfg = replace(ctx.cfg, model=replace(ctx.cfg.model, variant=variant))
         model, train_ds, seconds = train_rooms(ctx, variant, rooms, p.tau, p.data_episodes, cfg=cfg)
-        m = evaluate(model, cfg, train_ds, ev)
-        on_val = evaluate(model, cfg, train_ds, val, overlap=False)
+        m, on_val = evaluate_held_out(model, cfg, train_ds, val, ev)
         metrics.update({f"{variant}_{k}": m[k] for k in KEYS})
         metrics.update({f"val_{variant}_{k}": on_val[k] for k in ("room_accuracy", "next_state_accuracy")})
         metrics[f"{variant}_params"] = sum(x.numel() for x in model.parameters())
