@@ -272,7 +272,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         _print_metrics(evaluate_frames(args), args.json, 36)
         return 0
     from apclab import data
-    from apclab.evaluation import evaluate, reference_s2
+    from apclab.evaluation import evaluate, evaluate_held_out
     from apclab.fileio import sha256_file
     from apclab.runloop import training_dataset
     from apclab.training import load_run
@@ -297,10 +297,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     train_ds = data.load(train_path)
     bar = _bar("episodes", leave=False) if sys.stderr.isatty() else None  # on a terminal; logs stay clean
     try:
-        ref_s2 = reference_s2(model, cfg, train_ds) if val is not None else None  # one inference for both sets
-        metrics = evaluate(model, cfg, train_ds, ds, progress=bar, ref_s2=ref_s2)
-        if val is not None:
-            on_val = evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2)
+        if val is None:
+            metrics = evaluate(model, cfg, train_ds, ds, progress=bar)
+        else:
+            metrics, on_val = evaluate_held_out(model, cfg, train_ds, val, ds, progress=bar)
             metrics |= {f"val_{k}": v for k, v in on_val.items()}
     finally:
         if bar is not None:

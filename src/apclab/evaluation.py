@@ -214,3 +214,10 @@ def evaluate(model: APC, cfg: Config, train_ds: Dataset, ds: Dataset, overlap: b
     return metrics
 
 
+def evaluate_held_out(model: APC, cfg: Config, train_ds: Dataset, val: Dataset, test: Dataset,
+                      progress: Callable[[int, int, dict | None], None] | None = None) -> tuple[dict, dict]:
+    """`evaluate` on the test walks and on the validation walks (their overlap with training not counted), with one
+    inference of the reference walks for both. `progress` counts the test walks' episodes."""
+    ref_s2 = reference_s2(model, cfg, train_ds)
+    return (evaluate(model, cfg, train_ds, test, ref_s2=ref_s2, progress=progress),
+            evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2))

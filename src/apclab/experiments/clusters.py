@@ -10,8 +10,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import infer_dataset
-from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
+from apclab.evaluation import evaluate_held_out, infer_dataset
+from apclab.experiments.common import Context, held_out, train_rooms, write_results
 from apclab.plots import scatter_by_label
 
 NAME = "clusters"

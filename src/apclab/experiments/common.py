@@ -19,7 +19,6 @@ from apclab import collect
 from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
-from apclab.evaluation import evaluate, reference_s2
 from apclab.models.apc import APC
 from apclab.training import train
 
@@ -51,14 +50,6 @@ def held_out(rooms: list[Room], episodes: int, tau: int, obs: str = "position") 
     """(validation, test): `episodes` walks in `rooms` drawn with VALIDATION_SEED and with TEST_SEED."""
     return (collect.rooms(rooms, episodes, tau, seed=VALIDATION_SEED, obs=obs),
             collect.rooms(rooms, episodes, tau, seed=TEST_SEED, obs=obs))
-
-
-def evaluate_held_out(model: APC, cfg: Config, train_ds: Dataset, val: Dataset, test: Dataset) -> tuple[dict, dict]:
-    """`evaluate` on the test walks and on the validation walks (their overlap with training not counted), with one
-    inference of the reference walks for both."""
-    ref_s2 = reference_s2(model, cfg, train_ds)
-    return (evaluate(model, cfg, train_ds, test, ref_s2=ref_s2),
-            evaluate(model, cfg, train_ds, val, overlap=False, ref_s2=ref_s2))
 
 
 COUNTS = re.compile(r"\d+(,\d+)*")  # a string parameter listing counts: "2,5,15,25,50"

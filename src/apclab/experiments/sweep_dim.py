@@ -17,8 +17,8 @@ import torch
 
 from apclab.data import Dataset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.evaluation import infer_dataset
-from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
+from apclab.evaluation import evaluate_held_out, infer_dataset
+from apclab.experiments.common import Context, held_out, train_rooms, write_results
 from apclab.models.apc import APC
 from apclab.training import to_tensors
 

@@ -14,7 +14,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.experiments.common import Context, evaluate_held_out, held_out, train_rooms, write_results
+from apclab.evaluation import evaluate_held_out
+from apclab.experiments.common import Context, held_out, train_rooms, write_results
 
 NAME = "sweep-length"
 CLAIM = "Paper Sec. VII: longer episodes perform better, since the data available about the room increases."
