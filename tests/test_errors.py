@@ -280,7 +280,7 @@ ROWS: list[Row] = [
         "argument --obs: invalid choice: 'pixels' (choose from 'position', 'patch', 'position+patch') (see apclab "
         "collect --help)"),
     Row("collect", "two sources (--world and --gym-env)", f"collect --world w.world --gym-env CartPole-v1 {C}",
-        "collect: give one of --rooms/--room, --world, --gym-env"),
+        "collect: give one of --rooms/--room, --world, --gym-env, --random-rooms"),
     Row("collect", "--workers 0", "collect --episodes 5 --length 3 --workers 0 --out d.npz",
         "--workers: must be >= 1, got 0"),
     Row("collect", "--out missing", "collect --episodes 5 --length 3",
@@ -291,6 +291,23 @@ ROWS: list[Row] = [
         "--out sub: is a directory, expected a file path", setup=lambda d, _: (d / "sub").mkdir()),
     Row("collect", "--out not writable", f"collect --episodes 5 --length 3 --out {READ_ONLY}/d.npz",
         f"--out {READ_ONLY}/d.npz: directory {READ_ONLY} is not writable (..."),
+    # collect and rooms: random rooms
+    Row("collect", "--random-rooms with a rooms file", f"collect --random-rooms 5 --rooms my.rooms {C}",
+        "collect: give one of --rooms/--room, --world, --gym-env, --random-rooms", {"my.rooms": ROOMS_AB}),
+    Row("collect", "--random-rooms below 1", f"collect --random-rooms 0 {C}", "--random-rooms: must be >= 1, got 0"),
+    Row("collect", "--room-side even", f"collect --random-rooms 5 --room-side 4 {C}",
+        "--room-side: must be odd and >= 3 (doors sit at the edge middles), got 4"),
+    Row("collect", "--room-seed negative", f"collect --random-rooms 5 --room-seed -1 {C}",
+        "--room-seed: must be >= 0, got -1"),
+    Row("collect", "--wall-share out of [0, 1)", f"collect --random-rooms 5 --wall-share 1.5 {C}",
+        "--wall-share: must be in [0, 1), got 1.5"),
+    Row("rooms", "--random: more distinct rooms than the side has", "rooms --random 17 --side 3 --out r.rooms",
+        "--random 17: found only 16 distinct random rooms of side 3 at wall share 0.2 (20000 draws without a new "
+        "one), fewer than the 17 asked for"),
+    Row("rooms", "--side below 3", "rooms --random 2 --side 1 --out r.rooms",
+        "--side: must be odd and >= 3 (doors sit at the edge middles), got 1"),
+    Row("rooms", "--out exists", "rooms --random 2 --out r.rooms",
+        "--out r.rooms: already exists; pass --force to replace it", {"r.rooms": "[a]\n.\n"}),
     # train: datasets
     Row("train", "--data does not exist", TRAIN, "d.npz: no such file"),
     Row("train", "--data is a directory", TRAIN, "d.npz: is a directory, expected a .npz dataset file",

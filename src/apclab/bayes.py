@@ -18,8 +18,10 @@ Every (episode, room, start cell) triple is simulated at once, vectorized over e
 from __future__ import annotations
 
 import numpy as np
+import torch
 
-from apclab.envs.gridworld import Layout, observe
+from apclab.envs.gridworld import MOVES, Layout, observe
+from apclab.envs.layouts import kept_cells
 
 
 def _triples(layout: Layout, n: int):
@@ -107,3 +109,96 @@ def predictive_ceiling(layout: Layout, obs: np.ndarray, actions: np.ndarray, mod
             out.append(float((best / np.where(total > 0, total, 1.0)).mean()))
         alive &= (o == flat_obs[:, t, None, None, :]).all(axis=-1)
     return np.array(out)
+
+
+# --- rooms from a generator -------------------------------------------------------------------------------------
+#
+# Rooms drawn by `layouts.random_room` are not a finite list but a distribution: each cell outside the kept door
+# cells is a wall with probability `wall_share`, redrawn until the free cells are connected. For small sides the
+# distribution is enumerable (side 5: 2^17 layouts), and the posterior over it is exact: a walk of position
+# observations shows which cells are free (the cells it stood on) and which are walls (the in-grid targets of
+# the moves that left it in place), and
+#
+#     P(layout m | walk) ∝ prior(m) / n_free(m) * [m agrees with the free cells and walls the walk showed].
+#
+# The next cell after (s_t, a_t) is the move's target if that cell is free, else s_t, so the posterior predictive
+# is right with probability max(p, 1 - p), p = P(target free | transitions 0..t-1, s_t).
+
+
+def generator_layouts(side: int, wall_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every layout `layouts.random_room(side, ..., wall_share)` can draw and its probability:
+    (free (M, side, side) bool, prior (M,) summing to 1)."""
+    keep = np.zeros((side, side), dtype=bool)
+    for r, c in kept_cells(side):
+        keep[r, c] = True
+    open_cells = np.flatnonzero(~keep.ravel())
+    if len(open_cells) > 20:
+        raise ValueError(f"{2 ** len(open_cells)} layouts of side {side}: too many to enumerate (side <= 5)")
+    codes = np.arange(2 ** len(open_cells))
+    free = np.broadcast_to(keep.ravel(), (len(codes), side * side)).copy()
+    free[:, open_cells] = (codes[:, None] >> np.arange(len(open_cells))) & 1 == 1
+    free = free.reshape(-1, side, side)
+    free = free[_connected_all(free)]
+    walls = (~free).reshape(len(free), -1).sum(axis=1)
+    prior = wall_share ** walls * (1.0 - wall_share) ** (len(open_cells) - walls)
+    return free, prior / prior.sum()
+
+
+def _connected_all(free: np.ndarray) -> np.ndarray:
+    """(M,) bool: the free cells of each (M, H, W) layout form one 4-connected component."""
+    flat = free.reshape(len(free), -1)
+    seed = flat.argmax(axis=1)  # the first free cell of each layout
+    reach = np.zeros_like(free)
+    reach.reshape(len(free), -1)[np.arange(len(free)), seed] = True
+    while True:
+        grown = reach.copy()
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        grown[:, :, 1:] |= reach[:, :, :-1]
+        grown[:, :, :-1] |= reach[:, :, 1:]
+        grown &= free
+        if np.array_equal(grown, reach):
+            return (reach == free).all(axis=(1, 2))
+        reach = grown
+
+
+def generator_predictive(free: np.ndarray, prior: np.ndarray, cells: np.ndarray, actions: np.ndarray,
+                         chunk: int = 512) -> np.ndarray:
+    """(N, T) accuracy of the exact posterior predictive of cell t + 1 of each walk given cells 0..t and actions
+    0..t (the transitions 0..t-1 seen), for walks in rooms drawn from `prior` over the layouts `free` (M, H, W).
+    `cells` (N, T+1) flat cell indices of position observations, `actions` (N, T) moves of gridworld.MOVES."""
+    m, h, w = free.shape
+    n, t1 = cells.shape
+    layouts = torch.as_tensor(free.reshape(m, -1), dtype=torch.float64)
+    weight = torch.as_tensor(prior / free.reshape(m, -1).sum(axis=1), dtype=torch.float64)  # start cell uniform
+    r, c = np.divmod(cells[:, :-1], w)
+    move = np.asarray(MOVES)[actions]  # (N, T, 2)
+    tr, tc = r + move[..., 0], c + move[..., 1]
+    inside = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+    target = np.where(inside, tr * w + tc, 0)
+    stayed = cells[:, 1:] == cells[:, :-1]
+    seen_free = np.zeros((n, t1, h * w), dtype=bool)  # cells 0..t stood on
+    seen_free[np.arange(n)[:, None], np.arange(t1)[None], cells] = True
+    seen_free = np.maximum.accumulate(seen_free, axis=1)
+    seen_wall = np.zeros((n, t1, h * w), dtype=bool)  # in-grid targets of the stays among transitions 0..t-1
+    blocked = stayed & inside
+    nn, tt = np.nonzero(blocked)
+    seen_wall[nn, tt + 1, target[nn, tt]] = True
+    seen_wall = np.maximum.accumulate(seen_wall, axis=1)
+    # query (walk, t): predict cell t + 1 from what transitions 0..t-1 and cell t showed
+    q_free = seen_free[:, :-1].reshape(-1, h * w)
+    q_wall = seen_wall[:, :-1].reshape(-1, h * w)
+    q_target = target.reshape(-1)
+    q_open = inside.reshape(-1) & ~q_free[np.arange(len(q_target)), q_target] \
+        & ~q_wall[np.arange(len(q_target)), q_target]  # an in-grid target of unknown state
+    acc = np.ones(len(q_target))
+    todo = np.flatnonzero(q_open)
+    for i in range(0, len(todo), chunk):
+        idx = todo[i : i + chunk]
+        f = torch.as_tensor(q_free[idx], dtype=torch.float64)
+        wl = torch.as_tensor(q_wall[idx], dtype=torch.float64)
+        agree = (layouts @ f.T == f.sum(1)) & (layouts @ wl.T == 0)  # (M, Q)
+        mass = agree * weight[:, None]
+        p = (mass * layouts[:, torch.as_tensor(q_target[idx])]).sum(0) / mass.sum(0)
+        acc[idx] = torch.maximum(p, 1 - p).numpy()
+    return acc.reshape(n, t1 - 1)

@@ -138,9 +138,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
         return collect_home_cmd(args, _bar)
     out = _writable_target(args.out)
-    sources = [bool(args.world), bool(args.gym_env)]
-    if sum(sources) > 1:
-        raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env")
+    sources = [bool(args.world), bool(args.gym_env), args.random_rooms is not None]
+    if sum(sources) > 1 or (args.random_rooms is not None and (args.rooms or args.room)):
+        raise ApclabError("collect: give one of --rooms/--room, --world, --gym-env, --random-rooms")
     if "patch" in args.obs and (args.patch < 1 or args.patch % 2 == 0):
         raise ApclabError(f"--patch: must be odd and >= 1, got {args.patch}")
     w = args.workers
@@ -153,6 +153,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
         ds = collect.in_parts(collect.world, {"world": load_world(args.world, rooms), "length": args.length,
                                               "seed": args.seed, "obs": args.obs, "patch": args.patch},
                               args.episodes, w)
+    elif args.random_rooms is not None:
+        rooms = list(_random_rooms(args.random_rooms, args.room_side, args.room_seed, args.wall_share,
+                                   ("--random-rooms", "--room-side", "--room-seed")).values())
+        ds = collect.in_parts(collect.rooms, {"rooms": rooms, "length": args.length, "seed": args.seed,
+                                              "obs": args.obs, "patch": args.patch}, args.episodes, w)
     else:
         from apclab.envs.layouts import INFERENCE_ROOMS
 
@@ -168,8 +173,43 @@ def cmd_collect(args: argparse.Namespace) -> int:
                                               "obs": args.obs, "patch": args.patch}, args.episodes, w)
     data.save(ds, out)
     dt = time.perf_counter() - t0
+    names = ", ".join(ds.label_names[:8]) + (", ..." if len(ds.label_names) > 8 else "")
     print(f"wrote {out}: {ds.n_episodes} episodes x {ds.tau} steps, {len(ds.label_names)} contexts "
-          f"({', '.join(ds.label_names)}), obs {ds.obs_dim} values, {dt:.1f}s")
+          f"({names}), obs {ds.obs_dim} values, {dt:.1f}s")
+    return 0
+
+
+def _random_rooms(n: int, side: int, seed: int, wall_share: float, flags: tuple[str, str, str]):
+    """Random rooms from the flags of collect (--random-rooms, --room-side, --room-seed) or rooms (--random,
+    --side, --seed), each checked by its flag."""
+    from apclab.envs.layouts import LayoutError, random_rooms
+
+    count, side_flag, seed_flag = flags
+    if n < 1:
+        raise ApclabError(f"{count}: must be >= 1, got {n}")
+    if side < 3 or side % 2 == 0:
+        raise ApclabError(f"{side_flag}: must be odd and >= 3 (doors sit at the edge middles), got {side}")
+    if seed < 0:
+        raise ApclabError(f"{seed_flag}: must be >= 0, got {seed}")
+    if not 0 <= wall_share < 1:
+        raise ApclabError(f"--wall-share: must be in [0, 1), got {wall_share}")
+    try:
+        return random_rooms(side, n, seed, wall_share)
+    except LayoutError as e:
+        raise ApclabError(f"{count} {n}: {e}") from None
+
+
+def cmd_rooms(args: argparse.Namespace) -> int:
+    from apclab.envs.layouts import rooms_to_text
+    from apclab.fileio import atomic_write_text
+
+    if Path(args.out).exists() and not args.force:
+        raise ApclabError(f"--out {args.out}: already exists; pass --force to replace it")
+    out = _writable_target(args.out)
+    rooms = _random_rooms(args.random, args.side, args.seed, args.wall_share, ("--random", "--side", "--seed"))
+    atomic_write_text(out, f"; {args.random} random rooms: side {args.side}, wall share {args.wall_share}, seed "
+                      f"{args.seed} (apclab rooms --random)\n\n" + rooms_to_text(rooms))
+    print(f"wrote {out}: {len(rooms)} rooms of {args.side}x{args.side} ({next(iter(rooms))} ...)")
     return 0
 
 
@@ -445,6 +485,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--gym-env", action="append", help="a Gymnasium env id, one context each (repeat)")
     c.add_argument("--home", help="home file (.toml/.json) of the egocentric 3D home, or `builtin`: RGB-D "
                    "episodes into a chunked frames dataset (a directory; docs/formats.md)")
+    c.add_argument("--random-rooms", type=int, metavar="N", help="N distinct random rooms (walls at random, free "
+                   "cells connected; --room-side, --room-seed, --wall-share name the set) in place of a rooms file")
+    c.add_argument("--room-side", type=int, default=5, help="side of the random rooms (odd, >= 3; default 5)")
+    c.add_argument("--room-seed", type=int, default=0, help="seed of the random rooms (default 0)")
+    c.add_argument("--wall-share", type=float, default=0.2, help="probability that a cell of a random room "
+                   "(outside the door cells) is a wall (default 0.2)")
     c.add_argument("--episodes", type=int, required=True, help="number of episodes")
     c.add_argument("--length", type=int, required=True, help="tau, transitions per episode")
     c.add_argument("--obs", default="position", choices=["position", "patch", "position+patch"],
@@ -457,6 +503,19 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--force", action="store_true", help="replace a dataset already at --out (runs trained on it "
                    "then no longer match their data; without --force collect refuses)")
     c.set_defaults(func=cmd_collect)
+
+    m = sub.add_parser("rooms", help="write a rooms file of random rooms",
+                       description="N distinct random rooms of one side into a rooms file (docs/formats.md): each "
+                       "cell outside the door cells (edge middles) and their inward neighbours is a wall with "
+                       "probability --wall-share, redrawn until the free cells are connected. The same (N, "
+                       "--side, --seed, --wall-share) gives the same file, and its first k rooms are those of N = k.")
+    m.add_argument("--random", type=int, required=True, metavar="N", help="number of rooms")
+    m.add_argument("--side", type=int, default=5, help="side of each room (odd, >= 3; default 5)")
+    m.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    m.add_argument("--wall-share", type=float, default=0.2, help="probability of a wall per cell (default 0.2)")
+    m.add_argument("--out", required=True, help="rooms file to write")
+    m.add_argument("--force", action="store_true", help="replace a file already at --out")
+    m.set_defaults(func=cmd_rooms)
 
     keys = "\n".join(f"  {k} (default {v!r}): {h}" for k, v, h in describe())
     t = sub.add_parser("train", help="learn an APC model (eq. 1-4) on a dataset",

@@ -7,6 +7,7 @@ slots; adjacent rooms are joined by a door in the middle of their shared edge.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -220,13 +221,29 @@ def select_rooms(rooms: dict[str, Room], names: list[str] | tuple[str, ...] | No
     return [rooms[n] for n in names]
 
 
+def kept_cells(side: int) -> set[tuple[int, int]]:
+    """The cells a random room of `side` always keeps free: the door cells (edge middles) and their inward
+    neighbours."""
+    m = side // 2
+    return {(0, m), (side - 1, m), (m, 0), (m, side - 1), (1, m), (side - 2, m), (m, 1), (m, side - 2)}
+
+
+def layout_split(free: np.ndarray, parts: int = 10) -> np.ndarray:
+    """(...) int in 0..parts-1: a fixed hash of each (..., H, W) layout's walls, which splits the layouts of a
+    generator into disjoint parts of about equal share (experiments keep parts apart for training and testing)."""
+    flat = free.reshape(*free.shape[:-2], -1).astype(np.uint64)
+    code = (flat << np.arange(flat.shape[-1], dtype=np.uint64)).sum(axis=-1, dtype=np.uint64)
+    code = np.atleast_1d(code)  # arrays wrap on overflow silently, as the hash wants; numpy scalars warn
+    mixed = (code * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)  # Fibonacci hashing: the high bits
+    return (mixed % np.uint64(parts)).astype(np.int64).reshape(free.shape[:-2])
+
+
 def random_room(side: int, rng: np.random.Generator, name: str, wall_share: float = 0.2) -> Room:
     """A `side` x `side` room of random interior walls: the door cells (edge middles) and their inward
     neighbours free, the free cells 4-connected. Redrawn until both hold (a few draws at the default share)."""
     if side < 3 or side % 2 == 0:
         raise LayoutError(f"random rooms need an odd side of at least 3 (doors sit at edge middles), got {side}")
-    m = side // 2
-    keep = {(0, m), (side - 1, m), (m, 0), (m, side - 1), (1, m), (side - 2, m), (m, 1), (m, side - 2)}
+    keep = kept_cells(side)
     for _ in range(1000):
         free = rng.random((side, side)) >= wall_share
         for r, c in keep:
@@ -236,15 +253,38 @@ def random_room(side: int, rng: np.random.Generator, name: str, wall_share: floa
     raise LayoutError(f"no connected {side}x{side} room in 1000 draws at wall share {wall_share}")
 
 
-def random_rooms(side: int, types: int, seed: int, wall_share: float = 0.2) -> dict[str, Room]:
-    """`types` distinct random rooms of one side, named `r<side>-<k>`; a (side, types, seed) names the set."""
+def random_rooms(side: int, types: int, seed: int, wall_share: float = 0.2,
+                 parts: Collection[int] | None = None) -> dict[str, Room]:
+    """`types` distinct random rooms of one side, named `r<side>-<k>`; a (side, types, seed) names the set, and
+    the first k rooms of a set are the set of k. With `parts`, only layouts whose `layout_split` is in it."""
     rng = np.random.default_rng([seed, side, 29])
     rooms: dict[str, Room] = {}
+    codes: set[bytes] = set()
+    stale = 0  # draws in a row that gave no new room
     while len(rooms) < types:
         room = random_room(side, rng, f"r{side}-{len(rooms)}", wall_share)
-        if not any(np.array_equal(room.free, r.free) for r in rooms.values()):
+        code = np.packbits(room.free).tobytes()
+        if code not in codes and (parts is None or int(layout_split(room.free)) in parts):
+            codes.add(code)
             rooms[room.name] = room
+            stale = 0
+        elif (stale := stale + 1) >= 20_000:
+            raise LayoutError(f"found only {len(rooms)} distinct random rooms of side {side} at wall share "
+                              f"{wall_share} (20000 draws without a new one), fewer than the {types} asked for")
     return rooms
+
+
+def sampled_rooms(side: int, n: int, seed: int, wall_share: float = 0.2, parts: Collection[int] | None = None,
+                  prefix: str = "s") -> list[Room]:
+    """`n` independent draws of `random_room` (a layout may repeat), restricted to the layouts whose
+    `layout_split` is in `parts`: rooms distributed exactly as the generator conditioned on those parts."""
+    rng = np.random.default_rng([seed, side, 37])
+    out: list[Room] = []
+    while len(out) < n:
+        room = random_room(side, rng, f"{prefix}{side}-{len(out)}", wall_share)
+        if parts is None or int(layout_split(room.free)) in parts:
+            out.append(room)
+    return out
 
 
 def random_world(rooms: dict[str, Room], rows: int, cols: int, seed: int) -> World:

@@ -174,8 +174,15 @@ def fit(model: torch.nn.Module, ds: Dataset, cfg: Config, run: Path) -> tuple[fl
 
 
 def no_context_accuracy(train_ds: Dataset, ev: Dataset, shape: tuple[int, int]) -> float:
-    """Future accuracy of the majority next cell per (cell, action) over all training transitions; ties and
-    pairs never seen go to the move's target in an open room (clipped at the edges)."""
+    """Future accuracy of `no_context_table` on the continuations of `ev`."""
+    table = no_context_table(train_ds, shape)
+    obs = np.concatenate([ev.obs[:, -1:], ev.future_obs], axis=1).argmax(-1)  # (N, T+1) cells
+    return float((table[obs[:, :-1], ev.future_actions] == obs[:, 1:]).mean())
+
+
+def no_context_table(train_ds: Dataset, shape: tuple[int, int]) -> np.ndarray:
+    """(cells, actions) the majority next cell per (cell, action) over the training walks' transitions; ties
+    and pairs never seen go to the move's target in an open room (clipped at the edges)."""
     h, w = shape
     n = h * w
     cell, nxt = train_ds.obs[:, :-1].argmax(-1).ravel(), train_ds.obs[:, 1:].argmax(-1).ravel()
@@ -184,9 +191,7 @@ def no_context_accuracy(train_ds: Dataset, ev: Dataset, shape: tuple[int, int]) 
     r, c = np.divmod(np.arange(n), w)
     for a, (dr, dc) in enumerate(MOVES):
         counts[np.arange(n), a, np.clip(r + dr, 0, h - 1) * w + np.clip(c + dc, 0, w - 1)] += 0.5
-    table = counts.argmax(-1)  # (n, A)
-    obs = np.concatenate([ev.obs[:, -1:], ev.future_obs], axis=1).argmax(-1)  # (N, T+1) cells
-    return float((table[obs[:, :-1], ev.future_actions] == obs[:, 1:]).mean())
+    return counts.argmax(-1)
 
 
 def run(ctx: Context) -> dict:

@@ -140,6 +140,8 @@ def write_results(ctx: Context, name: str, claim: str, metrics: dict, figures: l
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4f}"
+    if isinstance(v, list) and v and isinstance(v[0], dict):  # rows (by_d, by_k): metrics.json has them whole
+        return f"{len(v)} rows of {', '.join(v[0])[:120]} (metrics.json)"
     if isinstance(v, list) and v and isinstance(v[0], float):
         return "[" + ", ".join(f"{x:.3f}" for x in v) + "]"
     return str(v)
