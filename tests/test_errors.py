@@ -560,6 +560,12 @@ ROWS: list[Row] = [
         "--set exp.ks: expected a list of integers like [1, 2, 3, 5, 10, 15], got [1, 2.5]"),
     Row("experiment", "--set: a parameter out of the experiment's range", "experiment baselines --preset debug "
         "--out x/y --set exp.ks=[0,2]", "exp.ks: must be integers in 1..tau = 15, got (0, 2)"),
+    Row("experiment", "unseen-rooms: a side with too many layouts to enumerate", "experiment unseen-rooms "
+        "--preset debug --out x/y --set exp.side=7", "exp.side: must be 3 or 5 (odd, and small enough to enumerate "
+        "every layout for the Bayes ceiling), got 7"),
+    Row("experiment", "unseen-rooms: the rnn variant", "experiment unseen-rooms --preset debug --out x/y --set "
+        "model.variant=rnn", "unseen-rooms: model.variant must be 'basis' (the online scores predict each "
+        "transition from s2 alone; the rnn variant's state h would need threading through the walk), got 'rnn'"),
     Row("experiment", "--set: an infinite float", "experiment zero-shot-transfer --out x --set exp.high=inf",
         "--set exp.high: must be finite, got inf"),
     # reproduce

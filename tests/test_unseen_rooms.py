@@ -96,6 +96,7 @@ def debug_run(tmp_path_factory):
     return out, json.loads((out / "metrics.json").read_text())
 
 
+@pytest.mark.xdist_group("unseen-rooms")  # one worker builds the module's debug run (make test: --dist loadgroup)
 def test_debug_run_has_by_k_rows_for_every_model_with_intervals_and_the_ceiling_above(debug_run):
     out, m = debug_run
     ks, taus = [int(k) for k in m["params"]["ks"].split(",")], m["params"]["tau_obs"]
@@ -111,6 +112,7 @@ def test_debug_run_has_by_k_rows_for_every_model_with_intervals_and_the_ceiling_
     assert (out / "unseen_rooms_by_k.png").stat().st_size > 10_000
 
 
+@pytest.mark.xdist_group("unseen-rooms")
 def test_debug_run_rows_are_the_scores_of_one_run_trained_alone(debug_run, tmp_path):
     from apclab.experiments.common import apply_params
     from apclab.experiments.unseen_rooms import params_for, train_and_score

@@ -74,6 +74,9 @@ class Params:
     train_episodes: int = 25_600
     """training walks for every K (updates = train_episodes / train.batch_size, the same for every model; 200 at
     the small preset, what fits the 10-minute budget; docs/experiments/unseen-rooms.md has 300 and 600)"""
+    lr: float = 3e-3
+    """learning rate of APC and the GRU here, in place of train.lr (chosen on the validation rooms among 1e-3,
+    3e-3 and 5e-3 at 200 updates: docs/experiments/unseen-rooms.md)"""
     tau_obs: tuple[int, ...] = (2, 5, 10)
     """transitions observed before the scored ones"""
     horizon: int = 10
@@ -134,7 +137,7 @@ def train_and_score(cfg: Config, p: Params, k: int, seed_index: int, run: Path, 
     rooms of seed `seed_index` into `run/<model>` (resumed where a checkpoint is), and score it on the
     validation and test walks: -> {"params": n, "val" / "test": {model: {tau_obs: accuracy}}}."""
     torch.set_num_threads(threads)
-    cfg = replace(cfg, train=replace(cfg.train, episodes=p.train_episodes, seed=cfg.train.seed + seed_index))
+    cfg = replace(cfg, train=replace(cfg.train, episodes=p.train_episodes, lr=p.lr, seed=cfg.train.seed + seed_index))
     ds = collect.rooms(training_rooms(p, k, seed_index), p.train_episodes, p.tau, seed=100 + seed_index)
     n = p.side * p.side
     (run / model).parent.mkdir(parents=True, exist_ok=True)
@@ -272,6 +275,8 @@ def _check(p: Params, cfg: Config) -> None:
     if p.side < 3 or p.side % 2 == 0 or p.side > 5:
         raise ConfigError(f"exp.side: must be 3 or 5 (odd, and small enough to enumerate every layout for the "
                           f"Bayes ceiling), got {p.side}")
+    if not p.lr > 0:
+        raise ConfigError(f"exp.lr: must be > 0, got {p.lr}")
     if not 0 <= p.wall_share < 0.6:
         raise ConfigError(f"exp.wall_share: must be in [0, 0.6), got {p.wall_share}")
     if not p.tau_obs or any(not isinstance(t, int) or t < 1 for t in p.tau_obs):
@@ -294,9 +299,11 @@ def _table(p: Params, rows: list[dict]) -> str:
 def _plot(ctx: Context, p: Params, rows: list[dict], name: str, title: str) -> str:
     ks = sorted({r["k"] for r in rows})
     fig, axes = plt.subplots(1, len(p.tau_obs), figsize=(4 * len(p.tau_obs), 3.8), sharey=True, squeeze=False)
+    lines = ("apc", "gru", "no_context")  # copy (about 0.3: the agent rarely bumps) is named in each title
+    low = min(min(r[m] if r[f"{m}_ci95"] is None else r[f"{m}_ci95"][0] for m in lines) for r in rows)
     for ax, t in zip(axes[0], p.tau_obs, strict=True):
         mine = sorted((r for r in rows if r["tau_obs"] == t), key=lambda r: r["k"])
-        for m in MODELS:
+        for m in lines:
             mean = np.array([r[m] for r in mine])
             ci = [r[f"{m}_ci95"] for r in mine]
             err = None if None in ci else np.abs(np.array(ci).T - mean)
@@ -304,8 +311,9 @@ def _plot(ctx: Context, p: Params, rows: list[dict], name: str, title: str) -> s
         ax.plot(ks, [r["bayes"] for r in mine], "--", color=COLORS["bayes"], label=LABELS["bayes"], lw=1)
         ax.set_xscale("log")
         ax.set_xticks(ks, [str(k) for k in ks])
+        ax.set_ylim(max(0.0, low - 0.02), 1.0)
         ax.set_xlabel("K, rooms in training")
-        ax.set_title(f"tau_obs = {t}", fontsize=9)
+        ax.set_title(f"tau_obs = {t} (copying the current cell: {mine[0]['copy']:.2f})", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel(f"next-state accuracy, next {p.horizon} transitions")
     axes[0][-1].legend(fontsize=7, loc="lower right")
