@@ -223,12 +223,10 @@ def run(ctx: Context) -> dict:
     results: dict[tuple[str, int, int], dict] = {}
     for i, scores in collect.in_workers(calls, p.workers):
         results[jobs[i]] = scores
-        m, k, s = jobs[i]
-        if m != "bayes":
-            ctx.log(f"[{NAME}] {m}, K = {k}, seed {s}: test {scores['test'][m][max(p.tau_obs)]:.3f} "
-                    f"at tau_obs = {max(p.tau_obs)}")
-        if ctx.progress:
-            ctx.progress(len(results), len(jobs), {})
+        m, k, s = jobs[i]  # a line per finished job (the jobs run in other processes: no update bar)
+        done = f"{len(results)}/{len(jobs)} done, {time.perf_counter() - t0:.0f} s"
+        ctx.log(f"[{NAME}] {m}, K = {k}, seed {s}: test {scores['test'][m][max(p.tau_obs)]:.3f} at tau_obs = "
+                f"{max(p.tau_obs)} ({done})" if m != "bayes" else f"[{NAME}] Bayes ceilings ({done})")
     ctx.timings["train_and_score_seconds"] = time.perf_counter() - t0
     bayes_by = results[("bayes", 0, 0)]
 
