@@ -125,3 +125,14 @@ def test_debug_run_rows_are_the_scores_of_one_run_trained_alone(debug_run, tmp_p
     for model in ("apc", "gru", "no_context", "copy"):
         score = alone["apc" if model == "apc" else "gru"][model][p.tau_obs[-1]]
         assert score == pytest.approx(row[f"{model}_seeds"][1], abs=1e-6)
+
+
+def test_seeds_of_an_experiment_that_runs_its_own_set_its_parameter(monkeypatch, tmp_path):
+    from apclab.experiments import run_experiment, unseen_rooms
+
+    seen = []
+    monkeypatch.setattr(unseen_rooms, "run", lambda ctx: seen.append(ctx.params.seeds) or {})
+    run_experiment("unseen-rooms", tmp_path / "a", preset("debug"), "debug", {}, seeds=5)
+    run_experiment("unseen-rooms", tmp_path / "b", preset("debug"), "debug", {}, seeds=1)
+    assert seen == [5, 2]  # --seeds 5 sets exp.seeds; one seed (the default) keeps the preset's value
+    assert not (tmp_path / "a" / "seed-0").exists()  # not run once per seed by seeds.run_seeds
