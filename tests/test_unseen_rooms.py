@@ -24,6 +24,15 @@ def test_generator_layouts_of_side_3_are_the_16_corner_patterns_with_their_proba
     assert prior.sum() == pytest.approx(1.0, abs=1e-12)
 
 
+def test_connected_all_agrees_with_the_one_layout_check():
+    from apclab.envs.layouts import _connected, connected_all
+
+    free = np.random.default_rng(0).random((500, 5, 5)) >= 0.4
+    free[:, 0, 0] = True  # every layout has a free cell (_connected needs one)
+    assert connected_all(free).tolist() == [_connected(f) for f in free]
+    assert 0 < connected_all(free).sum() < len(free)  # both kinds occur
+
+
 def test_generator_layouts_of_side_5_match_the_frequencies_of_the_sampler():
     free, prior = bayes.generator_layouts(5, 0.2)
     assert len(free) == 54_800  # the connected ones of the 2^17 patterns

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from apclab.envs.gridworld import MOVES, Layout, observe
-from apclab.envs.layouts import kept_cells
+from apclab.envs.layouts import connected_all, kept_cells
 
 
 def _triples(layout: Layout, n: int):
@@ -138,28 +138,10 @@ def generator_layouts(side: int, wall_share: float) -> tuple[np.ndarray, np.ndar
     free = np.broadcast_to(keep.ravel(), (len(codes), side * side)).copy()
     free[:, open_cells] = (codes[:, None] >> np.arange(len(open_cells))) & 1 == 1
     free = free.reshape(-1, side, side)
-    free = free[_connected_all(free)]
+    free = free[connected_all(free)]
     walls = (~free).reshape(len(free), -1).sum(axis=1)
     prior = wall_share ** walls * (1.0 - wall_share) ** (len(open_cells) - walls)
     return free, prior / prior.sum()
-
-
-def _connected_all(free: np.ndarray) -> np.ndarray:
-    """(M,) bool: the free cells of each (M, H, W) layout form one 4-connected component."""
-    flat = free.reshape(len(free), -1)
-    seed = flat.argmax(axis=1)  # the first free cell of each layout
-    reach = np.zeros_like(free)
-    reach.reshape(len(free), -1)[np.arange(len(free)), seed] = True
-    while True:
-        grown = reach.copy()
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown[:, :, 1:] |= reach[:, :, :-1]
-        grown[:, :, :-1] |= reach[:, :, 1:]
-        grown &= free
-        if np.array_equal(grown, reach):
-            return (reach == free).all(axis=(1, 2))
-        reach = grown
 
 
 def generator_predictive(free: np.ndarray, prior: np.ndarray, cells: np.ndarray, actions: np.ndarray,

@@ -63,6 +63,25 @@ def _connected(free: np.ndarray) -> bool:
     return len(seen) == len(cells)
 
 
+def connected_all(free: np.ndarray) -> np.ndarray:
+    """(M,) bool: the free cells of each (M, H, W) layout form one 4-connected component (`_connected` for many
+    layouts at once, by flood fill from each layout's first free cell; a layout with no free cell counts)."""
+    flat = free.reshape(len(free), -1)
+    seed = flat.argmax(axis=1)  # the first free cell of each layout
+    reach = np.zeros_like(free)
+    reach.reshape(len(free), -1)[np.arange(len(free)), seed] = True
+    while True:
+        grown = reach.copy()
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        grown[:, :, 1:] |= reach[:, :, :-1]
+        grown[:, :, :-1] |= reach[:, :, 1:]
+        grown &= free
+        if np.array_equal(grown, reach):
+            return (reach == free).all(axis=(1, 2))
+        reach = grown
+
+
 def parse_rooms(text: str, source: str = "<rooms>") -> dict[str, Room]:
     """Parse a rooms file. Returns rooms in file order; raises LayoutError naming `source:line`."""
     rooms: dict[str, Room] = {}

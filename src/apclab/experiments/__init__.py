@@ -65,10 +65,8 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     if seeds < 1:
         raise ApclabError(f"seeds: must be >= 1, got {seeds}")
     out.mkdir(parents=True, exist_ok=True)
-    if getattr(module, "SEEDS_INSIDE", False):  # the experiment runs its seeds itself (a parameter `seeds`)
-        if seeds > 1:
-            params = replace(params, seeds=seeds)
-        return module.run(Context(cfg, preset, out, params, progress, log))
+    if getattr(module, "SEEDS_INSIDE", False) and seeds > 1:  # it runs its seeds itself (a parameter `seeds`)
+        params, seeds = replace(params, seeds=seeds), 1
     if seeds == 1:
         return module.run(Context(cfg, preset, out, params, progress, log))
     return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log)), out, cfg, seeds,

@@ -172,7 +172,7 @@ def interpolation(model: APC, cfg: Config, p: Params) -> dict:
     reconstruct), and how many of those are rooms the generator can draw (connected, door cells free).
     -> {"valid_share", "distinct_rooms_per_line", "endpoint_accuracy" (cells read right at the ends),
     "endpoint_exact_share", "open_room_accuracy" (the same for a reading of every cell as free)}."""
-    from apclab.envs.layouts import _connected, kept_cells
+    from apclab.envs.layouts import connected_all, kept_cells
     from apclab.evaluation import infer_dataset
     from apclab.experiments.zero_shot_transfer import reconstruct
 
@@ -185,7 +185,8 @@ def interpolation(model: APC, cfg: Config, p: Params) -> dict:
     line = (a[:, None] + alphas[None, :, None] * (b - a)[:, None]).reshape(-1, a.shape[1])
     grids = reconstruct(model, line, (p.side, p.side)).reshape(p.pairs, p.line_points, p.side, p.side)
     keep = tuple(np.array(sorted(kept_cells(p.side))).T)
-    valid = [[bool(g.any() and _connected(g) and g[keep].all()) for g in row] for row in grids]
+    flat = grids.reshape(-1, p.side, p.side)
+    valid = flat.any(axis=(1, 2)) & connected_all(flat) & flat[:, keep[0], keep[1]].all(axis=1)
     ends = np.concatenate([grids[:, 0], grids[:, -1]])  # rooms 0, 2, 4, ... then 1, 3, 5, ...
     truth = np.stack([r.free for r in rooms[0::2]] + [r.free for r in rooms[1::2]])
     distinct = [len({g.tobytes() for g in row}) for row in grids]
