@@ -232,3 +232,100 @@ def test_experiment_world_file_errors(tmp_path, capsys):
     assert main(["experiment", "planning", "--preset", "debug", "--world", str(bad),
                  "--out", str(tmp_path / "out2")]) == 2
     assert "bad.world" in capsys.readouterr().err
+
+
+def _lower_of(room, policy=None):
+    from apclab.agents.hierarchy import Lower
+
+    return Lower(model=None, inference=None, policy=policy, shape=room.shape)
+
+
+def test_table_walk_corrects_what_the_model_got_wrong():
+    """A learned table that is wrong on the way (it opens walls that are there) still gets the walker to its
+    target: each step that ends elsewhere than predicted corrects the agent's copy of the table, and the walk
+    goes round. The caller's table is left as it was."""
+    rooms = random_rooms(7, 1, seed=2)
+    room = next(iter(rooms.values()))
+    layout = Layout.from_rooms([room])
+    true = world_table(layout)  # (49, 4): one room, so state ids are cell indices
+    free = np.flatnonzero(room.free.reshape(-1))
+    walls = np.flatnonzero(~room.free.reshape(-1))
+    assert len(walls)
+    lower = _lower_of(room)
+    rng = np.random.default_rng(0)
+    wrong_steps = 0
+    for _ in range(20):
+        start, target = (int(x) for x in rng.choice(free, 2, replace=False))
+        # The model believes every wall cell is free: moves into walls lead where an open grid would.
+        table = true.copy()
+        h, w = room.shape
+        for c in range(h * w):
+            r, col = divmod(c, w)
+            for a, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+                rr, cc = r + dr, col + dc
+                if 0 <= rr < h and 0 <= cc < w:
+                    table[c, a] = rr * w + cc
+        kept = table.copy()
+        pos = np.array([divmod(start, w)])
+        _, _, steps, done, crossed = lower.run_to_cell(layout, np.zeros(1, dtype=np.int64), pos, table[None],
+                                                       np.array([target]), max_steps=4 * h * w)
+        assert done[0] and crossed[0] < 0
+        optimal = int(distances_to(true, target)[start])
+        assert steps[0] >= optimal
+        wrong_steps += int(steps[0]) - optimal
+        np.testing.assert_array_equal(table, kept)
+    assert wrong_steps > 0  # the wrong table did cost detours: the corrections were exercised
+
+
+def test_policy_that_goes_round_stops_at_once():
+    """A deterministic policy back on a cell it stood on would loop for ever: `run_subgoal` stops it there (one
+    bump into the wall), and `done` stays False, so the caller can hand over."""
+    room = next(iter(random_rooms(5, 1, seed=0).values()))
+    layout = Layout.from_rooms([room])
+
+    class Bumper:  # always up, from the top row: a bump
+        def act(self, cell, a2, s2):
+            return np.zeros(len(cell), dtype=np.int64)
+
+    lower = _lower_of(room, Bumper())
+    top = [c for c in range(5) if room.free[0, c] and c != 2][0]  # not the door cell (up there is an exit)
+    _, _, steps, done, crossed = lower.run_subgoal(layout, np.zeros(1, dtype=np.int64), np.array([[0, top]]),
+                                                   np.array([1]), np.zeros((1, 8), np.float32), np.array([-1]),
+                                                   max_steps=100)
+    assert steps[0] == 1 and not done[0] and crossed[0] < 0
+
+
+def test_exploration_keeps_what_it_saw_and_the_planner_trusts_it():
+    """Every step the exploration took inside a room is kept under the place the agent believed it was in, as the
+    true dynamics made it; the planner's table of that place says the same there (the model elsewhere)."""
+    import torch
+
+    from apclab.agents.hierarchy import Lower, Planner, explore
+    from apclab.models.abstract import SubgoalPolicy, fit_f2, model_table
+    from apclab.models.apc import APC
+
+    cfg = preset("debug")
+    rooms = random_rooms(5, 2, seed=3)
+    layout = Layout.from_world(random_world(rooms, 2, 2, seed=3))
+    torch.manual_seed(0)
+    model = APC(cfg.model, 25, 4)  # untrained: its tables are mostly wrong, which is the point
+    lower = Lower(model, cfg.inference, SubgoalPolicy(25, cfg.model.d), (5, 5), walk=6)
+    slot, pos = 0, tuple(int(v) for v in layout.free_cells(0)[0])
+    place = tuple(int(v) for v in layout.slot_cell[0])
+    memory = explore(lower, layout, slot, pos, place, 12, np.random.default_rng(0))
+    seen = memory.seen
+    assert len(seen) >= 12 * 6  # at least the inference walks
+    slot_of = {tuple(int(v) for v in layout.slot_cell[s]): s for s in range(layout.n_slots)}
+    for pid, cell, act, after in seen:
+        s = slot_of[memory.places[pid]]
+        ns, npos = layout.step(np.array([s]), np.array([divmod(int(cell), 5)]), np.array([act]))
+        assert ns[0] == s and npos[0, 0] * 5 + npos[0, 1] == after  # inside the room, as the world made it
+    f2 = fit_f2(memory.records, len(memory.places), cfg.model.d, steps=5)
+    planner = Planner(lower, f2, memory)
+    generated = model_table(model, memory.place_s2, (5, 5))
+    tables = np.stack([planner.table(p) for p in memory.places])
+    np.testing.assert_array_equal(tables[seen[:, 0], seen[:, 1], seen[:, 2]], seen[:, 3])
+    untouched = np.ones(tables.shape, dtype=bool)
+    untouched[seen[:, 0], seen[:, 1], seen[:, 2]] = False
+    np.testing.assert_array_equal(tables[untouched], generated[untouched])
+    assert (generated[~untouched] != tables[~untouched]).any()  # the untrained model was wrong somewhere it saw

@@ -6,13 +6,18 @@ exploration, which place of the world it stands in; from then on it dead-reckons
 takes. It never reads the world file: the true dynamics (`Layout.step`) only move it.
 
 - `Lower`: the learned lower level (APC model for `s2`, the subgoal policy) and the moves it makes in a room:
-  a short walk to infer `s2` (eq. 1-2), and executing an abstract action with the policy. Both run for a
-  batch of agents at once.
-- `explore`: records higher-level steps `(place, s2_T, a2_T, opened, s2_{T+1})` to learn f2 from.
+  a short walk to infer `s2` (eq. 1-2), and executing an abstract action with the policy (stopped as soon as
+  it stands again on a cell it has stood on: a deterministic policy would loop) or closed loop on the room's
+  learned table (each step that ends elsewhere than the table said corrects the walker's copy). Both run for
+  a batch of agents at once.
+- `explore`: records higher-level steps `(place, s2_T, a2_T, opened, s2_{T+1})` to learn f2 from, and every
+  step it took inside a room (`Exploration.seen`).
 - `Planner`: Dijkstra (or A*) over abstract states `(place, entry cell)` with f2 for the next state and the
-  policy's duration head for each abstract action's cost; every call of either counts as one model evaluation.
-  The goal may be any cell: the last leg, inside the goal's room, is planned on that room's transition function
-  as the hypernetwork generates it from the room's s2 (each (cell, action) read counts as one evaluation).
+  policy's duration head for each abstract action's cost; every call of either counts as one model evaluation
+  (f2 once per (place, exit); a duration for each exit f2 gives as open, except straight back out of the door
+  the agent came in by). The goal may be any cell: the last leg, inside the goal's room, is planned on that
+  room's transition function as the hypernetwork generates it from the room's remembered s2, where the
+  exploration saw a step happen otherwise, as it happened (each (cell, action) read counts as one evaluation).
 """
 
 from __future__ import annotations
@@ -98,6 +103,8 @@ class Lower:
         cell = pos[:, 0] * w + pos[:, 1]
         done |= ~is_exit & (cell == target)
         halted = np.zeros(b, dtype=bool)
+        visited = np.zeros((b, self.shape[0] * w), dtype=bool)
+        visited[np.arange(b), cell] = True
         for _ in range(max_steps):
             if budget is not None:
                 halted |= steps >= budget
@@ -109,25 +116,34 @@ class Lower:
             slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
                                                      stop, trace)
             done |= exit_move | (live & ~is_exit & (cell == target))
+            # The policy is a deterministic function of the cell (a2 and s2 fixed): back on a cell it has stood
+            # on (a bump into a wall, or a loop), it would go round for ever. It stops there.
+            halted |= live & ~done & (crossed < 0) & visited[np.arange(b), cell]
+            visited[np.arange(b), cell] |= live
         return slot, pos, steps, done, crossed
 
     def run_exit(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
                  max_steps: int, stop: tuple[int, int] | None = None, trace: list[int] | None = None,
-                 budget: np.ndarray | None = None) -> OptionOutcome:
-        """Exit `a2` (B,) by the policy; where the policy does not complete it, by the room's learned table
-        generated from the same s2 (walk to the door cell, then the exit move), with what is left of the
-        budget. Same returns as `run_subgoal`; `done` False only where neither reached the door."""
+                 budget: np.ndarray | None = None, table: np.ndarray | None = None,
+                 policy: bool = True) -> OptionOutcome:
+        """Exit `a2` (B,) by the policy; where the policy does not complete it (from the start, with `policy`
+        False), by the room's table (B, n, 4): `table`, else the one generated from the same s2 (walk to the
+        door cell, then the exit move), with what is left of the budget. Same returns as `run_subgoal`; `done`
+        False only where neither reached the door."""
         b = len(slot)
         budget = np.full(b, max_steps) if budget is None else budget
-        slot, pos, steps, done, crossed = self.run_subgoal(layout, slot, pos, a2, s2, np.full(b, -1), max_steps,
-                                                           stop, trace, budget)
+        if policy:
+            slot, pos, steps, done, crossed = self.run_subgoal(layout, slot, pos, a2, s2, np.full(b, -1),
+                                                               max_steps, stop, trace, budget)
+        else:
+            steps, done, crossed = np.zeros(b, dtype=np.int64), np.zeros(b, dtype=bool), np.full(b, -1)
         w = self.shape[1]
         on_goal = np.zeros(b, dtype=bool) if stop is None else (slot == stop[0]) & (
             pos[:, 0] * w + pos[:, 1] == stop[1])
         retry = np.flatnonzero(~done & ~on_goal & (steps < budget) & (crossed < 0))
         if not len(retry):
             return slot, pos, steps, done, crossed
-        table = model_table(self.model, s2[retry], self.shape)
+        table = model_table(self.model, s2[retry], self.shape) if table is None else table[retry]
         door = self.doors[a2[retry]]
         rs, rp, rsteps, at_door, rcross = self.run_to_cell(layout, slot[retry], pos[retry], table, door,
                                                            max_steps, stop, trace, budget[retry] - steps[retry])
@@ -170,26 +186,36 @@ class Lower:
                     target: np.ndarray, max_steps: int, stop: tuple[int, int] | None = None,
                     trace: list[int] | None = None, budget: np.ndarray | None = None) -> OptionOutcome:
         """Walk to cell `target` (B,) of the current room, greedily on value iteration over the room's learned
-        table (B, n, 4), re-read from the observed cell at every step (closed loop). Same returns as
-        `run_subgoal` (a step through a door, which the table does not foresee, ends the walk there)."""
+        table (B, n, 4), re-read from the observed cell at every step (closed loop). A step that ends elsewhere
+        than the table says (a wall it did not know, an opening it did not know) corrects that entry of the
+        agent's copy of the table, and the values are computed again: what the agent saw overrides what the
+        model predicted. Same returns as `run_subgoal` (a step through a door, which the table does not
+        foresee, ends the walk there)."""
         w = self.shape[1]
         b = len(slot)
+        table = table.copy()
         v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
         steps = np.zeros(b, dtype=np.int64)
         cell = pos[:, 0] * w + pos[:, 1]
         done = cell == target
         crossed = np.full(b, -1, dtype=np.int64)
         halted = np.zeros(b, dtype=bool)
+        rows = np.arange(b)
         for _ in range(max_steps):
             if budget is not None:
                 halted |= steps >= budget
             if (done | halted).all():
                 break
-            act = np.take_along_axis(v, table[np.arange(b), cell], axis=1).argmin(1)  # (B,)
+            act = np.take_along_axis(v, table[rows, cell], axis=1).argmin(1)  # (B,)
             live = ~done & ~halted
+            before = cell
             slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
                                                      stop, trace)
             done |= live & (cell == target)
+            wrong = np.flatnonzero(live & (crossed < 0) & (table[rows, before, act] != cell))
+            if len(wrong):
+                table[wrong, before[wrong], act[wrong]] = cell[wrong]
+                v[wrong] = value_iteration(table[wrong], target[wrong, None])[:, 0]
         return slot, pos, steps, done, crossed
 
 
@@ -203,9 +229,30 @@ class Exploration:
     primitive_steps: int
     true_room: np.ndarray  # (n_records,) room type index of each record's room (for scoring only)
     true_room_next: np.ndarray
+    seen: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))  # (M, 4) (place id,
+    # cell, action, cell after) of every step the exploration took inside a room: what the agent saw happen
 
     def place_id(self) -> dict[tuple[int, int], int]:
         return {p: i for i, p in enumerate(self.places)}
+
+
+class _Witness:
+    """The world as the exploring agent meets it: `step` moves by the true dynamics (`Layout.step`) and notes,
+    for a batch of one, each step's (cell, action, cell after) in the room's own frame; the rest is the layout's."""
+
+    def __init__(self, layout: Layout):
+        self.layout, self.steps = layout, []
+        self.w = layout.room_shape[1]
+
+    def __getattr__(self, name):
+        return getattr(self.layout, name)
+
+    def step(self, slot: np.ndarray, pos: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        new_slot, new_pos = self.layout.step(slot, pos, action)
+        if len(slot) == 1:
+            self.steps.append((int(pos[0, 0] * self.w + pos[0, 1]), int(action[0]),
+                               int(new_pos[0, 0] * self.w + new_pos[0, 1])))
+        return new_slot, new_pos
 
 
 def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place: tuple[int, int],
@@ -215,10 +262,20 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
     `high_steps`). On entering a room the agent infers its s2 by a short walk; each exit taken is one
     higher-level step. An exit that neither the policy nor the learned table brings to its door is not recorded
     (nothing was learned of it), the room's s2 is inferred again from a fresh walk, and the exit is tried again
-    later, from wherever the agent then stands, up to three times."""
+    later, from wherever the agent then stands, up to three times. Every step taken inside a room is kept in
+    `seen`, under the place the agent believes it is in."""
+    layout = _Witness(layout)
+    seen: list[tuple[int, int, int, int]] = []
+
+    def witnessed(place_id: int, since: int) -> None:  # the steps since `since` happened in place_id
+        for cell, act, after in layout.steps[since:]:
+            if not lower.crossing(np.array([cell]), np.array([after]), np.array([act]))[0]:
+                seen.append((place_id, cell, act, after))
+
     s = np.array([slot])
     p = np.array([pos])
     s2, s, p, prim = lower.infer_s2(layout, s, p, rng)
+    witnessed(0, 0)
     rec: dict[str, list] = {k: [] for k in ("place", "s2", "a2", "opened", "s2_next", "place_next")}
     rooms, rooms_next = [], []
     ids: dict[tuple[int, int], int] = {place: 0}
@@ -237,7 +294,9 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
                 break  # every exit of every place reached has been tried: the exploration is complete
         room = int(layout.slot_room[s[0]])
         n_cells = lower.shape[0] * lower.shape[1]
+        since = len(layout.steps)
         s, p, steps, done, crossed = lower.run_exit(layout, s, p, np.array([a2]), s2, 4 * n_cells)
+        witnessed(here, since)
         prim += int(steps[0])
         failed[here, a2] = failed.get((here, a2), 0) + 1
         if not done[0] and crossed[0] < 0:
@@ -246,7 +305,9 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
             # Neither the policy nor the learned table reached the door: nothing is learned of this exit, and
             # the room's s2 is suspect. Infer it again from a fresh walk (the walk that gave it may have told
             # too little), and go on with that.
+            since = len(layout.steps)
             s2, s, p, walk = lower.infer_s2(layout, s, p, rng)
+            witnessed(here, since)
             prim += walk
             seen_s2[here].append(s2[0])
             continue
@@ -259,7 +320,9 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
             graph[here][went] = ids[place]
             tried.add((here, went))
             graph.setdefault(ids[place], {})
+            since = len(layout.steps)
             s2_next, s, p, walk = lower.infer_s2(layout, s, p, rng)
+            witnessed(ids[place], since)
             prim += walk
             seen_s2.setdefault(ids[place], []).append(s2_next[0])
         for k, v in zip(rec, (here, s2[0], went if went >= 0 else a2, went >= 0, s2_next[0], ids[place]),
@@ -278,7 +341,8 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
                  # f2's target: the next place's s2 averaged over every visit (one walk's inference is noisy)
                  "s2_target": place_s2[place_next], "s2_memory": place_s2[np.array(rec["place"], dtype=np.int64)]},
         places=places, place_s2=place_s2, primitive_steps=prim,
-        true_room=np.array(rooms), true_room_next=np.array(rooms_next))
+        true_room=np.array(rooms), true_room_next=np.array(rooms_next),
+        seen=np.array(seen, dtype=np.int64).reshape(-1, 4))
 
 
 def _towards_untried(graph: dict[int, dict[int, int]], here: int, tried: set[tuple[int, int]]) -> int:
@@ -343,14 +407,22 @@ class Planner:
     lower: Lower
     f2: AbstractTransition
     memory: Exploration
+    walk_exits: bool = False  # execute exits on the place's remembered table (closed loop), not by the policy
     _ids: dict = field(init=False)
     _tables: np.ndarray = field(init=False)
 
     def __post_init__(self):
         self._ids = self.memory.place_id()
         # each remembered place's transition function, as generated from its s2 (read lazily by `plan`: only
-        # the cells and actions a search reads count as model evaluations)
+        # the cells and actions a search reads count as model evaluations), where the exploration saw a step
+        # happen otherwise, as it happened
         self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
+        self._witnessed(np.arange(len(self._tables)))
+
+    def _witnessed(self, places: np.ndarray) -> None:
+        seen = self.memory.seen
+        seen = seen[np.isin(seen[:, 0], places)]
+        self._tables[seen[:, 0], seen[:, 1], seen[:, 2]] = seen[:, 3]
 
     def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
@@ -360,6 +432,7 @@ class Planner:
         i = self._ids[place]
         self.memory.place_s2[i] = s2[0]
         self._tables[i] = model_table(self.lower.model, s2, self.lower.shape)[0]
+        self._witnessed(np.array([i]))
         return slot, pos, walk
 
     def table(self, place: tuple[int, int]) -> np.ndarray:
@@ -394,7 +467,7 @@ class Planner:
         evals = 0
         reads: set[tuple[tuple[int, int], int, int]] = set()  # (place, cell, action) the last legs read
         s2_of = {start_place: mem.place_s2[ids[start_place]]}
-        f2_of: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        f2_of: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}  # (place, a2) ->
         start = (start_place, start_cell)
         best: dict = {start: 0.0}
         parent: dict[tuple, tuple] = {}
@@ -418,22 +491,29 @@ class Planner:
                 for cell, leg in _legs(self.table(place), entry, goals[place], room_reads).items():
                     edges.append((GOTO, float(leg), ("goal", place, cell)))
                 reads |= {(place, *r) for r in room_reads}
-            dur = self.lower.policy.steps(np.full(len(EXITS), entry), np.arange(len(EXITS)),
-                                          s2_of[place][None].repeat(len(EXITS), 0))
-            evals += len(EXITS)
-            if place not in f2_of:  # f2 depends on the place and its s2, not on the entry cell: once per place
-                # f2's input is the s2 the agent remembers of the place, so its predictions do not drift along a
-                # chain of predictions; its output is the s2 the policy uses in the next room.
-                here_s2 = mem.place_s2[ids[place]][None].repeat(4, 0)
-                f2_of[place] = self.f2.predict(np.full(4, ids[place]), here_s2, np.arange(4))
-                evals += 4
-            opened, s2_next = f2_of[place]
+            back = int(np.flatnonzero(self.lower.doors == entry)[0]) if entry in self.lower.doors else -1
+            ways = []  # exits worth a duration call: open under f2, to a remembered place, not back out the way in
+            # (under the triangle inequality going out and straight back never shortens a path)
             for a2 in range(len(EXITS)):
-                nplace = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
-                if not opened[a2] or nplace not in ids:
+                if a2 == back:
                     continue
-                s2_of.setdefault(nplace, s2_next[a2])
-                edges.append((a2, max(float(dur[a2]), 1.0), (nplace, int(self.lower.doors[a2 ^ 1]))))
+                if (place, a2) not in f2_of:  # f2 depends on the place and its s2, not on the entry: once each
+                    # f2's input is the s2 the agent remembers of the place, so its predictions do not drift along
+                    # a chain of predictions; its output is the s2 the policy uses in the next room.
+                    f2_of[place, a2] = self.f2.predict(np.array([ids[place]]), mem.place_s2[ids[place]][None],
+                                                       np.array([a2]))
+                    evals += 1
+                opened, s2_next = f2_of[place, a2]
+                nplace = (place[0] + int(MOVES[a2][0]), place[1] + int(MOVES[a2][1]))
+                if opened[0] and nplace in ids:
+                    s2_of.setdefault(nplace, s2_next[0])
+                    ways.append((a2, nplace))
+            if ways:
+                dur = self.lower.policy.steps(np.full(len(ways), entry), np.array([a for a, _ in ways]),
+                                              s2_of[place][None].repeat(len(ways), 0))
+                evals += len(ways)
+                edges += [(a2, max(float(t), 1.0), (nplace, int(self.lower.doors[a2 ^ 1])))
+                          for (a2, nplace), t in zip(ways, dur, strict=True)]
             for a2, step_cost, nxt in edges:
                 c = cost + step_cost
                 if nxt not in closed and c < best.get(nxt, np.inf):
@@ -456,13 +536,15 @@ class Planner:
     def run_option(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: int, s2: np.ndarray,
                    target: int, place: tuple[int, int], max_steps: int, stop: tuple[int, int] | None = None,
                    trace: list[int] | None = None) -> OptionOutcome:
-        """One abstract action of a plan in the true world, for a batch of one: an exit by the policy, GOTO by
-        the learned table of `place` (an exit the policy fails falls back on the table: `Lower.run_exit`).
-        Returns what `Lower.run_subgoal` returns."""
+        """One abstract action of a plan in the true world, for a batch of one: an exit by the policy (with
+        `walk_exits`, on `place`'s remembered table), GOTO on that table (an exit the policy fails falls back on
+        the table generated from the plan's s2: `Lower.run_exit`). Returns what `Lower.run_subgoal` returns."""
         if a2 == GOTO:
             return self.lower.run_to_cell(layout, slot, pos, self.table(place)[None], np.array([target]),
                                           max_steps, stop, trace)
-        return self.lower.run_exit(layout, slot, pos, np.array([a2]), s2[None], max_steps, stop, trace)
+        return self.lower.run_exit(layout, slot, pos, np.array([a2]), s2[None], max_steps, stop, trace,
+                                   table=self.table(place)[None] if self.walk_exits else None,
+                                   policy=not self.walk_exits)
 
     def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0,
                 replans: int = 3) -> tuple[int, tuple[int, int], int, bool]:

@@ -10,6 +10,7 @@ import numpy as np
 from apclab.agents.hierarchy import Exploration, Lower, Planner, explore
 from apclab.agents.learn import learn_policy, score_policy
 from apclab.agents.search import astar_search, graph_search, state_id, tree_search_cost
+from apclab.config import ConfigError, preset
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import World, load_rooms, load_world
 from apclab.errors import ApclabError
@@ -29,6 +30,9 @@ class HierarchyParams:
     policy_fit_steps: int = 800
     explore_steps: int = 0  # higher-level steps of the exploration; 0 = 10 per room of the world
     n_basis: int = 0  # K of the lower level's basis mixture; 0 = model.n_basis of the config
+    lr: float = 0.0  # the lower level's learning rate; 0 = train.lr of the config
+    paper_inference: bool = False  # the lower level infers s2 as the paper does (one Adam step per transition at
+    # eta 0.1 on its error alone), in training and in the rooms, in place of the config's inference section
     seed: int = 0
 
 
@@ -47,13 +51,17 @@ def learn_lower(ctx: Context, world: World, tag: str = "rooms") -> tuple[Lower, 
     """Train APC on random walks in the world's room types (each alone), then learn the subgoal policy."""
     p = ctx.params
     rooms = world_rooms(world)
+    if p.lr < 0:
+        raise ConfigError(f"--set exp.lr: must be >= 0 (0: train.lr of the config), got {p.lr}")
     if rooms[0].shape[0] < 3 or rooms[0].shape[1] < 3:
         raise ApclabError(f"world rooms must be at least 3x3 for doors and subgoals, got {rooms[0].shape}")
-    cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes))
+    cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes, lr=p.lr or ctx.cfg.train.lr))
     if p.n_basis:
         cfg = replace(cfg, model=replace(cfg.model, n_basis=p.n_basis))
+    if p.paper_inference:
+        cfg = replace(cfg, inference=preset("paper").inference)
     model, _, _ = train_rooms(ctx, tag, rooms, p.tau, p.train_episodes, cfg=cfg, seed=p.seed + 1)
-    lower, fit = learn_policy(model, ctx.cfg.inference, rooms, p.walks_per_room, p.tau, seed=p.seed,
+    lower, fit = learn_policy(model, cfg.inference, rooms, p.walks_per_room, p.tau, seed=p.seed,
                               fit_steps=p.policy_fit_steps)
     scores = score_policy(lower, rooms, seed=p.seed + 1)
     ctx.log(f"policy: success {scores['policy_success_rate']:.3f}, optimal share {scores['policy_optimal_share']:.3f}")
@@ -79,9 +87,9 @@ def explore_world(ctx: Context, lower: Lower, layout: Layout, seed: int, steps: 
     return explore(lower, layout, slot, pos, place, n, np.random.default_rng([seed, 3]))
 
 
-def learn_planner(lower: Lower, memory: Exploration, seed: int) -> Planner:
+def learn_planner(lower: Lower, memory: Exploration, seed: int, walk_exits: bool = False) -> Planner:
     f2 = fit_f2(memory.records, len(memory.places), lower.model.cfg.d, seed=seed)
-    return Planner(lower, f2, memory)
+    return Planner(lower, f2, memory, walk_exits)
 
 
 def f2_scores(planner: Planner, held_out: Exploration, zero_s2: bool = False,

@@ -46,19 +46,22 @@ class Params(HierarchyParams):
     wall_share: float = 0.2  # share of interior cells drawn as walls in a random room type
     queries: int = 12  # planning queries per (room side, world size)
     train_episodes: int = 32_000
+    lr: float = 0.01  # the lower level's (chosen on validation walks: the learned tables' accuracy)
+    paper_inference: bool = True  # (chosen on validation walks, and 5x faster to train than `small`'s)
+    walk_exits: bool = True  # exits walked on the remembered table, not by the policy (chosen on a validation
+    # world: path over optimal 1.13 against 1.19 at 100 rooms of side 9)
     explore_per_room: int = 20  # most higher-level steps of each world's exploration, per room (it stops
     # by itself once every exit of every place it found has been tried)
 
 
 def params_for(preset: str) -> Params:
-    """`small` runs room sides 5 and 7 (about 11 minutes on 2 cores); side 9 needs a longer-trained lower level
-    than a 10-minute budget allows: `paper` runs all three sides on 64,000 walks each."""
+    """`small` runs room sides 5, 7 and 9 on 32,000 walks each; `paper` on 64,000."""
     if preset == "debug":
         return Params(room_sides=(5,), world_sides=(2, 3), train_episodes=6_400, walks_per_room=8,
                       policy_fit_steps=300, queries=4, n_basis=16)
     if preset == "paper":
         return Params(train_episodes=64_000)
-    return Params(room_sides=(5, 7))
+    return Params()
 
 
 def room_types(p: Params, side: int) -> dict:
@@ -87,7 +90,7 @@ def run(ctx: Context) -> dict:
             layout = Layout.from_world(world)
             (ctx.out / f"world-{side}-{ws}x{ws}.world").write_text(world.to_text())
             memory = explore_world(ctx, lower, layout, p.seed, steps=p.explore_per_room * layout.n_slots)
-            planner = learn_planner(lower, memory, p.seed)
+            planner = learn_planner(lower, memory, p.seed, p.walk_exits)
             table, coords = world_table(layout), world_coords(layout)
             dist = room_distances(layout)
             qs = []
