@@ -491,7 +491,9 @@ class Planner:
                 for cell, leg in _legs(self.table(place), entry, goals[place], room_reads).items():
                     edges.append((GOTO, float(leg), ("goal", place, cell)))
                 reads |= {(place, *r) for r in room_reads}
-            back = int(np.flatnonzero(self.lower.doors == entry)[0]) if entry in self.lower.doors else -1
+            # the door the agent came in by (none at the start, even on a door cell: it came in by no door)
+            back = int(np.flatnonzero(self.lower.doors == entry)[0]) if node != start and entry in self.lower.doors \
+                else -1
             ways = []  # exits worth a duration call: open under f2, to a remembered place, not back out the way in
             # (under the triangle inequality going out and straight back never shortens a path)
             for a2 in range(len(EXITS)):
