@@ -329,3 +329,61 @@ def test_exploration_keeps_what_it_saw_and_the_planner_trusts_it():
     untouched[seen[:, 0], seen[:, 1], seen[:, 2]] = False
     np.testing.assert_array_equal(tables[untouched], generated[untouched])
     assert (generated[~untouched] != tables[~untouched]).any()  # the untrained model was wrong somewhere it saw
+
+
+def test_planner_with_exact_models_plans_and_walks_shortest_paths():
+    """Given the true models (tables of each room type, exact durations, the true doors), APC's plan over
+    abstract actions is a shortest path, Dijkstra and A* alike, from any start cell (door cells included: the
+    start came in by no door) to any free cell of another room; walked on the tables it takes exactly that many
+    steps."""
+    import torch
+
+    from apclab.agents.hierarchy import Exploration, Lower, Planner
+    from apclab.models.abstract import door_cells
+
+    rooms = random_rooms(5, 3, seed=6)
+    layout = Layout.from_world(random_world(rooms, 3, 3, seed=6))
+    types = [rooms[n] for n in layout.room_names]
+    k, n = len(types), 25
+    tables = np.stack([world_table(Layout.from_rooms([r])) for r in types])  # (K, 25, 4): within a room
+    doors = door_cells((5, 5)) @ np.array([5, 1])
+    to_door = np.stack([[distances_to(t, int(d)) for d in doors] for t in tables])  # (K, 4, 25)
+
+    class TrueRooms:
+        def predict(self, z, cells, actions):
+            nxt = tables[z.argmax(-1).numpy(), cells[:, 0].argmax(-1).numpy(), actions[:, 0].numpy()]
+            return torch.nn.functional.one_hot(torch.as_tensor(nxt), n).float()[:, None], None
+
+    class TrueDurations:
+        def steps(self, cell, a2, s2):
+            return (to_door[s2.argmax(-1), a2, cell] + 1).astype(np.float32)  # the exit move counts
+
+    places = [tuple(int(v) for v in layout.slot_cell[s]) for s in range(layout.n_slots)]
+    onehot = np.eye(k, dtype=np.float32)[layout.slot_room]
+
+    class TrueDoors:
+        def predict(self, place, s2, a2):
+            nb = layout.neighbour[place, a2]
+            return nb >= 0, onehot[np.maximum(nb, 0)]
+
+    memory = Exploration(records={}, places=places, place_s2=onehot, primitive_steps=0,
+                         true_room=np.zeros(0), true_room_next=np.zeros(0))
+    lower = Lower(TrueRooms(), None, TrueDurations(), (5, 5))
+    planner = Planner(lower, TrueDoors(), memory, walk_exits=True)
+    world = world_table(layout)
+    rng = np.random.default_rng(0)
+    starts = 0
+    for s_slot in range(layout.n_slots):
+        free = [int(r * 5 + c) for r, c in layout.free_cells(s_slot)]
+        for start in [int(d) for d in doors] + [int(rng.choice(free))]:
+            g_slot = int(rng.choice([g for g in range(layout.n_slots) if g != s_slot]))
+            goal = int(rng.choice([int(r * 5 + c) for r, c in layout.free_cells(g_slot)]))
+            optimal = graph_search(world, state_id(layout, s_slot, divmod(start, 5)),
+                                   state_id(layout, g_slot, divmod(goal, 5)))[0]
+            for heuristic in (False, True):
+                plan = planner.plan(places[s_slot], start, places[g_slot], goal, heuristic=heuristic)
+                assert plan is not None and plan.predicted_steps == optimal, (s_slot, start, heuristic)
+            slot, pos, steps, ok = planner.execute(layout, plan, s_slot, divmod(start, 5))
+            assert ok and (slot, pos[0] * 5 + pos[1]) == (g_slot, goal) and steps == optimal
+            starts += 1
+    assert starts == 5 * layout.n_slots
