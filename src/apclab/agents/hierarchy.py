@@ -265,12 +265,12 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
     later, from wherever the agent then stands, up to three times. Every step taken inside a room is kept in
     `seen`, under the place the agent believes it is in."""
     layout = _Witness(layout)
-    seen: list[tuple[int, int, int, int]] = []
+    seen: list[np.ndarray] = []
 
     def witnessed(place_id: int, since: int) -> None:  # the steps since `since` happened in place_id
-        for cell, act, after in layout.steps[since:]:
-            if not lower.crossing(np.array([cell]), np.array([after]), np.array([act]))[0]:
-                seen.append((place_id, cell, act, after))
+        new = np.array(layout.steps[since:], dtype=np.int64).reshape(-1, 3)  # (cell, action, cell after)
+        inside = new[~lower.crossing(new[:, 0], new[:, 2], new[:, 1])]  # a step through a door left the room
+        seen.append(np.concatenate([np.full((len(inside), 1), place_id), inside], axis=1))
 
     s = np.array([slot])
     p = np.array([pos])
@@ -342,7 +342,7 @@ def explore(lower: Lower, layout: Layout, slot: int, pos: tuple[int, int], place
                  "s2_target": place_s2[place_next], "s2_memory": place_s2[np.array(rec["place"], dtype=np.int64)]},
         places=places, place_s2=place_s2, primitive_steps=prim,
         true_room=np.array(rooms), true_room_next=np.array(rooms_next),
-        seen=np.array(seen, dtype=np.int64).reshape(-1, 4))
+        seen=np.concatenate(seen).astype(np.int64))
 
 
 def _towards_untried(graph: dict[int, dict[int, int]], here: int, tried: set[tuple[int, int]]) -> int:
