@@ -35,6 +35,10 @@ class HierarchyParams:
     # eta 0.1 on its error alone), in training and in the rooms, in place of the config's inference section
     seed: int = 0
 
+    def __post_init__(self):  # checked when `--set exp.lr=...` is applied, before anything is written
+        if self.lr < 0:
+            raise ConfigError(f"--set exp.lr: must be >= 0 (0: train.lr of the config), got {self.lr}")
+
 
 def load_layout(p) -> tuple[World, Layout]:
     rooms = load_rooms(p.rooms or None)
@@ -51,8 +55,6 @@ def learn_lower(ctx: Context, world: World, tag: str = "rooms") -> tuple[Lower, 
     """Train APC on random walks in the world's room types (each alone), then learn the subgoal policy."""
     p = ctx.params
     rooms = world_rooms(world)
-    if p.lr < 0:
-        raise ConfigError(f"--set exp.lr: must be >= 0 (0: train.lr of the config), got {p.lr}")
     if rooms[0].shape[0] < 3 or rooms[0].shape[1] < 3:
         raise ApclabError(f"world rooms must be at least 3x3 for doors and subgoals, got {rooms[0].shape}")
     cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes, lr=p.lr or ctx.cfg.train.lr))
