@@ -211,6 +211,7 @@ def test_new_world_debug(hierarchy_runs):
 def test_planning_scale_debug(tmp_path):
     m = run_experiment("planning-scale", tmp_path, preset("debug"), "debug", {})
     assert m["goal_cells"] == "any"
+    assert m["lower_level_inference"]["steps_per_transition"] == 1 and m["lower_level_inference"]["eta"] == 0.1
     rows = m["by_size"]
     assert [(r["rooms"], r["room_side"]) for r in rows] == [(4, 5), (9, 5)]
     for r in rows:

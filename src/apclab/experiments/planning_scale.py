@@ -12,7 +12,7 @@ in their own columns rather than added to each query.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -128,6 +128,8 @@ def run(ctx: Context) -> dict:
     big = max(rows, key=lambda r: (r["rooms"], r["room_side"]))
     metrics = {
         "goal_cells": "any",
+        # what the lower levels inferred s2 with (the config below shows the preset's own; exp.paper_inference)
+        "lower_level_inference": asdict(lower.inference),
         "success_rate": float(np.mean([r["success_rate"] for r in rows])),
         "success_rate_largest": big["success_rate"],
         "path_over_optimal_largest": big["path_over_optimal"],
