@@ -467,7 +467,7 @@ class Planner:
         evals = 0
         reads: set[tuple[tuple[int, int], int, int]] = set()  # (place, cell, action) the last legs read
         s2_of = {start_place: mem.place_s2[ids[start_place]]}
-        f2_of: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}  # (place, a2) ->
+        f2_of: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}  # (place, a2): f2's answer
         start = (start_place, start_cell)
         best: dict = {start: 0.0}
         parent: dict[tuple, tuple] = {}
