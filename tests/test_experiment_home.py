@@ -1,5 +1,5 @@
 """Experiment `home-clusters` on the debug preset: it collects, trains, evaluates and writes its metrics (each
-within its bounds), its two figures and summary.md; a second run reuses the datasets and the trained run."""
+within its bounds), its three figures and summary.md; a second run reuses the datasets and the trained run."""
 
 import json
 import math
@@ -20,11 +20,18 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     m = run_experiment("home-clusters", out, preset("debug"), "debug", {})
     for key in ("ari", "room_accuracy", "silhouette"):
         assert -1.0 <= m[key] <= 1.0, key
-    for key in ("ari_pe", "room_accuracy_pe", "ari_amortized_same_episodes", "room_accuracy_amortized_same_episodes"):
+    for key in ("ari_pe", "room_accuracy_pe", "ari_pe_refined", "room_accuracy_pe_refined",
+                "ari_amortized_same_episodes", "room_accuracy_amortized_same_episodes"):
         assert -1.0 <= m[key] <= 1.0, key
-    for key in ("psnr_model", "psnr_copy_last_frame", "psnr_model_pe", "psnr_model_depth",
-                "psnr_copy_last_frame_depth", "psnr_model_other_room_s2"):
+    for key in ("psnr_causal", "psnr_in_sample", "psnr_copy_last_frame", "psnr_in_sample_pe",
+                "psnr_in_sample_pe_refined", "psnr_causal_depth", "psnr_copy_last_frame_depth",
+                "psnr_causal_other_room_s2", "psnr_in_sample_other_room_s2"):
         assert 0.0 < m[key] < 100.0 and math.isfinite(m[key]), key
+    for key in ("rollout_psnr", "rollout_psnr_copy", "rollout_ssim", "rollout_ssim_copy"):
+        assert list(m[key]) == ["1", "2", "3", "4"], key  # tau = 4: every k up to it
+    assert m["rollout_psnr"]["1"] == pytest.approx(m["psnr_causal"], abs=1e-4)  # one step imagined = causal
+    assert m["rollout_psnr_copy"]["1"] == pytest.approx(m["psnr_copy_last_frame"], abs=1e-9)
+    assert set(m["bars"]) == {"ari", "psnr_causal", "rollout_5"} and 1 <= m["s2_dims_95"] <= 8
     assert (m["n_episodes"], m["pe_n_episodes"], m["n_reference_episodes"]) == (20, 10, 20)
     assert m["rooms"] == ["kitchen", "living", "bedroom", "bathroom", "study"]
     assert m["train_updates"] == 10  # 2 epochs x 40 episodes / batch 8
@@ -32,10 +39,10 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     assert 0.0 <= m["share_episodes_leaving_start_room"] <= 1.0
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["ari"] == m["ari"] and saved["preset"] == "debug" and saved["params"]["tau"] == 4
-    for f in ("home_predictions.png", "home_s2_pca.png", "summary.md"):
+    for f in ("home_predictions.png", "home_rollouts.png", "home_s2_pca.png", "summary.md"):
         assert (out / f).stat().st_size > 1000, f
     assert "psnr_copy_last_frame" in (out / "summary.md").read_text()
     # a second run reuses the collected datasets and the finished training run
     again = run_experiment("home-clusters", out, preset("debug"), "debug", {})
     assert "collect_train_seconds" not in again and again["ari"] == m["ari"]
-    assert again["psnr_model"] == m["psnr_model"]
+    assert again["psnr_causal"] == m["psnr_causal"]

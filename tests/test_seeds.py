@@ -35,6 +35,15 @@ def test_aggregate_averages_headline_metrics_and_keeps_the_rest():
     assert m["alphas"] == [0.0, 1.0] and "alphas_seeds" not in m and m["names"] == ["a"] and m["seeds"] == 2
 
 
+def test_aggregate_averages_an_object_of_numbers_key_by_key():
+    m = aggregate([{"rollout_psnr": {"1": 20.0, "5": 18.0}, "bars": {"ari": True}},
+                   {"rollout_psnr": {"1": 22.0, "5": 17.0}, "bars": {"ari": False}}])
+    assert m["rollout_psnr"] == pytest.approx({"1": 21.0, "5": 17.5})  # the object keeps only its keys
+    assert m["rollout_psnr_seeds"] == {"1": [20.0, 22.0], "5": [18.0, 17.0]}
+    assert m["rollout_psnr_ci95"]["5"] == pytest.approx(interval([18.0, 17.0]))
+    assert m["bars"] == {"ari": False} and m["bars_seeds"] == {"ari": [True, False]}
+
+
 def test_an_experiment_over_three_seeds(tmp_path):
     m = run_experiment("sweep-length", tmp_path, preset("debug"), "debug", {"taus": "2"}, seeds=3)
     on_disk = json.loads((tmp_path / "metrics.json").read_text())

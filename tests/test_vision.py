@@ -13,7 +13,7 @@ import torch
 
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
-from apclab.vision.evaluation import infer_s2_by_errors
+from apclab.vision.evaluation import dims_for, infer_s2_by_errors, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
 from apclab.vision.model import VisionAPC, frames_to_input, low_res
 from apclab.vision.training import load_batch, losses, train_vision
@@ -96,6 +96,63 @@ def test_amortized_s2_by_pool(pool):
         assert float((repeated - s2).abs().max()) > 1e-4
 
 
+@pytest.mark.parametrize("pool", ["mean", "max"])
+def test_online_s2_and_causal_predictions_never_see_the_frame_they_predict(pool):
+    """s2_t reads frames 0..t only (its last row is the whole-sequence s2), so the prediction of x_{t+1} and
+    every rollout from frame t are unchanged when frames after t are replaced; a rollout of one step is the
+    causal next-frame prediction."""
+    torch.manual_seed(0)
+    m = VisionAPC(parse_set([f"vision.context_pool={pool}"], DEBUG), 16, 3).eval()
+    x, a = torch.rand(3, 5, 4, 16, 16), torch.randint(0, 3, (3, 4))
+    with torch.no_grad():
+        online = m.infer_s2_causal(x)
+        torch.testing.assert_close(online[:, -1], m.infer_s2(x), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(online[:, 1], m.infer_s2(x[:, :2]), rtol=1e-5, atol=1e-6)
+        pred, s2 = m.predict_frames_causal(x, a)
+        rolled = m.imagine(x, a, (1, 2, 4))
+        torch.testing.assert_close(rolled[1], pred, rtol=1e-5, atol=1e-6)
+        assert rolled[2].shape == (3, 3, 4, 16, 16) and rolled[4].shape == (3, 1, 4, 16, 16)
+        for t in range(4):  # frames t+1.. replaced by noise
+            y = x.clone()
+            y[:, t + 1 :] = torch.rand_like(y[:, t + 1 :])
+            torch.testing.assert_close(m.predict_frames_causal(y, a)[0][:, : t + 1], pred[:, : t + 1], rtol=0, atol=0)
+            other = m.imagine(y, a, (1, 2, 4))
+            for k in (1, 2, 4):
+                torch.testing.assert_close(other[k][:, : t + 1], rolled[k][:, : t + 1], rtol=0, atol=0)
+        assert float((m.predict_frames_causal(torch.rand_like(x), a)[0] - pred).abs().max()) > 1e-6  # frames matter
+    with pytest.raises(ValueError, match="rollout lengths"):
+        m.imagine(x, a, (5,))
+
+
+def test_ssim_and_the_dimensions_s2_uses():
+    x = torch.rand(2, 4, 32, 32)
+    torch.testing.assert_close(ssim(x, x), torch.ones(2))
+    assert float(ssim(x, (x + 0.3 * torch.rand_like(x)).clamp(0, 1)).max()) < 0.95
+    p, q = (torch.full((1, 4, 16, 16), v, dtype=torch.float64) for v in (0.2, 0.6))  # flat: luminance term only
+    c1 = 0.01**2
+    assert float(ssim(p, q)) == pytest.approx((2 * 0.2 * 0.6 + c1) / (0.2**2 + 0.6**2 + c1), rel=1e-5)
+    rng = np.random.default_rng(0)
+    plane = rng.normal(size=(200, 2)) @ rng.normal(size=(2, 32))  # 32-d points on a plane
+    assert dims_for(plane) == 2 and dims_for(rng.normal(size=(200, 32))) > 20 and dims_for(np.ones((5, 3))) == 0
+
+
+def test_prediction_errors_refine_the_amortized_guess():
+    """From `init`, zero steps return the guess; steps lower the episode's prediction error below the guess's."""
+    torch.manual_seed(0)
+    m = VisionAPC(DEBUG, 16, 3)
+    x, a = torch.rand(2, 4, 4, 16, 16), torch.randint(0, 3, (2, 3))
+    guess = m.infer_s2(x).detach()
+    torch.testing.assert_close(infer_s2_by_errors(m, DEBUG, x, a, steps=0, init=guess), guess)
+    refined = infer_s2_by_errors(m, DEBUG, x, a, steps=20, init=guess)
+    m.eval()
+
+    def err(z):
+        with torch.no_grad():
+            return float(((m.predict_frames(z, x, a) - x[:, 1:]) ** 2).sum())
+
+    assert err(refined) < err(guess)
+
+
 def test_prediction_error_inference_batched_equals_one_at_a_time():
     torch.manual_seed(0)
     m = VisionAPC(DEBUG, 16, 3)
@@ -121,6 +178,23 @@ def test_resume_equals_uninterrupted(tmp_path):
         assert torch.equal(p, q), k
     with pytest.raises(Exception, match="another config"):
         train_vision(ds, replace(cfg, train=replace(cfg.train, lr=0.01)), tmp_path / "cut", resume=True)
+
+
+def test_loader_workers_read_the_same_minibatches_and_bf16_trains(tmp_path):
+    """DataLoader workers reading ahead give the weights of reading in the update, bit for bit, also across a
+    resume; bf16 autocast (the GPU preset's; here on the CPU) trains to a finite, lower loss."""
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    cfg = parse_set(["vision.epochs=3", "train.checkpoint_every=2"], DEBUG)  # 6 updates
+    plain = train_vision(ds, cfg, tmp_path / "plain")
+    ahead = parse_set(["vision.loader_workers=2"], cfg)
+    train_vision(ds, ahead, tmp_path / "ahead", stop_after=3)
+    read_ahead = train_vision(ds, ahead, tmp_path / "ahead", resume=True)
+    for (k, p), q in zip(plain.model.state_dict().items(), read_ahead.model.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k
+    half = train_vision(ds, parse_set(["vision.bf16=true", "vision.epochs=6"], cfg), tmp_path / "bf16")
+    assert np.isfinite(half.final_loss) and half.final_loss < half.first_loss
+    with pytest.raises(Exception, match=r"vision.loader_workers: must be >= 0, got -1"):
+        parse_set(["vision.loader_workers=-1"], DEBUG)
 
 
 def test_learns_rendered_frames_past_the_mean_frame(tmp_path):
@@ -165,9 +239,10 @@ def test_cli_train_and_evaluate_on_frames(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
-    for key in ("ari", "room_accuracy", "psnr_model", "psnr_copy_last_frame", "ari_pe", "room_accuracy_pe",
-                "psnr_model_pe", "n_episodes"):
-        assert key in m
+    for key in ("ari", "room_accuracy", "psnr_causal", "psnr_in_sample", "psnr_copy_last_frame", "ari_pe",
+                "room_accuracy_pe", "psnr_in_sample_pe", "ari_pe_refined", "n_episodes", "s2_dims_95"):
+        assert key in m, key
+    assert set(m["rollout_psnr"]) == set(m["rollout_psnr_copy"]) == {"1", "2", "3", "4"}  # tau = 4
     assert m["n_episodes"] == 16 and -1 <= m["ari"] <= 1 and 0 <= m["room_accuracy"] <= 1
     for extra, message in ((["--nproc", "2"], "--nproc 2: the image model trains in one process"),
                            (["--set", "vision.width=0"], "vision.width: must be > 0, got 0")):

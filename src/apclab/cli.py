@@ -582,8 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "episodes' s2), ari, silhouette, next_state_accuracy, future_next_state_accuracy, "
                        "prediction_mse, n_episodes and, for gridworld rooms data, bayes_room_accuracy. For a run "
                        "of the image model (trained on a frames dataset of `collect --home`): room_accuracy, ari, "
-                       "psnr_model and psnr_model_depth (the next frame's RGB and depth) beside "
-                       "psnr_copy_last_frame(_depth), psnr_model_other_room_s2, n_episodes.")
+                       "psnr_causal (the next frame's RGB predicted with s2 from the frames before it; "
+                       "_depth: depth), psnr_in_sample (one s2 from all frames) beside psnr_copy_last_frame(_depth), "
+                       "rollout_psnr and rollout_psnr_copy (k steps imagined, by k), n_episodes.")
     e.add_argument("--run", required=True, help="run directory of `apclab train`")
     e.add_argument("--data", required=True, help="held-out episodes: a dataset (.npz), or a frames dataset "
                    "directory for a run of the image model")

@@ -155,12 +155,18 @@ class VisionConfig:
     """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
     context_pool: str = "mean"
     """how the amortized s2 encoder pools its feature maps over positions and frames: `mean` or `max`"""
+    causal_s2: bool = True
+    """train the image model with s2_t from frames 0..t only predicting x_{t+1}; false: one s2 from all T+1 frames"""
     batch_size: int = 32
     """episodes per update of the image model"""
     epochs: float = 500.0
     """passes over the training episodes (image model; paper Sec. III-D: 500)"""
     pe_steps: int = 50
     """Adam steps of prediction-error inference of s2 (eq. 1-2, all transitions of an episode) in evaluation"""
+    bf16: bool = False
+    """train the image model under bf16 autocast (matrix products and convolutions in bfloat16; for a GPU)"""
+    loader_workers: int = 0
+    """processes that read the next minibatches of frames from disk during the update (0: read in the update)"""
 
     def __post_init__(self) -> None:
         for name in ("width", "blocks", "state_dim", "rnn_hidden", "context_width", "context_hidden", "low_res",
@@ -168,6 +174,7 @@ class VisionConfig:
             _positive(f"vision.{name}", getattr(self, name))
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
+        _nonnegative("vision.loader_workers", self.loader_workers)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))
 

@@ -142,6 +142,8 @@ def _fmt(v: Any) -> str:
         return f"{v:.4f}"
     if isinstance(v, list) and v and isinstance(v[0], dict):  # rows (by_d, by_k): metrics.json has them whole
         return f"{len(v)} rows of {', '.join(v[0])[:120]} (metrics.json)"
+    if isinstance(v, dict) and v and all(isinstance(x, float) for x in v.values()):  # keyed values (by k)
+        return ", ".join(f"{k}: {x:.3f}" for k, x in v.items())
     if isinstance(v, list) and v and isinstance(v[0], float):
         return "[" + ", ".join(f"{x:.3f}" for x in v) + "]"
     return str(v)

@@ -45,7 +45,8 @@ def interval(values: list[float]) -> list[float] | None:
 
 def aggregate(per_seed: list[dict]) -> dict:
     """The metrics of several seeds' runs as one: headline metrics averaged with `_seeds` and `_ci95` beside
-    them, row by row in a table metric (a list of dicts); everything else (lists, strings, timings) as the first
+    them, row by row in a table metric (a list of dicts), key by key in an object of numbers (`rollout_psnr`:
+    its means, `_seeds` and `_ci95` objects beside it); everything else (lists, strings, timings) as the first
     seed gave it."""
     first = per_seed[0]
     out: dict[str, Any] = {}
@@ -59,6 +60,13 @@ def aggregate(per_seed: list[dict]) -> dict:
             continue
         if _rows(value) and all(_rows(m.get(key)) and len(m[key]) == len(value) for m in per_seed):
             out[key] = [_row(list(rows)) for rows in zip(*(m[key] for m in per_seed), strict=True)]
+            continue
+        if _keyed(value) and all(_keyed(m.get(key)) and m[key].keys() == value.keys() for m in per_seed):
+            sub = aggregate([m[key] for m in per_seed])  # an object keyed by k (rollout_psnr): each k's seeds
+            out[key] = {k: sub[k] for k in value}
+            for tail in ("_seeds", "_ci95"):
+                if any(f"{k}{tail}" in sub for k in value):
+                    out[f"{key}{tail}"] = {k: sub[f"{k}{tail}"] for k in value if f"{k}{tail}" in sub}
             continue
         if not headline(key, value) or not all(key in m for m in per_seed):
             out[key] = value
@@ -80,6 +88,10 @@ def aggregate(per_seed: list[dict]) -> dict:
 
 def _curve(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+
+
+def _keyed(v: Any) -> bool:
+    return isinstance(v, dict) and bool(v) and all(isinstance(x, int | float) for x in v.values())
 
 
 def _rows(v: Any) -> bool:

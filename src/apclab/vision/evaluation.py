@@ -1,8 +1,14 @@
 """Metrics of a trained image model on held-out episodes: s2 by room, next-frame PSNR against copying the last frame,
-and amortized inference of s2 against inference by prediction errors (eq. 1-2) on the same model.
+open-loop rollouts, and amortized inference of s2 against inference by prediction errors (eq. 1-2) on the same model.
+
+Two next-frame numbers, kept apart. `psnr_causal`: x_{t+1} predicted with s2_t inferred from frames 0..t, so no
+frame enters what predicts it. `psnr_in_sample`: one s2 from all T+1 frames of the episode predicts every frame,
+the targets among them: what s2 can encode of frames it has seen, not a forecast. The rollouts (`rollout_psnr`,
+keyed by k) imagine x_{t+k} from frame t, s2_t and the k actions taken, on the model's own predictions.
 
 PSNR is `10 log10(1 / MSE)` with the MSE pooled over every predicted frame and pixel of the episodes (frames in
-[0, 1]); pooling keeps it finite when a frame does not change (the agent walking into a wall).
+[0, 1]); pooling keeps it finite when a frame does not change (the agent walking into a wall). SSIM is the mean
+over frames of the usual 11x11 Gaussian-window SSIM (sigma 1.5) of the RGB channels.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ import math
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from apclab.analysis import cluster_scores, knn_accuracy
 from apclab.config import Config
@@ -22,9 +29,11 @@ from apclab.vision.training import frame_sse, load_batch
 CHUNK = 32  # episodes evaluated at once: bounds memory
 
 
-def infer_s2_by_errors(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor, steps: int | None = None):
-    """Eq. 1-2 on the image model: s2 from 0, `steps` Adam steps at rate eta on each episode's next-frame
-    error (per frame summed over pixels, averaged over the transitions) + lam ||s2||^2, the model frozen.
+def infer_s2_by_errors(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor, steps: int | None = None,
+                       init: torch.Tensor | None = None):
+    """Eq. 1-2 on the image model: s2 from 0 (or from `init`, e.g. the amortized encoder's guess, which the
+    steps then refine), `steps` Adam steps at rate eta on each episode's next-frame error (per frame summed
+    over pixels, averaged over the transitions) + lam ||s2||^2, the model frozen.
     x (B, T+1, 4, S, S), a (B, T) -> s2 (B, d).
 
     The batch loss is the sum of the episodes' losses, Adam is elementwise and the model runs in eval mode, so
@@ -35,7 +44,8 @@ def infer_s2_by_errors(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.
     with torch.no_grad():
         s = model.encode(x)
         u = model.lower_inputs(s[:, :-1], a)  # does not depend on s2: computed once
-    s2 = torch.zeros(x.shape[0], model.d, device=x.device, requires_grad=True)
+    s2 = (torch.zeros(x.shape[0], model.d, device=x.device) if init is None else init.detach().clone()
+          ).requires_grad_(True)
     ic = cfg.inference
     opt = torch.optim.Adam([s2], lr=ic.eta, betas=(ic.adam_beta1, ic.adam_beta2), eps=ic.adam_eps)
     for p in model.parameters():
@@ -61,27 +71,60 @@ def psnr(mse: float) -> float:
     return float("inf") if mse <= 0 else 10.0 * math.log10(1.0 / mse)
 
 
+def ssim(pred: torch.Tensor, true: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """SSIM of each RGB frame (Wang et al. 2004; Gaussian window, no padding): (..., 4, S, S) -> (...)."""
+    lead = pred.shape[:-3]
+    p, q = pred[..., :3, :, :].reshape(-1, 3, *pred.shape[-2:]), true[..., :3, :, :].reshape(-1, 3, *pred.shape[-2:])
+    g = torch.exp(-((torch.arange(window, dtype=p.dtype, device=p.device) - window // 2) ** 2) / (2 * sigma**2))
+    g = g / g.sum()
+    k = (g[:, None] * g[None, :]).expand(3, 1, window, window)
+
+    def blur(z):
+        return F.conv2d(z, k, groups=3)
+
+    mu_p, mu_q = blur(p), blur(q)
+    var_p, var_q, cov = blur(p * p) - mu_p**2, blur(q * q) - mu_q**2, blur(p * q) - mu_p * mu_q
+    c1, c2 = 0.01**2, 0.03**2
+    m = ((2 * mu_p * mu_q + c1) * (2 * cov + c2)) / ((mu_p**2 + mu_q**2 + c1) * (var_p + var_q + c2))
+    return m.mean((-3, -2, -1)).view(lead)
+
+
 class _Pool:
-    """Sums of squared errors and counts, RGB and depth apart."""
+    """Sums of squared errors and counts, RGB and depth apart, and the sum of the frames' RGB SSIM."""
 
     def __init__(self):
         self.sq = {"rgb": 0.0, "depth": 0.0}
         self.n = {"rgb": 0, "depth": 0}
+        self.ssim, self.frames = 0.0, 0
 
-    def add(self, pred: torch.Tensor, true: torch.Tensor) -> None:
+    def add(self, pred: torch.Tensor, true: torch.Tensor, with_ssim: bool = False) -> None:
         err = (pred - true) ** 2  # (..., 4, S, S)
         self.sq["rgb"] += float(err[..., :3, :, :].sum())
         self.n["rgb"] += err[..., :3, :, :].numel()
         self.sq["depth"] += float(err[..., 3, :, :].sum())
         self.n["depth"] += err[..., 3, :, :].numel()
+        if with_ssim:
+            self.ssim += float(ssim(pred, true).sum())
+            self.frames += int(math.prod(pred.shape[:-3]))
 
     def psnr(self, part: str) -> float:
         return psnr(self.sq[part] / max(self.n[part], 1))
 
+    def mean_ssim(self) -> float:
+        return self.ssim / max(self.frames, 1)
+
+
+def dims_for(s2: np.ndarray, share: float = 0.95) -> int:
+    """How many principal components hold `share` of the variance of s2 (N, d): the dimensions s2 uses."""
+    var = np.linalg.svd(s2 - s2.mean(0), compute_uv=False) ** 2
+    if var.sum() <= 0:
+        return 0
+    return int(np.searchsorted(np.cumsum(var) / var.sum(), share) + 1)
+
 
 @torch.no_grad()
 def amortized_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, device: str = "cpu"):
-    """s2 of episodes idx from the amortized encoder: (len(idx), d)."""
+    """s2 of episodes idx from the amortized encoder, all the episode's frames: (len(idx), d)."""
     out = []
     for i in range(0, len(idx), CHUNK):
         x, _, _ = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device(device))
@@ -89,27 +132,31 @@ def amortized_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarr
     return torch.cat(out).numpy()
 
 
-def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, device: str = "cpu"):
-    """s2 of episodes idx by prediction-error inference: (len(idx), d)."""
+def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, device: str = "cpu",
+          refine: bool = False):
+    """s2 of episodes idx by prediction-error inference, from 0 or (`refine`) from the amortized guess:
+    (len(idx), d)."""
     out = []
     for i in range(0, len(idx), CHUNK):
         x, a, _ = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device(device))
-        out.append(infer_s2_by_errors(model, cfg, x, a).cpu())
+        init = model.infer_s2(x).detach() if refine else None
+        out.append(infer_s2_by_errors(model, cfg, x, a, init=init).cpu())
     return torch.cat(out).numpy()
 
 
 @torch.no_grad()
 def predict_frames(model: VisionAPC, s2: torch.Tensor, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """x_hat_{t+1} for every transition, teacher-forced: (B, T, 4, S, S)."""
+    """x_hat_{t+1} for every transition, teacher-forced, under s2 (B, d) or s2_t (B, T, d): (B, T, 4, S, S)."""
     return model.predict_frames(s2, x, a)
 
 
 def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: FramesDataset, *,
                     episodes: int | None = None, reference: int | None = None, prediction_errors: bool = True,
-                    device: str = "cpu", s2_out: dict | None = None) -> dict[str, float]:
+                    device: str = "cpu", s2_out: dict | None = None) -> dict:
     """The metrics of docs/experiments/home-clusters.md on the first `episodes` episodes of `ds`, with the kNN
     room classifier fit on the first `reference` episodes of `train_ds`. `s2_out`, if given, receives the
-    held-out episodes' s2 (`amortized`, and `pe` with `prediction_errors`)."""
+    held-out episodes' s2 (`amortized`; with `prediction_errors`, `pe` from 0 and `pe_refined` from the
+    amortized guess)."""
     if ds.size != model.size or ds.n_actions != model.n_actions:
         raise ApclabError(f"{ds.path}: frames of {ds.size}x{ds.size} and {ds.n_actions} actions; the model was "
                           f"trained on {model.size}x{model.size} and {model.n_actions}")
@@ -119,41 +166,67 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
     r = min(cfg.eval.reference_episodes if reference is None else reference, train_ds.n_episodes)
     idx, ref = np.arange(n), np.arange(r)
     labels, ref_labels = ds.labels[idx], train_ds.labels[ref]
+    ks = tuple(range(1, ds.tau + 1))  # every rollout length the episodes hold
     dev = torch.device(device)
     model.eval()
     s2 = amortized_s2(model, cfg, ds, idx, device)
-    pools = {k: _Pool() for k in ("model", "copy", "other", "pe")}
-    s2_pe, left = [], 0
+    pools = {k: _Pool() for k in ("causal", "in_sample", "copy", "causal_other", "in_sample_other", "pe",
+                                  "pe_refined")}
+    rolled = {k: _Pool() for k in ks}
+    copied = {k: _Pool() for k in ks}
+    s2_pe, s2_refined, left = [], [], 0
     for i in range(0, n, CHUNK):
         x, a, rooms = load_batch(ds, idx[i : i + CHUNK], cfg, dev)
         left += int((rooms != rooms[:, :1]).any(1).sum())
         z = torch.as_tensor(s2[i : i + CHUNK], device=dev)
-        pools["model"].add(predict_frames(model, z, x, a), x[:, 1:])
+        with torch.no_grad():
+            causal, z_t = model.predict_frames_causal(x, a)
+            imagined = model.imagine(x, a, ks)
+        pools["causal"].add(causal, x[:, 1:])
+        pools["in_sample"].add(predict_frames(model, z, x, a), x[:, 1:])
         pools["copy"].add(x[:, :-1], x[:, 1:])
+        for k in ks:  # x_{t+k} imagined from frame t, t = 0..T-k, against frame t copied
+            rolled[k].add(imagined[k], x[:, k:], with_ssim=True)
+            copied[k].add(x[:, : x.shape[1] - k], x[:, k:], with_ssim=True)
         if len(z) > 1:  # s2 of the next episode, which starts in another room (episode i starts in i % rooms)
-            pools["other"].add(predict_frames(model, z.roll(-1, 0), x, a), x[:, 1:])
+            pools["causal_other"].add(predict_frames(model, z_t.roll(-1, 0), x, a), x[:, 1:])
+            pools["in_sample_other"].add(predict_frames(model, z.roll(-1, 0), x, a), x[:, 1:])
         if prediction_errors:
             zp = infer_s2_by_errors(model, cfg, x, a)
             s2_pe.append(zp.cpu().numpy())
             pools["pe"].add(predict_frames(model, zp, x, a), x[:, 1:])
+            zr = infer_s2_by_errors(model, cfg, x, a, init=z)
+            s2_refined.append(zr.cpu().numpy())
+            pools["pe_refined"].add(predict_frames(model, zr, x, a), x[:, 1:])
     ref_s2 = amortized_s2(model, cfg, train_ds, ref, device)
-    k = cfg.eval.knn_k
-    m: dict[str, float] = {"n_episodes": n, "n_reference_episodes": r,
-                           "room_accuracy": knn_accuracy(ref_s2, ref_labels, s2, labels, k)}
+    k_nn = cfg.eval.knn_k
+    m: dict = {"n_episodes": n, "n_reference_episodes": r,
+               "room_accuracy": knn_accuracy(ref_s2, ref_labels, s2, labels, k_nn), "s2_dims_95": dims_for(s2)}
     m.update(cluster_scores(s2, labels))
-    m.update({"psnr_model": pools["model"].psnr("rgb"), "psnr_copy_last_frame": pools["copy"].psnr("rgb"),
-              "psnr_model_depth": pools["model"].psnr("depth"),
+    m.update({"psnr_causal": pools["causal"].psnr("rgb"), "psnr_in_sample": pools["in_sample"].psnr("rgb"),
+              "psnr_copy_last_frame": pools["copy"].psnr("rgb"),
+              "psnr_causal_depth": pools["causal"].psnr("depth"),
+              "psnr_in_sample_depth": pools["in_sample"].psnr("depth"),
               "psnr_copy_last_frame_depth": pools["copy"].psnr("depth"),
-              "psnr_model_other_room_s2": pools["other"].psnr("rgb"),
+              "psnr_causal_other_room_s2": pools["causal_other"].psnr("rgb"),
+              "psnr_in_sample_other_room_s2": pools["in_sample_other"].psnr("rgb"),
+              "rollout_psnr": {str(k): rolled[k].psnr("rgb") for k in ks},
+              "rollout_psnr_copy": {str(k): copied[k].psnr("rgb") for k in ks},
+              "rollout_ssim": {str(k): rolled[k].mean_ssim() for k in ks},
+              "rollout_ssim_copy": {str(k): copied[k].mean_ssim() for k in ks},
+              "rollout_psnr_depth": {str(k): rolled[k].psnr("depth") for k in ks},
+              "rollout_starts": {str(k): n * (ds.tau - k + 1) for k in ks},
               "share_episodes_leaving_start_room": left / n})
     if s2_out is not None:
         s2_out["amortized"] = s2
     if prediction_errors:
-        pe = np.concatenate(s2_pe)
-        if s2_out is not None:
-            s2_out["pe"] = pe
-        ref_pe = pe_s2(model, cfg, train_ds, ref, device)
-        pe_scores = cluster_scores(pe, labels)
-        m.update({"room_accuracy_pe": knn_accuracy(ref_pe, ref_labels, pe, labels, k), "ari_pe": pe_scores["ari"],
-                  "silhouette_pe": pe_scores["silhouette"], "psnr_model_pe": pools["pe"].psnr("rgb")})
+        for name, found in (("pe", s2_pe), ("pe_refined", s2_refined)):
+            z = np.concatenate(found)
+            if s2_out is not None:
+                s2_out[name] = z
+            ref_z = pe_s2(model, cfg, train_ds, ref, device, refine=name == "pe_refined")
+            scores = cluster_scores(z, labels)
+            m.update({f"room_accuracy_{name}": knn_accuracy(ref_z, ref_labels, z, labels, k_nn),
+                      f"ari_{name}": scores["ari"], f"silhouette_{name}": scores["silhouette"],
+                      f"psnr_in_sample_{name}": pools[name].psnr("rgb"), f"s2_dims_95_{name}": dims_for(z)})
     return m

@@ -129,12 +129,24 @@ class ContextEncoder(nn.Module):
         self.mix = nn.Sequential(nn.Linear(4 * c, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, d))
 
-    def forward(self, low: torch.Tensor) -> torch.Tensor:
+    def features(self, low: torch.Tensor) -> torch.Tensor:
+        """Each frame's feature maps pooled over its positions: (B, T, 3, L, L) -> (B, T, 4c)."""
         b, t = low.shape[:2]
         maps = self.frame(low.flatten(0, 1))  # (B*T, 4c, 3, 3) for 24x24 frames
+        pooled = maps.amax((-2, -1)) if self.pool == "max" else maps.mean((-2, -1))
+        return pooled.view(b, t, -1)
+
+    def forward(self, low: torch.Tensor) -> torch.Tensor:
+        f = self.features(low)
+        return self.mix(f.amax(1) if self.pool == "max" else f.mean(1))  # positions, then frames
+
+    def prefixes(self, low: torch.Tensor) -> torch.Tensor:
+        """s2 of every prefix of the sequence, online: (B, T, 3, L, L) -> (B, T, d), row t from frames 0..t
+        (a running max or mean over the frames' features; the last row is `forward`'s)."""
+        f = self.features(low)
         if self.pool == "max":
-            return self.mix(maps.amax((-2, -1)).view(b, t, -1).amax(1))
-        return self.mix(maps.mean((-2, -1)).view(b, t, -1).mean(1))  # positions, then frames
+            return self.mix(f.cummax(1).values)
+        return self.mix(f.cumsum(1) / torch.arange(1, f.shape[1] + 1, dtype=f.dtype, device=f.device)[:, None])
 
 
 def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
@@ -182,11 +194,13 @@ class VisionAPC(nn.Module):
         return self.encoder(x.reshape(-1, *x.shape[-3:])).view(*lead, -1)
 
     def decode(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
-        """x_hat: states (B, T, n) and, if the decoder reads it, e_T (B, E) -> frames (B, T, 4, S, S)."""
+        """x_hat: states (B, T, n) and, if the decoder reads it, e_T (B, E), or e_t of each step (B, T, E)
+        -> frames (B, T, 4, S, S)."""
         if self.top_down_decoder:
             if e is None:
                 raise ValueError("this decoder reads the top-down embedding e_T: pass e")
-            s = torch.cat([s, e[:, None].expand(-1, s.shape[1], -1)], dim=-1)
+            e = e[:, None].expand(-1, s.shape[1], -1) if e.dim() == 2 else e
+            s = torch.cat([s, e], dim=-1)
         lead = s.shape[:-1]
         return self.decoder(s.reshape(-1, s.shape[-1])).view(*lead, CHANNELS, self.size, self.size)
 
@@ -196,24 +210,34 @@ class VisionAPC(nn.Module):
         is in, stays with the lower level)."""
         return self.context(low_res(x[:, :, :3], self.low_res_size))
 
+    def infer_s2_causal(self, x: torch.Tensor) -> torch.Tensor:
+        """Amortized inference online: frames (B, T, 4, S, S) -> s2 (B, T, d), s2_t from frames 0..t only."""
+        return self.context.prefixes(low_res(x[:, :, :3], self.low_res_size))
+
     def top_down(self, s2: torch.Tensor) -> torch.Tensor:
-        """Eq. 5: e_T = H(s2), (B, d) -> (B, E)."""
+        """Eq. 5: e_T = H(s2), (..., d) -> (..., E)."""
         return self.hypernet(s2)
 
     def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """[s_t, a_t] W1 + b1, the part of eq. 6 that does not depend on s2: (B, T, n), (B, T) -> (B, T, H)."""
         return self.W1(torch.cat([s, F.one_hot(a, self.n_actions).to(s.dtype)], dim=-1))
 
-    def unroll(self, e: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
-        """Eq. 6-7 over T teacher-forced steps: e (B, E), u (B, T, H) -> s_hat (B, T, n), h_T (B, H)."""
-        top = self.W3(e)  # (B, H), the same at every t
+    def hidden(self, e: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
+        """h_1..h_T of eq. 6 over T teacher-forced steps: e (B, E), the same at every step, or e_t of each step
+        (B, T, E) when s2 is inferred online; u (B, T, H) -> (B, T, H)."""
+        top = self.W3(e)
         if h is None:
             h = u.new_zeros(u.shape[0], self.rnn_hidden)
         hs = []
         for t in range(u.shape[1]):
-            h = torch.tanh(u[:, t] + self.W2(h) + top)
+            h = torch.tanh(u[:, t] + self.W2(h) + (top[:, t] if top.dim() == 3 else top))
             hs.append(h)
-        return F.relu(self.W4(torch.stack(hs, dim=1))), h
+        return torch.stack(hs, dim=1)
+
+    def unroll(self, e: torch.Tensor, u: torch.Tensor, h: torch.Tensor | None = None):
+        """Eq. 6-7 over T teacher-forced steps: e (B, E) or (B, T, E), u (B, T, H) -> s_hat (B, T, n), h_T (B, H)."""
+        hs = self.hidden(e, u, h)
+        return F.relu(self.W4(hs)), hs[:, -1]
 
     def predict(self, s2: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """s_hat_{t+1} of every transition under s2: (B, d), s (B, T, n), a (B, T) -> (B, T, n)."""
@@ -227,3 +251,34 @@ class VisionAPC(nn.Module):
         e = self.top_down(s2)
         s_hat = self.unroll(e, self.lower_inputs(s[:, :-1], a))[0]
         return self.decode(s_hat, e)
+
+    def predict_frames_causal(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x_hat_{t+1} of every transition from frames 0..t only (s2_t inferred online, e_t = H(s2_t) at step
+        t): frames x (B, T+1, 4, S, S), a (B, T) -> x_hat (B, T, 4, S, S), s2 (B, T, d). Frame t+1 enters
+        nothing that predicts it."""
+        seen = x[:, :-1]
+        s2 = self.infer_s2_causal(seen)
+        e = self.top_down(s2)
+        s_hat = self.unroll(e, self.lower_inputs(self.encode(seen), a))[0]
+        return self.decode(s_hat, e), s2
+
+    def imagine(self, x: torch.Tensor, a: torch.Tensor, ks: tuple[int, ...]) -> dict[int, torch.Tensor]:
+        """Open-loop rollouts from every start t: frames 0..t seen (s_t encoded, h_{t-1} teacher-forced, s2_t
+        online), then k steps of eq. 6-7 on the model's own predictions s_hat under the taken actions
+        a_t..a_{t+k-1}, e_t held. x (B, T+1, 4, S, S), a (B, T) -> {k: (B, T-k+1, 4, S, S)}, the imagined
+        x_{t+k} for t = 0..T-k. k = 1 is `predict_frames_causal`."""
+        seen, steps = x[:, :-1], a.shape[1]
+        if not ks or min(ks) < 1 or max(ks) > steps:
+            raise ValueError(f"rollout lengths {ks}: each must be 1..{steps}, the episodes' transitions")
+        e = self.top_down(self.infer_s2_causal(seen))  # (B, T, E): e_t of start t
+        s = self.encode(seen)  # (B, T, n): s_t of start t
+        hs = self.hidden(e, self.lower_inputs(s, a))
+        h = torch.cat([hs.new_zeros(hs.shape[0], 1, hs.shape[2]), hs[:, :-1]], dim=1)  # h_{t-1} of start t
+        top, cur, out = self.W3(e), s, {}
+        for j in range(max(ks)):  # step j of every rollout takes action a_{t+j}; starts past the end pad
+            act = a[:, (torch.arange(steps, device=a.device) + j).clamp(max=steps - 1)]
+            h = torch.tanh(self.lower_inputs(cur, act) + self.W2(h) + top)
+            cur = F.relu(self.W4(h))
+            if j + 1 in ks:
+                out[j + 1] = self.decode(cur[:, : steps - j], e[:, : steps - j])
+        return out

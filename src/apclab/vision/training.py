@@ -1,9 +1,10 @@
 """Training the scaled APC image model (vision/model.py) on a frames dataset, single-step next-frame prediction.
 
 Each update reads a minibatch of episodes from disk (frames.py streams them), infers s2 with the amortized
-encoder from the episode's 24x24 frames, and descends
+encoder from the episode's 24x24 frames (online with `vision.causal_s2`: s2_t from frames 0..t predicts
+x_{t+1}), and descends
 
-    L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2
+    L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2       (online: lam mean_t ||s2_t||^2)
 
 (squared errors summed over each frame's pixels, averaged over frames and episodes: the first term is eq. 3 in
 pixel space, through the decoder; the prior is eq. 1's, which keeps s2 near 0, where prediction-error
@@ -49,9 +50,14 @@ def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.de
 
 
 def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T)."""
-    s2 = model.infer_s2(x)  # (B, d), amortized
-    pred = model.predict_frames(s2, x, a)  # (B, T, 4, S, S)
+    """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T); in float32 when
+    the forward pass ran under bf16 autocast."""
+    if cfg.vision.causal_s2:
+        pred, s2 = model.predict_frames_causal(x, a)  # s2 (B, T, d): s2_t from frames 0..t
+    else:
+        s2 = model.infer_s2(x)  # (B, d), amortized from all T+1 frames
+        pred = model.predict_frames(s2, x, a)  # (B, T, 4, S, S)
+    pred, s2 = pred.float(), s2.float()
     out = {"pred": frame_sse(pred, x[:, 1:]).mean(), "prior": cfg.inference.lam * (s2**2).sum(-1).mean()}
     out["loss"] = out["pred"] + out["prior"]
     return out
@@ -74,9 +80,26 @@ def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple
     return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
 
 
+class Minibatches(torch.utils.data.Dataset):
+    """Minibatch k of a run as item k (x, a on the CPU), for a DataLoader whose workers read ahead."""
+
+    def __init__(self, ds: FramesDataset, cfg: Config, batch_size: int):
+        self.ds, self.cfg, self.batch_size = ds, cfg, batch_size
+
+    def __len__(self) -> int:
+        return updates_for(self.cfg, self.ds.n_episodes)
+
+    def __getitem__(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = batch_indices(self.cfg.train.seed, k, self.ds.n_episodes, self.batch_size)
+        x, a, _ = load_batch(self.ds, idx, self.cfg, torch.device("cpu"))
+        return x, a
+
+
 class VisionTrainer(Trainer):
-    """The image model on a `FramesDataset`: each update reads `vision.batch_size` episodes from disk and
-    descends the learning loss (`losses`)."""
+    """The image model on a `FramesDataset`: each update reads `vision.batch_size` episodes from disk (or
+    takes them from `vision.loader_workers` DataLoader workers, which read the next ones meanwhile: the same
+    minibatches, as update k's is a function of k) and descends the learning loss (`losses`), under bf16
+    autocast with `vision.bf16`."""
 
     kind = KIND
 
@@ -91,14 +114,31 @@ class VisionTrainer(Trainer):
 
     def loaded(self) -> None:
         self.model.train()
+        self._batches, self._next = None, -1
 
     def finished(self) -> None:
         self.model.eval()
+        self._batches = None  # the DataLoader's workers stop
+
+    def _batch(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        workers = self.cfg.vision.loader_workers
+        if not workers:
+            idx = batch_indices(self.cfg.train.seed, step, self.ds.n_episodes, self.batch_size)
+            x, a, _ = load_batch(self.ds, idx, self.cfg, self.device)
+            return x, a
+        if self._batches is None or self._next != step:  # first update of this call: workers from here on
+            loader = torch.utils.data.DataLoader(
+                Minibatches(self.ds, self.cfg, self.batch_size), batch_size=None, num_workers=workers,
+                sampler=range(step, self.updates), pin_memory=self.device.type == "cuda")
+            self._batches = iter(loader)
+        x, a = next(self._batches)
+        self._next = step + 1
+        return x.to(self.device, non_blocking=True), a.to(self.device, non_blocking=True)
 
     def step(self, step: int) -> StepResult:
-        idx = batch_indices(self.cfg.train.seed, step, self.ds.n_episodes, self.batch_size)
-        x, a, _ = load_batch(self.ds, idx, self.cfg, self.device)
-        terms = losses(self.model, self.cfg, x, a)
+        x, a = self._batch(step)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.vision.bf16):
+            terms = losses(self.model, self.cfg, x, a)
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         self.opt.step()
