@@ -197,6 +197,31 @@ def test_loader_workers_read_the_same_minibatches_and_bf16_trains(tmp_path):
         parse_set(["vision.loader_workers=-1"], DEBUG)
 
 
+def test_the_latent_term_draws_predicted_codes_to_the_next_frames_code():
+    """With vision.latent_weight the loss holds w ||s_hat_{t+1} - s_{t+1}||^2 (none without it), and descending
+    it shrinks the gap between the predicted code and the code of the frame it predicts; without the term, the
+    same steps leave the gap larger."""
+    torch.manual_seed(0)
+    x, a = torch.rand(4, 4, 4, 16, 16), torch.randint(0, 3, (4, 3))
+    assert "latent" not in losses(VisionAPC(DEBUG, 16, 3), DEBUG, x, a)
+    gaps = {}
+    for w in (0.0, 1.0):
+        cfg = parse_set([f"vision.latent_weight={w}"], DEBUG)
+        torch.manual_seed(0)
+        m = VisionAPC(cfg, 16, 3)
+        opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+        for _ in range(40):
+            terms = losses(m, cfg, x, a)
+            opt.zero_grad()
+            terms["loss"].backward()
+            opt.step()
+        with torch.no_grad():
+            s = m.encode(x)
+            s_hat = m.unroll(m.top_down(m.infer_s2_causal(x[:, :-1])), m.lower_inputs(s[:, :-1], a))[0]
+            gaps[w] = float(((s_hat - s[:, 1:]) ** 2).sum(-1).mean())
+    assert gaps[1.0] < 0.5 * gaps[0.0], gaps
+
+
 def test_learns_rendered_frames_past_the_mean_frame(tmp_path):
     """A few updates lower the loss, and 40 bring next-frame prediction below the error of the best constant
     prediction (the per-pixel mean frame of the batch), a threshold known in closed form."""

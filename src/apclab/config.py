@@ -163,6 +163,8 @@ class VisionConfig:
     """passes over the training episodes (image model; paper Sec. III-D: 500)"""
     pe_steps: int = 50
     """Adam steps of prediction-error inference of s2 (eq. 1-2, all transitions of an episode) in evaluation"""
+    latent_weight: float = 0.0
+    """weight of ||s_hat_{t+1} - s_{t+1}||^2 (the target's gradient stopped) in the image model's loss; 0: none"""
     bf16: bool = False
     """train the image model under bf16 autocast (matrix products and convolutions in bfloat16; for a GPU)"""
     loader_workers: int = 0
@@ -175,6 +177,7 @@ class VisionConfig:
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
         _nonnegative("vision.loader_workers", self.loader_workers)
+        _nonnegative("vision.latent_weight", self.latent_weight)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))
 

@@ -5,6 +5,7 @@ encoder from the episode's 24x24 frames (online with `vision.causal_s2`: s2_t fr
 x_{t+1}), and descends
 
     L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2       (online: lam mean_t ||s2_t||^2)
+        [+ w mean_t ||s_hat_{t+1} - sg(s_{t+1})||^2  with vision.latent_weight w > 0]
 
 (squared errors summed over each frame's pixels, averaged over frames and episodes: the first term is eq. 3 in
 pixel space, through the decoder; the prior is eq. 1's, which keeps s2 near 0, where prediction-error
@@ -52,14 +53,17 @@ def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.de
 def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
     """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T); in float32 when
     the forward pass ran under bf16 autocast."""
-    if cfg.vision.causal_s2:
-        pred, s2 = model.predict_frames_causal(x, a)  # s2 (B, T, d): s2_t from frames 0..t
-    else:
-        s2 = model.infer_s2(x)  # (B, d), amortized from all T+1 frames
-        pred = model.predict_frames(s2, x, a)  # (B, T, 4, S, S)
-    pred, s2 = pred.float(), s2.float()
+    w = cfg.vision.latent_weight
+    s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
+    s2 = model.infer_s2_causal(x[:, :-1]) if cfg.vision.causal_s2 else model.infer_s2(x)  # (B, T, d) or (B, d)
+    e = model.top_down(s2)
+    s_hat = model.unroll(e, model.lower_inputs(s[:, : a.shape[1]], a))[0]
+    pred, s2 = model.decode(s_hat, e).float(), s2.float()  # (B, T, 4, S, S)
     out = {"pred": frame_sse(pred, x[:, 1:]).mean(), "prior": cfg.inference.lam * (s2**2).sum(-1).mean()}
     out["loss"] = out["pred"] + out["prior"]
+    if w:  # s_hat_{t+1} drawn to the code of the frame it predicts, so that a rollout can feed it back as s_t
+        out["latent"] = w * ((s_hat.float() - s[:, 1:].detach().float()) ** 2).sum(-1).mean()
+        out["loss"] = out["loss"] + out["latent"]
     return out
 
 
