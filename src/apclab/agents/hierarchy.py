@@ -610,7 +610,7 @@ class FlatPlanner:
         start = (start_place, start_cell)
         if start_place not in ids or not targets:
             return None
-        opened_of: dict[tuple[int, int], np.ndarray] = {}
+        opened_of: dict[tuple[tuple[int, int], int], bool] = {}  # (place, exit): f2's answer, asked once each
         evals = 0
         parent: dict = {start: None}
         frontier = [start]
@@ -619,16 +619,17 @@ class FlatPlanner:
             nxt = []
             for node in frontier:
                 place, cell = node
-                if place not in opened_of:
-                    opened_of[place] = pl.f2.predict(np.full(4, ids[place]),
-                                                     pl.memory.place_s2[ids[place]][None].repeat(4, 0),
-                                                     np.arange(4))[0]
-                    evals += 4
                 table = pl.table(place)
                 for a in range(len(EXITS)):
                     evals += 1
                     nplace = (place[0] + int(MOVES[a][0]), place[1] + int(MOVES[a][1]))
-                    if cell == doors[a] and opened_of[place][a] and nplace in ids:
+                    through = cell == doors[a] and nplace in ids  # f2 decides: asked only here, lazily
+                    if through and (place, a) not in opened_of:
+                        opened_of[place, a] = bool(pl.f2.predict(np.array([ids[place]]),
+                                                                 pl.memory.place_s2[ids[place]][None],
+                                                                 np.array([a]))[0][0])
+                        evals += 1
+                    if through and opened_of[place, a]:
                         y = (nplace, int(doors[a ^ 1]))
                     else:
                         y = (place, int(table[cell, a]))

@@ -4,6 +4,9 @@
     x^(2) = 24x24 versions of x_0..x_T --context--> s2      amortized inference of s2 (feedforward)
     e_T = H(s2)                                             eq. 5, the hypernetwork of the gridworld model
     h_t = tanh([s_t, a_t] W1 + b1 + h_{t-1} W2 + b2 + e_T W3 + b3)      eq. 6
+
+    online (`infer_s2_causal`, `vision.causal_s2`): s2_t from x_0..x_t only, and e_t = H(s2_t) in place of
+    e_T at step t, so that nothing that predicts x_{t+1} has seen it
     s_hat_{t+1} = ReLU(h_t W4 + b4)                         eq. 7
     x_hat_{t+1} = decoder(s_hat_{t+1}, e_T)                 residual decoder, mirror of the encoder
 
