@@ -126,17 +126,16 @@ class VisionTrainer(Trainer):
 
     def _batch(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
         workers = self.cfg.vision.loader_workers
+        minibatches = Minibatches(self.ds, self.cfg, self.batch_size)
         if not workers:
-            idx = batch_indices(self.cfg.train.seed, step, self.ds.n_episodes, self.batch_size)
-            x, a, _ = load_batch(self.ds, idx, self.cfg, self.device)
-            return x, a
-        if self._batches is None or self._next != step:  # first update of this call: workers from here on
-            loader = torch.utils.data.DataLoader(
-                Minibatches(self.ds, self.cfg, self.batch_size), batch_size=None, num_workers=workers,
-                sampler=range(step, self.updates), pin_memory=self.device.type == "cuda")
-            self._batches = iter(loader)
-        x, a = next(self._batches)
-        self._next = step + 1
+            x, a = minibatches[step]
+        else:
+            if self._batches is None or self._next != step:  # first update of this call: workers from here on
+                self._batches = iter(torch.utils.data.DataLoader(
+                    minibatches, batch_size=None, num_workers=workers, sampler=range(step, self.updates),
+                    pin_memory=self.device.type == "cuda"))
+            x, a = next(self._batches)
+            self._next = step + 1
         return x.to(self.device, non_blocking=True), a.to(self.device, non_blocking=True)
 
     def step(self, step: int) -> StepResult:
