@@ -228,9 +228,12 @@ ROWS: list[Row] = [
         "bad.world:2: unknown room 'c' (rooms file has: a, b)", {"bad.world": "; w\na c\n", "my.rooms": ROOMS_AB}),
     Row("collect", "world file: ragged row of slots", f"collect --world bad.world --rooms my.rooms {C}",
         "bad.world:2: row has 1 slots, expected 2", {"bad.world": "a -\na\n", "my.rooms": ROOMS_AB}),
-    Row("collect", "world file: rooms of different sizes", f"collect --world bad.world --rooms my.rooms {C}",
-        "bad.world:1: room 'c' is 1x2, other rooms in this world are 3x3",
-        {"bad.world": "a c\n", "my.rooms": ROOMS_AB + "[c]\n..\n"}),
+    Row("collect", "world file: a door on a wall", f"collect --world bad.world --rooms my.rooms {C}",
+        "bad.world:3: no door possible at 1 between 'a' and 'b': cell (1, 2) of the one and (1, 0) of the other "
+        "must both be free", {"bad.world": "a b\n[doors]\n0 0 right 1\n", "my.rooms": ROOMS_AB}),
+    Row("collect", "world file: a room the doors do not reach", f"collect --world bad.world --rooms my.rooms {C}",
+        "bad.world:2: room 'a' at (0, 2) is not reachable through the doors from 'a' at (0, 0)",
+        {"bad.world": "a b a\n[doors]\n0 0 right 0\n", "my.rooms": ROOMS_AB}),
     Row("collect", "world file: no door between side-by-side rooms",
         f"collect --world bad.world --rooms my.rooms {C}",
         "bad.world:1: no door possible between 'a' and 'b': the middle cells of their shared edge (row 1) must "

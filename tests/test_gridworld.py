@@ -20,7 +20,7 @@ from apclab.envs.gridworld import (
     observe,
     random_walks,
 )
-from apclab.envs.layouts import load_rooms, parse_rooms, parse_world
+from apclab.envs.layouts import load_rooms, load_world, parse_rooms, parse_world
 from apclab.errors import ApclabError
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
@@ -132,6 +132,59 @@ def test_world_with_gap_and_grid():
     assert step1(layout, 2, (1, 2), RIGHT) == (3, (1, 0))
     assert step1(layout, 3, (1, 2), RIGHT) == (4, (1, 0))
     assert step1(layout, 3, (0, 1), UP) == (3, (0, 1))  # empty slot above b
+
+
+def _middle_door_step(layout: Layout, slot, pos, action):
+    """The step of worlds whose doors sit at edge middles, written out as it was before `[doors]`."""
+    h, w = layout.room_shape
+    target = pos + MOVES[action]
+    inside = (target[:, 0] >= 0) & (target[:, 0] < h) & (target[:, 1] >= 0) & (target[:, 1] < w)
+    tr, tc = np.clip(target[:, 0], 0, h - 1), np.clip(target[:, 1], 0, w - 1)
+    move_in = inside & layout.free[slot, tr, tc]
+    nb = layout.neighbour[slot, action]
+    at_door = np.where(action < 2, pos[:, 1] == w // 2, pos[:, 0] == h // 2)
+    cross = ~inside & (nb >= 0) & at_door
+    return np.where(cross, nb, slot), np.where((move_in | cross)[:, None], target % np.array([h, w]), pos)
+
+
+def test_middle_door_worlds_step_as_before_on_every_state_and_action():
+    world = parse_world("a - a\na b a\n", ROOMS)
+    for layout in (Layout.from_world(world), Layout.from_world(load_world(None, load_rooms()))):
+        h, w = layout.room_shape
+        ids = np.arange(layout.n_slots * h * w).repeat(4)
+        slot, rest = np.divmod(ids, h * w)
+        pos = np.stack(np.divmod(rest, w), axis=1)
+        action = np.tile(np.arange(4), len(ids) // 4)
+        for got, want in zip(layout.step(slot, pos, action), _middle_door_step(layout, slot, pos, action),
+                             strict=True):
+            np.testing.assert_array_equal(got, want)
+
+
+def test_doors_off_the_middle_join_exactly_the_listed_cells():
+    world = parse_world("a b\na a\n[doors]\n0 0 right 0\n0 0 down 2\n1 0 right 1\n", ROOMS)
+    layout = Layout.from_world(world)
+    assert step1(layout, 0, (0, 2), RIGHT) == (1, (0, 0))  # the door on row 0
+    assert step1(layout, 1, (0, 0), LEFT) == (0, (0, 2))  # and back
+    assert step1(layout, 0, (1, 2), RIGHT) == (0, (1, 2))  # the middle is a wall now
+    assert step1(layout, 0, (2, 2), DOWN) == (2, (0, 2))  # the door on column 2
+    assert step1(layout, 0, (2, 1), DOWN) == (0, (2, 1))
+    assert step1(layout, 2, (1, 2), RIGHT) == (3, (1, 0))
+    assert step1(layout, 1, (2, 1), DOWN) == (1, (2, 1))  # b and the room below it: no door listed
+    np.testing.assert_array_equal(layout.neighbour[1], [-1, -1, 0, -1])
+
+
+def test_rooms_of_different_sizes_are_padded_with_walls_and_join_at_their_doors():
+    rooms = parse_rooms("[a]\n...\n...\n...\n[s]\n..\n..\n")
+    layout = Layout.from_world(parse_world("a s\n", rooms))  # shared edge: 2 rows, middle door at row 1
+    assert layout.room_shape == (3, 3)
+    np.testing.assert_array_equal(layout.shape, [[3, 3], [2, 2]])
+    np.testing.assert_array_equal(layout.free[1], [[1, 1, 0], [1, 1, 0], [0, 0, 0]])
+    assert step1(layout, 0, (1, 2), RIGHT) == (1, (1, 0))
+    assert step1(layout, 1, (1, 0), LEFT) == (0, (1, 2))
+    assert step1(layout, 1, (1, 1), RIGHT) == (1, (1, 1))  # s's own right edge: no door, no padded cell
+    assert step1(layout, 1, (1, 1), DOWN) == (1, (1, 1))
+    starts = layout.random_starts(np.random.default_rng(0), np.ones(200, dtype=np.int64))
+    assert (starts < 2).all()
 
 
 def test_random_walks_matches_repeated_steps():

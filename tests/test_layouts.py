@@ -14,6 +14,7 @@ from apclab.envs.layouts import (
     HALLWAYS,
     INFERENCE_ROOMS,
     SMALL_ROOMS,
+    Door,
     LayoutError,
     Room,
     load_rooms,
@@ -237,8 +238,11 @@ def test_unknown_room_in_world():
     assert bad_world("a b\n\nzz a\n") == "x.world:3: unknown room 'zz' (rooms file has: a, b, w, t, big)"
 
 
-def test_rooms_of_different_sizes():
-    assert bad_world("a\n;c\nbig\n") == "x.world:3: room 'big' is 2x4, other rooms in this world are 3x3"
+def test_rooms_of_different_sizes_share_a_frame_and_line_up_at_the_top():
+    world = parse_world("a big\n", ROOMS)
+    assert world.room_shape == (3, 4)  # the frame: the largest height and width
+    assert world.door_list == (Door(0, 0, "right", 1),)  # the middle of the 2 rows a and big share
+    assert world.door_cells(world.door_list[0]) == ((0, 0, 1, 2), (0, 1, 1, 0))
 
 
 def test_no_door_horizontal():
@@ -295,6 +299,44 @@ def test_world_parses_and_round_trips():
     assert world.room_shape == (3, 3)
     assert list(world.rooms) == ["a", "b"]
     assert parse_world(world.to_text(), ROOMS) == world
+
+
+# --- doors anywhere: the [doors] section -----------------------------------------------------------------------
+
+def test_doors_section_puts_doors_off_the_middle_and_round_trips():
+    text = "a b\nb a\n[doors]\n0 0 right 0 2   ; two doors on one edge\n0 0 down 0\n1 0 right 1\n"
+    world = parse_world(text, ROOMS, "x.world")
+    assert world.doors == (Door(0, 0, "right", 0), Door(0, 0, "right", 2), Door(0, 0, "down", 0),
+                           Door(1, 0, "right", 1))
+    again = parse_world(world.to_text(), ROOMS)
+    assert again == world
+    assert "[doors]" in world.to_text()
+
+
+def test_world_without_doors_section_writes_the_old_format():
+    world = parse_world("a b\n", ROOMS)
+    assert world.doors == () and world.to_text() == "a b\n"
+    listed = parse_world("a b\n[doors]\n0 0 right 1\n", ROOMS)
+    assert listed.to_text() == "a b\n"  # the middle door listed is the old convention: the same world
+
+
+def test_doors_section_errors_each_name_the_line():
+    assert bad_world("a b\n[doors]\n0 0 left 1\n") == "x.world:3: door side 'left' unknown (choose from right, down)"
+    assert bad_world("a b\n[doors]\n0 0 right\n") == (
+        "x.world:3: door line '0 0 right': expected ROW COL right|down AT [AT ...]")
+    assert bad_world("a b\n[doors]\n0 x right 1\n") == (
+        "x.world:3: door line '0 x right 1': ROW, COL and AT must be whole numbers")
+    assert bad_world("a b\n[doors]\n1 0 right 1\n") == "x.world:3: no room at slot (1, 0)"
+    assert bad_world("a b\n[doors]\n0 1 right 1\n") == "x.world:3: room 'b' at (0, 1) has no neighbour right"
+    assert bad_world("a b\n[doors]\n0 0 right 3\n") == (
+        "x.world:3: door at 3 is off the shared edge of 3 cells (0..2)")
+    assert bad_world("a w\n[doors]\n0 0 right 1\n") == (
+        "x.world:3: no door possible at 1 between 'a' and 'w': cell (1, 2) of the one and (1, 0) of the other "
+        "must both be free")
+    assert bad_world("a b\n[doors]\n0 0 right 1 1\n") == "x.world:3: door 0 0 right 1 listed twice"
+    assert bad_world("a b\n[doors]\n; none\n") == "x.world:2: [doors] lists no door"
+    assert bad_world("a b\na b\n[doors]\n0 0 right 0\n0 0 down 0\n") == (
+        "x.world:3: room 'b' at (1, 1) is not reachable through the doors from 'a' at (0, 0)")
 
 
 # --- properties -----------------------------------------------------------------------------------------------

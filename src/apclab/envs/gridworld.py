@@ -4,7 +4,8 @@ Every layout is compiled to *slots*: a slot is one placed room (a rooms collecti
 slots; a world is slots joined by doors). An agent is `(slot, row, col)`; all agents step at once in numpy.
 
 Actions: 0 up, 1 down, 2 left, 3 right. A move into a wall or off the room's edge leaves the agent in place;
-off the edge at a door (the middle cell of an edge shared with a neighbouring room) it enters that room.
+off the edge at a door (the middle cell of an edge shared with a neighbouring room, or wherever the world file's
+`[doors]` puts one) it enters that room at the door's other cell.
 """
 
 from __future__ import annotations
@@ -25,14 +26,19 @@ OBS_MODES = ("position", "patch", "position+patch")
 
 @dataclass(frozen=True)
 class Layout:
-    """Compiled slots. `free` (S, H, W) bool; `neighbour` (S, 4) slot index through each edge, -1 if none;
-    `slot_room` (S,) index into `room_names`; `slot_cell` (S, 2) the slot's place in its world."""
+    """Compiled slots. `free` (S, H, W) bool in the world's frame (rooms smaller than the frame are padded with
+    walls at their bottom and right); `neighbour` (S, 4) a slot reached through a door on each edge, -1 if none;
+    `slot_room` (S,) index into `room_names`; `slot_cell` (S, 2) the slot's place in its world; `shape` (S, 2)
+    each slot's own room size; `door_to` (S, H, W, 4) the state `slot * H * W + row * W + col` a move off the
+    room's edge from that cell reaches through a door, -1 where it bumps."""
 
     free: np.ndarray
     neighbour: np.ndarray
     slot_room: np.ndarray
     slot_cell: np.ndarray
     room_names: tuple[str, ...]
+    shape: np.ndarray
+    door_to: np.ndarray
 
     @property
     def room_shape(self) -> tuple[int, int]:
@@ -48,12 +54,15 @@ class Layout:
         if len(shapes) != 1:
             raise ApclabError(f"rooms collected together must have one size, got {sorted(shapes)}")
         n = len(rooms)
+        h, w = rooms[0].shape
         return Layout(
             free=np.stack([r.free for r in rooms]),
             neighbour=np.full((n, 4), -1, dtype=np.int64),
             slot_room=np.arange(n, dtype=np.int64),
             slot_cell=np.zeros((n, 2), dtype=np.int64),
             room_names=tuple(r.name for r in rooms),
+            shape=np.tile(np.array([h, w], dtype=np.int64), (n, 1)),
+            door_to=np.full((n, h, w, 4), -1, dtype=np.int64),
         )
 
     @staticmethod
@@ -61,16 +70,30 @@ class Layout:
         names = tuple(world.rooms)
         cells = [(i, j) for i, row in enumerate(world.slots) for j, n in enumerate(row) if n is not None]
         index = {cell: s for s, cell in enumerate(cells)}
-        neighbour = np.full((len(cells), 4), -1, dtype=np.int64)
+        h, w = world.room_shape
+        free = np.zeros((len(cells), h, w), dtype=bool)
+        shape = np.zeros((len(cells), 2), dtype=np.int64)
         for s, (i, j) in enumerate(cells):
-            for a, (di, dj) in enumerate(MOVES):
-                neighbour[s, a] = index.get((i + int(di), j + int(dj)), -1)
+            room = world.rooms[world.slots[i][j]]
+            free[s, :room.shape[0], :room.shape[1]] = room.free
+            shape[s] = room.shape
+        neighbour = np.full((len(cells), 4), -1, dtype=np.int64)
+        door_to = np.full((len(cells), h, w, 4), -1, dtype=np.int64)
+        for door in world.door_list:
+            (i, j, r, c), (i2, j2, r2, c2) = world.door_cells(door)
+            a, b = index[(i, j)], index[(i2, j2)]
+            out = 3 if door.side == "right" else 1  # the move from a to b: right or down; back is out ^ 1
+            door_to[a, r, c, out] = (b * h + r2) * w + c2
+            door_to[b, r2, c2, out ^ 1] = (a * h + r) * w + c
+            neighbour[a, out], neighbour[b, out ^ 1] = b, a
         return Layout(
-            free=np.stack([world.rooms[world.slots[i][j]].free for i, j in cells]),
+            free=free,
             neighbour=neighbour,
             slot_room=np.array([names.index(world.slots[i][j]) for i, j in cells], dtype=np.int64),
             slot_cell=np.array(cells, dtype=np.int64).reshape(-1, 2),
             room_names=names,
+            shape=shape,
+            door_to=door_to,
         )
 
     def free_cells(self, slot: int) -> np.ndarray:
@@ -81,15 +104,16 @@ class Layout:
         """Move every agent: `slot` (B,), `pos` (B, 2), `action` (B,) -> new (slot, pos)."""
         h, w = self.room_shape
         target = pos + MOVES[action]  # (B, 2)
-        inside = (target[:, 0] >= 0) & (target[:, 0] < h) & (target[:, 1] >= 0) & (target[:, 1] < w)
+        size = self.shape[slot]  # (B, 2): each slot's own room
+        inside = (target >= 0).all(axis=1) & (target < size).all(axis=1)
         tr, tc = np.clip(target[:, 0], 0, h - 1), np.clip(target[:, 1], 0, w - 1)
         move_in = inside & self.free[slot, tr, tc]
-        # Leaving through an edge: allowed at the door (middle cell) when a room lies beyond it.
-        nb = self.neighbour[slot, action]
-        at_door = np.where(action < 2, pos[:, 1] == w // 2, pos[:, 0] == h // 2)
-        cross = ~inside & (nb >= 0) & at_door
-        new_slot = np.where(cross, nb, slot)
-        new_pos = np.where((move_in | cross)[:, None], target % np.array([h, w]), pos)
+        # Leaving through an edge: only at a door, into the cell of the neighbouring room it joins.
+        dest = self.door_to[slot, pos[:, 0], pos[:, 1], action]
+        cross = ~inside & (dest >= 0)
+        new_slot = np.where(cross, dest // (h * w), slot)
+        through = np.stack(np.divmod(dest % (h * w), w), axis=1)
+        new_pos = np.where(move_in[:, None], target, np.where(cross[:, None], through, pos))
         return new_slot, new_pos
 
     def random_starts(self, rng: np.random.Generator, slot: np.ndarray) -> np.ndarray:

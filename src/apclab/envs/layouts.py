@@ -1,16 +1,18 @@
 """Rooms and worlds: the `*.rooms` and `*.world` text formats (docs/formats.md), parsed with one error per fault.
 
-A room is a boolean grid `free[r, c]` (`.` free, `#` wall). A world places rooms of one size on a grid of
-slots; adjacent rooms are joined by a door in the middle of their shared edge.
+A room is a boolean grid `free[r, c]` (`.` free, `#` wall). A world places rooms on a grid of slots; adjacent
+rooms are joined by a door in the middle of their shared edge, or by the doors its `[doors]` section lists (at any
+cell of a shared edge; rooms of different sizes line up at their top and left edges).
 """
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -136,32 +138,99 @@ def rooms_to_text(rooms: dict[str, Room]) -> str:
     return "\n".join(room.to_text() for room in rooms.values())
 
 
+SIDES = ("right", "down")  # a door line names the neighbour to the right of or below its slot
+
+
+class Door(NamedTuple):
+    """A door between slot (row, col) and its neighbour on `side` ("right": (row, col + 1), "down":
+    (row + 1, col)), at cell `at` along their shared edge (a row for "right", a column for "down", counted from
+    the top or left edge, where rooms of different sizes line up)."""
+
+    row: int
+    col: int
+    side: str
+    at: int
+
+
 @dataclass(frozen=True)
 class World:
-    """Rooms placed on a grid of slots; `slots[i][j]` is a room name or None."""
+    """Rooms placed on a grid of slots; `slots[i][j]` is a room name or None. `doors` joins neighbours; empty
+    means the old convention, one door in the middle of every shared edge (`middle_doors`)."""
 
     slots: tuple[tuple[str | None, ...], ...]
     rooms: dict[str, Room]
+    doors: tuple[Door, ...] = ()
 
     @property
     def room_shape(self) -> tuple[int, int]:
-        return next(iter(self.rooms.values())).shape
+        """The frame every room of the world is observed in: the largest height and width (one room's shape in
+        a world of one size)."""
+        shapes = [r.shape for r in self.rooms.values()]
+        return max(s[0] for s in shapes), max(s[1] for s in shapes)
 
     @property
     def grid_shape(self) -> tuple[int, int]:
         return len(self.slots), len(self.slots[0])
 
+    def shared_edge(self, row: int, col: int, side: str) -> int:
+        """Cells along the edge slot (row, col) shares with its neighbour on `side` (0: no neighbour)."""
+        r2, c2 = (row, col + 1) if side == "right" else (row + 1, col)
+        if r2 >= len(self.slots) or c2 >= len(self.slots[0]) or self.slots[r2][c2] is None:
+            return 0
+        a, b = self.rooms[self.slots[row][col]], self.rooms[self.slots[r2][c2]]
+        axis = 0 if side == "right" else 1
+        return min(a.shape[axis], b.shape[axis])
+
+    def middle_doors(self) -> tuple[Door, ...]:
+        """One door in the middle of every shared edge: the convention of world files without `[doors]`."""
+        out = []
+        for r, row in enumerate(self.slots):
+            for c, name in enumerate(row):
+                for side in SIDES:
+                    n = self.shared_edge(r, c, side) if name is not None else 0
+                    if n:
+                        out.append(Door(r, c, side, n // 2))
+        return tuple(out)
+
+    @property
+    def door_list(self) -> tuple[Door, ...]:
+        return self.doors or self.middle_doors()
+
+    def door_cells(self, door: Door) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+        """The two cells a door joins, each as (slot row, slot col, cell row, cell col)."""
+        r, c, side, k = door
+        a = self.rooms[self.slots[r][c]]
+        if side == "right":
+            return (r, c, k, a.shape[1] - 1), (r, c + 1, k, 0)
+        return (r, c, a.shape[0] - 1, k), (r + 1, c, 0, k)
+
     def to_text(self) -> str:
-        return "\n".join(" ".join(s or "-" for s in row) for row in self.slots) + "\n"
+        grid = "\n".join(" ".join(s or "-" for s in row) for row in self.slots) + "\n"
+        if not self.doors or set(self.doors) == set(self.middle_doors()):
+            return grid
+        by_edge: dict[tuple[int, int, str], list[int]] = {}
+        for d in self.doors:
+            by_edge.setdefault((d.row, d.col, d.side), []).append(d.at)
+        lines = [f"{r} {c} {side} {' '.join(map(str, sorted(ks)))}" for (r, c, side), ks in by_edge.items()]
+        return grid + "[doors]\n" + "\n".join(lines) + "\n"
 
 
 def parse_world(text: str, rooms: dict[str, Room], source: str = "<world>") -> World:
-    """Parse a world file against `rooms`; checks sizes and that every pair of neighbours has a door."""
+    """Parse a world file against `rooms`: rows of room names, then optionally a `[doors]` section; checks
+    that every door joins two free cells (and, with `[doors]`, that every room is reachable)."""
     rows: list[tuple[str | None, ...]] = []
     lines: list[int] = []
+    door_lines: list[tuple[int, str]] = []
+    doors_line = 0
     for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
+        line = raw.split(";", 1)[0].strip() if doors_line else raw.strip()
         if not line or line.startswith(";"):
+            continue
+        if line == "[doors]" and not doors_line:
+            doors_line = lineno
+            continue
+        if doors_line:
+            door_lines.append((lineno, line))
             continue
         names = line.split()
         for n in names:
@@ -177,28 +246,78 @@ def parse_world(text: str, rooms: dict[str, Room], source: str = "<world>") -> W
     used = [(r, c, n) for r, row in enumerate(rows) for c, n in enumerate(row) if n is not None]
     if not used:
         raise LayoutError(f"{source}: world has no room, only empty slots")
-    shape = rooms[used[0][2]].shape
-    for r, _c, n in used:
-        if rooms[n].shape != shape:
-            raise LayoutError(
-                f"{where(source, lines[r])}: room {n!r} is {rooms[n].shape[0]}x{rooms[n].shape[1]}, "
-                f"other rooms in this world are {shape[0]}x{shape[1]}"
-            )
-    h, w = shape
-    for r, c, n in used:
-        right = rows[r][c + 1] if c + 1 < len(rows[r]) else None
-        if right is not None and not (rooms[n].free[h // 2, w - 1] and rooms[right].free[h // 2, 0]):
-            raise LayoutError(
-                f"{where(source, lines[r])}: no door possible between {n!r} and {right!r}: "
-                f"the middle cells of their shared edge (row {h // 2}) must both be free"
-            )
-        below = rows[r + 1][c] if r + 1 < len(rows) else None
-        if below is not None and not (rooms[n].free[h - 1, w // 2] and rooms[below].free[0, w // 2]):
-            raise LayoutError(
-                f"{where(source, lines[r + 1])}: no door possible between {n!r} and {below!r}: "
-                f"the middle cells of their shared edge (column {w // 2}) must both be free"
-            )
-    return World(tuple(rows), {n: rooms[n] for n in dict.fromkeys(n for _, _, n in used)})
+    world = World(tuple(rows), {n: rooms[n] for n in dict.fromkeys(n for _, _, n in used)})
+    if not doors_line:
+        for door in world.middle_doors():
+            (r, c, i, j), (r2, c2, i2, j2) = world.door_cells(door)
+            if not (rooms[rows[r][c]].free[i, j] and rooms[rows[r2][c2]].free[i2, j2]):
+                what = "row" if door.side == "right" else "column"
+                raise LayoutError(
+                    f"{where(source, lines[r2])}: no door possible between {rows[r][c]!r} and {rows[r2][c2]!r}: "
+                    f"the middle cells of their shared edge ({what} {door.at}) must both be free")
+        return world
+    doors = _parse_doors(world, door_lines, source)
+    if not doors:
+        raise LayoutError(f"{where(source, doors_line)}: [doors] lists no door")
+    world = replace(world, doors=doors)
+    _check_reachable(world, source, doors_line)
+    return world
+
+
+def _parse_doors(world: World, door_lines: list[tuple[int, str]], source: str) -> tuple[Door, ...]:
+    """The `[doors]` lines: `ROW COL right|down AT [AT ...]`, one door per AT."""
+    rows = world.slots
+    doors: list[Door] = []
+    for lineno, line in door_lines:
+        at = where(source, lineno)
+        parts = line.split()
+        if len(parts) < 4:
+            raise LayoutError(f"{at}: door line {line!r}: expected ROW COL right|down AT [AT ...]")
+        try:
+            r, c, ks = int(parts[0]), int(parts[1]), [int(k) for k in parts[3:]]
+        except ValueError:
+            raise LayoutError(f"{at}: door line {line!r}: ROW, COL and AT must be whole numbers") from None
+        side = parts[2]
+        if side not in SIDES:
+            raise LayoutError(f"{at}: door side {side!r} unknown (choose from right, down)")
+        if not (0 <= r < len(rows) and 0 <= c < len(rows[0])) or rows[r][c] is None:
+            raise LayoutError(f"{at}: no room at slot ({r}, {c})")
+        n = world.shared_edge(r, c, side)
+        if not n:
+            raise LayoutError(f"{at}: room {rows[r][c]!r} at ({r}, {c}) has no neighbour {side}")
+        for k in ks:
+            if not 0 <= k < n:
+                raise LayoutError(f"{at}: door at {k} is off the shared edge of {n} cells (0..{n - 1})")
+            door = Door(r, c, side, k)
+            if door in doors:
+                raise LayoutError(f"{at}: door {r} {c} {side} {k} listed twice")
+            (r1, c1, i, j), (r2, c2, i2, j2) = world.door_cells(door)
+            a, b = world.rooms[rows[r1][c1]], world.rooms[rows[r2][c2]]
+            if not (a.free[i, j] and b.free[i2, j2]):
+                raise LayoutError(f"{at}: no door possible at {k} between {rows[r1][c1]!r} and {rows[r2][c2]!r}: "
+                                  f"cell ({i}, {j}) of the one and ({i2}, {j2}) of the other must both be free")
+            doors.append(door)
+    return tuple(doors)
+
+
+def _check_reachable(world: World, source: str, line: int) -> None:
+    """Every room of a world with `[doors]` is reachable from the first through its doors."""
+    cells = [(r, c) for r, row in enumerate(world.slots) for c, n in enumerate(row) if n is not None]
+    links: dict[tuple[int, int], set[tuple[int, int]]] = {x: set() for x in cells}
+    for d in world.doors:
+        there = (d.row, d.col + 1) if d.side == "right" else (d.row + 1, d.col)
+        links[(d.row, d.col)].add(there)
+        links[there].add((d.row, d.col))
+    seen, todo = {cells[0]}, deque([cells[0]])
+    while todo:
+        for y in links[todo.popleft()] - seen:
+            seen.add(y)
+            todo.append(y)
+    for x in cells:
+        if x not in seen:
+            first = world.slots[cells[0][0]][cells[0][1]]
+            raise LayoutError(f"{where(source, line)}: room {world.slots[x[0]][x[1]]!r} at {x} is not reachable "
+                              f"through the doors from {first!r} at {cells[0]}")
 
 
 def _read(path: str | Path) -> str:

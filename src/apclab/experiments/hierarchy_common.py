@@ -43,7 +43,19 @@ class HierarchyParams:
 def load_layout(p) -> tuple[World, Layout]:
     rooms = load_rooms(p.rooms or None)
     world = load_world(p.world or None, rooms)
+    check_fixed_exits(world, p.world or "<builtin world>")
     return world, Layout.from_world(world)
+
+
+def check_fixed_exits(world: World, source: str) -> None:
+    """The fixed set of abstract actions (exits at edge middles) needs rooms of one size joined at their middles."""
+    shapes = sorted({r.shape for r in world.rooms.values()})
+    if len(shapes) > 1:
+        raise ApclabError(f"{source}: the hierarchy's lower level needs rooms of one size, this world has "
+                          f"{', '.join(f'{h}x{w}' for h, w in shapes)}")
+    if world.doors and set(world.doors) != set(world.middle_doors()):
+        raise ApclabError(f"{source}: this experiment's abstract actions are the fixed exits at edge middles, and "
+                          f"this world has doors elsewhere (apclab experiment learned-subgoals plans in it)")
 
 
 def world_rooms(world: World):
