@@ -28,6 +28,7 @@ EXPERIMENTS: dict[str, str] = {
     "planning-scale": "Sec. VIII at scale: planning cost by world size (9-100 rooms) and room side (5-9)",
     "changing-goals": "Fig. 6 left: return per episode as the goal moves, APC vs actor-critic",
     "new-world": "Sec. VIII: a new composition of known rooms: only f2 relearned, exploration needed",
+    "learned-subgoals": "beyond the paper: abstract actions learned as inferred a2, doors anywhere, vs fixed exits",
     "context-rl": "S2Observation in SB3: PPO with APC's s2 vs raw and stacked observations, hidden context",
 }
 
