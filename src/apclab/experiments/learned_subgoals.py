@@ -23,8 +23,8 @@ from sklearn.metrics import adjusted_rand_score
 from apclab.agents.options import (
     OptionNet,
     OptionPlanner,
-    exit_segments,
     execute,
+    exit_segments,
     find_exits,
     fit_options,
     fixed_exits,
