@@ -15,7 +15,7 @@ state abstractions. Here:
   the room's learned transition table (`models.abstract.model_table`) from every cell to it (`exit_segments`).
 - `imagine`: an abstract action run on the learned table, to the first move the table says bumps (at a door: the
   exit); `offered_actions`: the abstract actions a place offers are the distinct exits the inferred a2 of its
-  segments lead to, each held by the a2 that leads there from the most cells.
+  segments lead to, each one a2 inferred from all the segments whose own a2 lead there.
 - `OptionPlanner`: Dijkstra over (place, entry cell) with the abstract actions of each place, the exits the
   exploration mapped (f2 as a map of the places explored), and the learned table for the last leg; every
   imagined primitive step, map read and table read counts as one model evaluation.
@@ -305,31 +305,58 @@ class OptionPlanner:
 
 def offered_actions(net: OptionNet, seg: Segments, a2: np.ndarray, tables: dict[int, np.ndarray],
                     s2: dict[int, np.ndarray], exits: dict[tuple[int, int, int], tuple[int, int]],
-                    max_steps: int = 50) -> dict[int, np.ndarray]:
+                    max_steps: int = 50, steps: int = 100) -> dict[int, np.ndarray]:
     """The abstract actions each place offers: every inferred a2 (one per segment) is run on the place's learned
-    table from every cell; the a2 are grouped by the exit of the map they lead to from most cells, and each
-    group is held by its member that leads there from the most cells. (A, m) per place, one row per exit."""
+    table from every cell and grouped by the exit of the map it leads to from most cells. Each group becomes one
+    abstract action: one a2 inferred from all its segments at once (from its member that leads there from the
+    most cells), or that member where the shared a2 leads there from fewer cells. (A, m) per place."""
     out = {}
     for p in np.unique(seg.place):
-        cand = a2[seg.place == p]
+        where = np.flatnonzero(seg.place == p)
         table = tables[int(p)]
-        cells = np.unique(seg.cells[seg.place == p][:, 0])  # the cells its segments start from: the room's
-        k, n = len(cand), len(cells)
-        end, move, _ = imagine(net, np.repeat(table[None], k * n, 0), np.repeat(s2[int(p)][None], k * n, 0),
-                               np.repeat(cand, n, 0), np.tile(cells, k), max_steps)
-        outcome = np.where(move >= 0, end * N_ACTIONS + move, -1).reshape(k, n)
-        best: dict[int, tuple[int, int]] = {}  # exit -> (cells reaching it, candidate)
-        for i in range(k):
+        cells = np.unique(seg.cells[where, 0])  # the cells its segments start from: the room's cells
+
+        cand = a2[where]
+        outcome = _outcomes(net, table, s2[int(p)], cells, cand, max_steps)
+        groups: dict[int, list[int]] = {}  # exit -> members
+        reach: dict[int, int] = {}  # candidate -> cells from which it reaches its exit
+        for i in range(len(cand)):
             codes, counts = np.unique(outcome[i][outcome[i] >= 0], return_counts=True)
             ok = [(int(c), int(m)) for c, m in zip(codes, counts, strict=True)
                   if (int(p), int(c) // N_ACTIONS, int(c) % N_ACTIONS) in exits]
-            if not ok:
-                continue
-            code, count = max(ok, key=lambda x: x[1])
-            if count > best.get(code, (0, -1))[0]:
-                best[code] = (count, i)
-        out[int(p)] = cand[[i for _, i in sorted(best.values(), key=lambda x: -x[0])]]
+            if ok:
+                code, reach[i] = max(ok, key=lambda x: x[1])
+                groups.setdefault(code, []).append(i)
+        chosen = []
+        for code, members in groups.items():
+            top = max(members, key=lambda i: reach[i])
+            shared = infer_shared_a2(net, seg, where[members], steps, init=torch.as_tensor(cand[top][None]))
+            count = int((_outcomes(net, table, s2[int(p)], cells, shared.numpy(), max_steps)[0] == code).sum())
+            chosen.append((max(count, reach[top]), shared.numpy()[0] if count >= reach[top] else cand[top]))
+        chosen.sort(key=lambda x: -x[0])
+        out[int(p)] = np.stack([c for _, c in chosen]) if chosen else np.zeros((0, net.m), dtype=np.float32)
     return out
+
+
+def _outcomes(net: OptionNet, table: np.ndarray, s2: np.ndarray, cells: np.ndarray, codes: np.ndarray,
+              max_steps: int) -> np.ndarray:
+    """(A, n) the exit (cell * 4 + move, -1 for none) each code's policy reaches on `table` from each cell."""
+    k, n = len(codes), len(cells)
+    end, move, _ = imagine(net, np.repeat(table[None], k * n, 0), np.repeat(s2[None], k * n, 0),
+                           np.repeat(codes, n, 0), np.tile(cells, k), max_steps)
+    return np.where(move >= 0, end * N_ACTIONS + move, -1).reshape(k, n)
+
+
+def infer_shared_a2(net: OptionNet, seg: Segments, idx: np.ndarray, steps: int = 100, lr: float = 0.1,
+                    init: torch.Tensor | None = None) -> torch.Tensor:
+    """One a2 (1, m) for all segments `idx` together: Adam steps on their summed negative log-likelihood."""
+    a2 = (torch.zeros(1, net.m) if init is None else init.clone().float()).requires_grad_(True)
+    opt = torch.optim.Adam([a2], lr=lr)
+    for _ in range(steps):
+        (g,) = torch.autograd.grad(segment_nll(net, seg, idx, a2.expand(len(idx), -1)).sum(), a2)
+        a2.grad = g
+        opt.step()
+    return a2.detach()
 
 
 def run_option(net: OptionNet, layout: Layout, slot: int, pos: np.ndarray, s2: np.ndarray, a2: np.ndarray,

@@ -29,6 +29,7 @@ EXPERIMENTS: dict[str, str] = {
     "changing-goals": "Fig. 6 left: return per episode as the goal moves, APC vs actor-critic",
     "new-world": "Sec. VIII: a new composition of known rooms: only f2 relearned, exploration needed",
     "learned-subgoals": "beyond the paper: abstract actions learned as inferred a2, doors anywhere, vs fixed exits",
+    "three-level": "beyond the paper (Fig. 7): s3 generates a floor's f2; planning across floors by level",
     "context-rl": "S2Observation in SB3: PPO with APC's s2 vs raw and stacked observations, hidden context",
 }
 
