@@ -20,6 +20,7 @@ from apclab.agents.options import (
 )
 from apclab.agents.search import world_table
 from apclab.cli import main
+from apclab.config import preset
 from apclab.envs.gridworld import Layout
 from apclab.envs.layouts import load_rooms, parse_rooms, parse_world
 from apclab.experiments import run_experiment
@@ -73,7 +74,7 @@ def test_learned_abstract_actions_are_the_exits_and_reach_them():
     assert fit["option_nll"] < 0.1
     a2 = infer_a2(net, seg, steps=100).numpy()
     exits = {e: (1, 0) for e in EXITS}  # the map: each exit leads somewhere
-    offered = offered_actions(net, seg, a2, {0: table}, s2, exits)[0]
+    offered = offered_actions(net, seg, a2, {0: table}, s2, exits)[0][0]
     assert len(offered) == len(EXITS)  # one abstract action per exit, found from the a2 alone
     free = np.flatnonzero(ROOM.free.reshape(-1))
     reached = set()
@@ -115,7 +116,7 @@ def test_random_walkers_map_each_door_to_where_it_leads():
 @pytest.fixture(scope="module")
 def learned_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("learned-subgoals")
-    run_experiment("learned-subgoals", out, preset="debug")
+    run_experiment("learned-subgoals", out, preset("debug"), "debug", {})
     return json.loads((out / "metrics.json").read_text()), out
 
 

@@ -1,6 +1,7 @@
 """Random-trajectory collection from every source apclab knows, with one worker pool.
 
-Sources: rooms (`rooms`), worlds of rooms (`world`), Gymnasium envs (`gym`) into a `Dataset` (data.py), and the
+Sources: rooms (`rooms`), worlds of rooms (`world`), the floors of a building one level up (`floors`), Gymnasium
+envs (`gym`) into a `Dataset` (data.py), and the
 egocentric 3D home (`home`) into a frames dataset on disk (vision/frames.py).
 
 Every dataset is the same whatever the number of workers. Each collector can make any contiguous part of its
@@ -33,7 +34,7 @@ import numpy as np
 
 import apclab
 from apclab.data import Dataset
-from apclab.envs.gridworld import Layout, obs_spec, observe, random_walks
+from apclab.envs.gridworld import N_ACTIONS, Layout, obs_spec, observe, random_walks
 from apclab.envs.layouts import Room, World, rooms_to_text
 from apclab.errors import ApclabError
 
@@ -219,6 +220,30 @@ def world(world: World, episodes: int, length: int, seed: int = 0, obs: str = "p
 
 
 # --- Gymnasium envs ---------------------------------------------------------------------------------------------
+
+
+def floors(floors: list[World], episodes: int, tau: int, seed: int, names: list[str] | None = None) -> Dataset:
+    """Random abstract walks of `tau` steps (and their continuation of `tau` more), episodes balanced over the
+    floors (`envs.building`), each from a uniformly random place: obs one-hot places (N, T+1, P), label the
+    floor."""
+    rng = np.random.default_rng(seed)
+    labels = np.arange(episodes) % len(floors)
+    rng.shuffle(labels)
+    p = Layout.from_world(floors[0]).n_slots
+    slots = np.zeros((episodes, 2 * tau + 1), dtype=np.int64)
+    actions = rng.integers(0, N_ACTIONS, size=(episodes, 2 * tau))
+    start = rng.integers(0, p, size=episodes)
+    for k, floor in enumerate(floors):  # one vectorized walk per floor
+        idx = np.flatnonzero(labels == k)
+        layout = Layout.from_world(floor)
+        slots[idx], _ = random_walks(layout, start[idx], np.zeros((len(idx), 2), dtype=np.int64), actions[idx])
+    obs = np.eye(p, dtype=np.uint8)[slots]
+    meta = {"generator": "floors", "floors": [f.to_text() for f in floors], "obs_mode": "position", "patch": 1,
+            "seed": seed, "n_actions": N_ACTIONS, "obs_spec": [{"name": "place", "kind": "onehot", "size": p}],
+            "apclab_version": apclab.__version__}
+    return Dataset(obs[:, :tau + 1], actions[:, :tau], labels.astype(np.int64),
+                   names or [f"floor-{k}" for k in range(len(floors))], meta, obs[:, tau + 1:], actions[:, tau:],
+                   {"slots": slots[:, :tau + 1]})
 
 
 def gym(env_ids: list[str], episodes: int, length: int, seed: int = 0, progress: Progress | None = None,

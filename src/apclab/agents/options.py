@@ -15,10 +15,12 @@ state abstractions. Here:
   the room's learned transition table (`models.abstract.model_table`) from every cell to it (`exit_segments`).
 - `imagine`: an abstract action run on the learned table, to the first move the table says bumps (at a door: the
   exit); `offered_actions`: the abstract actions a place offers are the distinct exits the inferred a2 of its
-  segments lead to, each one a2 inferred from all the segments whose own a2 lead there.
-- `OptionPlanner`: Dijkstra over (place, entry cell) with the abstract actions of each place, the exits the
-  exploration mapped (f2 as a map of the places explored), and the learned table for the last leg; every
-  imagined primitive step, map read and table read counts as one model evaluation.
+  segments lead to, each one a2 inferred from all the segments whose own a2 lead there; the network is then
+  learned on, with each segment's a2 frozen at its abstract action's, so each one runs from every cell.
+- `OptionPlanner`: Dijkstra over (place, entry cell) with the abstract actions of each place (where each ends
+  from each cell, and in how many steps, imagined once on the learned table), the exits the exploration mapped
+  (f2 as a map of the places explored), and the learned table for the last leg; each read of any of them counts
+  as one model evaluation.
 
 The fixed set (`fixed_segments`: the four exits at edge middles, a2 one-hot and given, not inferred) runs through
 the same network, planner and executor, so the two sets differ in nothing but where their abstract actions come
@@ -54,6 +56,10 @@ class Segments:
 
     def __len__(self) -> int:
         return len(self.cells)
+
+    def subset(self, idx: np.ndarray) -> Segments:
+        return Segments(self.cells[idx], self.actions[idx], self.mask[idx], self.s2[idx], self.place[idx],
+                        self.exit[idx], None if self.a2 is None else self.a2[idx])
 
     @staticmethod
     def concat(parts: list[Segments]) -> Segments:
@@ -139,6 +145,12 @@ def fit_options(net: OptionNet, seg: Segments, updates: int, seed: int, batch: i
         loss.backward()
         opt.step()
     return {"option_nll": float(loss.detach()), "option_updates": updates}
+
+
+def room_cells(table: np.ndarray) -> np.ndarray:
+    """The cells of a room as its learned table (n, 4) has them: those some move from another cell enters (a
+    wall is never entered)."""
+    return np.unique(table[table != np.arange(len(table))[:, None]])
 
 
 def greedy_paths(table: np.ndarray, target: int, move: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -248,7 +260,13 @@ class Plan:
 @dataclass
 class OptionPlanner:
     """Dijkstra over (place, entry cell). `actions[place]` (A, m) the abstract actions each place offers;
-    `exits` the exploration's map {(place, cell, move): (place, cell)}; `tables[place]` (n, 4) learned tables."""
+    `exits` the exploration's map {(place, cell, move): (place, cell)}; `tables[place]` (n, 4) learned tables.
+
+    Where each abstract action ends and how many steps it takes, from every cell, is imagined once on the learned
+    table when the planner is built (`offline_steps` counts those imagined steps), as the fixed set's duration
+    head is learned once in `agents.learn`: planning then reads one entry per (state, abstract action), one
+    model evaluation, and one of the exit map (f2) for each that ends at an exit. The last leg, in the goal's
+    room, is a breadth-first search on its learned table, one evaluation per (cell, action) read."""
 
     net: OptionNet
     actions: dict[int, np.ndarray]
@@ -257,9 +275,21 @@ class OptionPlanner:
     s2: dict[int, np.ndarray]
     max_steps: int = 50
 
+    def __post_init__(self) -> None:
+        self.outcome: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.offline_steps = 0
+        for p, acts in self.actions.items():
+            if not len(acts):
+                continue
+            k, n = len(acts), len(self.tables[p])
+            end, move, steps = imagine(self.net, np.repeat(self.tables[p][None], k * n, 0),
+                                       np.repeat(self.s2[p][None], k * n, 0), np.repeat(acts, n, 0),
+                                       np.tile(np.arange(n), k), self.max_steps)
+            self.outcome[p] = (end.reshape(k, n), move.reshape(k, n), steps.reshape(k, n))
+            self.offline_steps += int(steps.sum())
+
     def plan(self, place: int, cell: int, goal_place: int, goal: int) -> Plan | None:
         evals = 0
-        cache: dict[tuple[int, int], list[tuple[int, int, int]]] = {}
         best = {(place, cell): 0}
         prev: dict[tuple[int, int], tuple[tuple[int, int], int]] = {}
         heap = [(0, place, cell)]
@@ -269,27 +299,23 @@ class OptionPlanner:
             if d > best.get((p, c), UNREACHABLE) or (finish is not None and d >= finish[0]):
                 continue
             if p == goal_place:  # the last leg, on the goal room's learned table
-                v = value_iteration(self.tables[p][None], np.array([[goal]]))[0, 0]
-                evals += int(self.tables[p].size)
-                if v[c] < UNREACHABLE and (finish is None or d + v[c] < finish[0]):
-                    finish = (d + int(v[c]), (p, c), int(v[c]))
-            acts = self.actions.get(p)
-            if acts is None or not len(acts):
+                dist, reads = table_distance(self.tables[p], c, goal)
+                evals += reads
+                if dist < UNREACHABLE and (finish is None or d + dist < finish[0]):
+                    finish = (d + dist, (p, c), dist)
+            if p not in self.outcome:
                 continue
-            if (p, c) not in cache:
-                n = len(acts)
-                end, move, steps = imagine(self.net, np.repeat(self.tables[p][None], n, 0),
-                                           np.repeat(self.s2[p][None], n, 0), acts, np.full(n, c), self.max_steps)
-                evals += int(steps.sum())
-                cache[p, c] = [(int(e), int(m), int(s)) for e, m, s in zip(end, move, steps, strict=True)]
-            for k, (e, m, s) in enumerate(cache[p, c]):
+            ends, moves, steps = self.outcome[p]
+            for k in range(len(ends)):
+                evals += 1  # where abstract action k ends from c, and in how many steps
+                e, m, n = int(ends[k, c]), int(moves[k, c]), int(steps[k, c])
                 if m < 0:
                     continue
                 evals += 1  # one read of the exit map (f2)
                 nxt = self.exits.get((p, e, m))
                 if nxt is None:
                     continue
-                nd = d + s
+                nd = d + n
                 if nd < best.get(nxt, UNREACHABLE):
                     best[nxt] = nd
                     prev[nxt] = ((p, c), k)
@@ -303,14 +329,38 @@ class OptionPlanner:
         return Plan(legs[::-1], finish[2], evals)
 
 
+def table_distance(table: np.ndarray, start: int, goal: int) -> tuple[int, int]:
+    """Breadth-first search on a learned table (n, 4) from `start` to `goal`: (steps or UNREACHABLE, (cell,
+    action) entries read)."""
+    if start == goal:
+        return 0, 0
+    seen, frontier, reads, depth = {start}, [start], 0, 0
+    while frontier:
+        depth += 1
+        nxt = []
+        for x in frontier:
+            for y in table[x]:
+                reads += 1
+                y = int(y)
+                if y == goal:
+                    return depth, reads
+                if y not in seen:
+                    seen.add(y)
+                    nxt.append(y)
+        frontier = nxt
+    return UNREACHABLE, reads
+
+
 def offered_actions(net: OptionNet, seg: Segments, a2: np.ndarray, tables: dict[int, np.ndarray],
                     s2: dict[int, np.ndarray], exits: dict[tuple[int, int, int], tuple[int, int]],
-                    max_steps: int = 50, steps: int = 100) -> dict[int, np.ndarray]:
+                    max_steps: int = 50, steps: int = 100) -> tuple[dict[int, np.ndarray], np.ndarray]:
     """The abstract actions each place offers: every inferred a2 (one per segment) is run on the place's learned
     table from every cell and grouped by the exit of the map it leads to from most cells. Each group becomes one
     abstract action: one a2 inferred from all its segments at once (from its member that leads there from the
-    most cells), or that member where the shared a2 leads there from fewer cells. (A, m) per place."""
+    most cells), or that member where the shared a2 leads there from fewer cells. Returns (A, m) per place and
+    each segment's abstract action (its row in its place's array; -1 where its a2 led to no exit)."""
     out = {}
+    assign = np.full(len(seg), -1, dtype=np.int64)
     for p in np.unique(seg.place):
         where = np.flatnonzero(seg.place == p)
         table = tables[int(p)]
@@ -332,10 +382,13 @@ def offered_actions(net: OptionNet, seg: Segments, a2: np.ndarray, tables: dict[
             top = max(members, key=lambda i: reach[i])
             shared = infer_shared_a2(net, seg, where[members], steps, init=torch.as_tensor(cand[top][None]))
             count = int((_outcomes(net, table, s2[int(p)], cells, shared.numpy(), max_steps)[0] == code).sum())
-            chosen.append((max(count, reach[top]), shared.numpy()[0] if count >= reach[top] else cand[top]))
+            chosen.append((max(count, reach[top]), shared.numpy()[0] if count >= reach[top] else cand[top],
+                           where[members]))
         chosen.sort(key=lambda x: -x[0])
-        out[int(p)] = np.stack([c for _, c in chosen]) if chosen else np.zeros((0, net.m), dtype=np.float32)
-    return out
+        for k, (_, _, idx) in enumerate(chosen):
+            assign[idx] = k
+        out[int(p)] = np.stack([c for _, c, _ in chosen]) if chosen else np.zeros((0, net.m), dtype=np.float32)
+    return out, assign
 
 
 def _outcomes(net: OptionNet, table: np.ndarray, s2: np.ndarray, cells: np.ndarray, codes: np.ndarray,
@@ -357,6 +410,34 @@ def infer_shared_a2(net: OptionNet, seg: Segments, idx: np.ndarray, steps: int =
         a2.grad = g
         opt.step()
     return a2.detach()
+
+
+def option_optimal_share(net: OptionNet, actions: dict[int, np.ndarray], tables: dict[int, np.ndarray],
+                         s2: dict[int, np.ndarray], max_steps: int = 50) -> float:
+    """Share of (place, abstract action, start cell) whose imagined run on the place's table reaches the exit it
+    reaches from most cells in the fewest steps the table allows (its shortest distance to the exit cell + 1),
+    over the cells from which the table reaches that exit."""
+    hits = []
+    for p, codes in actions.items():
+        table = tables[p]
+        if not len(codes):
+            continue
+        cells = room_cells(table)
+        k, n = len(codes), len(cells)
+        end, move, steps = imagine(net, np.repeat(table[None], k * n, 0), np.repeat(s2[p][None], k * n, 0),
+                                   np.repeat(codes, n, 0), np.tile(cells, k), max_steps)
+        end, move, steps = end.reshape(k, n), move.reshape(k, n), steps.reshape(k, n)
+        for i in range(k):
+            ok = move[i] >= 0
+            if not ok.any():
+                hits.append(np.zeros(n, dtype=bool))
+                continue
+            codes_i, counts = np.unique(end[i][ok] * N_ACTIONS + move[i][ok], return_counts=True)
+            target = int(codes_i[counts.argmax()]) // N_ACTIONS
+            dist = value_iteration(table[None], np.array([[target]]))[0, 0]
+            can = dist[cells] < UNREACHABLE  # cells from which the table reaches the exit at all
+            hits.append((ok & (end[i] == target) & (steps[i] == dist[cells] + 1))[can])
+    return float(np.concatenate(hits).mean()) if hits else float("nan")
 
 
 def run_option(net: OptionNet, layout: Layout, slot: int, pos: np.ndarray, s2: np.ndarray, a2: np.ndarray,

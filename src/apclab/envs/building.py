@@ -17,9 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import apclab
-from apclab.data import Dataset
-from apclab.envs.gridworld import N_ACTIONS, Layout, random_walks
+from apclab.envs.gridworld import N_ACTIONS, Layout
 from apclab.envs.layouts import Room, World, parse_world
 
 CELL = {"p": Room("p", np.ones((1, 1), dtype=bool))}
@@ -71,29 +69,6 @@ def floor_table(floor: World) -> np.ndarray:
     slot = np.repeat(np.arange(p), N_ACTIONS)
     nxt, _ = layout.step(slot, np.zeros((len(slot), 2), dtype=np.int64), np.tile(np.arange(N_ACTIONS), p))
     return nxt.reshape(p, N_ACTIONS)
-
-
-def floor_walks(floors: list[World], episodes: int, tau: int, seed: int, names: list[str] | None = None) -> Dataset:
-    """Random abstract walks of `tau` steps (and their continuation of `tau` more), episodes balanced over the
-    floors, each from a uniformly random place: obs one-hot places (N, T+1, P), label the floor."""
-    rng = np.random.default_rng(seed)
-    labels = np.arange(episodes) % len(floors)
-    rng.shuffle(labels)
-    p = Layout.from_world(floors[0]).n_slots
-    slots = np.zeros((episodes, 2 * tau + 1), dtype=np.int64)
-    actions = rng.integers(0, N_ACTIONS, size=(episodes, 2 * tau))
-    start = rng.integers(0, p, size=episodes)
-    for k, floor in enumerate(floors):  # one vectorized walk per floor
-        idx = np.flatnonzero(labels == k)
-        layout = Layout.from_world(floor)
-        slots[idx], _ = random_walks(layout, start[idx], np.zeros((len(idx), 2), dtype=np.int64), actions[idx])
-    obs = np.eye(p, dtype=np.uint8)[slots]
-    meta = {"generator": "floors", "floors": [f.to_text() for f in floors], "obs_mode": "position", "patch": 1,
-            "seed": seed, "n_actions": N_ACTIONS, "obs_spec": [{"name": "place", "kind": "onehot", "size": p}],
-            "apclab_version": apclab.__version__}
-    return Dataset(obs[:, :tau + 1], actions[:, :tau], labels.astype(np.int64),
-                   names or [f"floor-{k}" for k in range(len(floors))], meta, obs[:, tau + 1:], actions[:, tau:],
-                   {"slots": slots[:, :tau + 1]})
 
 
 def floor_posterior(tables: np.ndarray, slots: np.ndarray, actions: np.ndarray) -> np.ndarray:

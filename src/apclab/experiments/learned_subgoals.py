@@ -30,7 +30,9 @@ from apclab.agents.options import (
     fixed_exits,
     infer_a2,
     offered_actions,
+    option_optimal_share,
     place_key,
+    room_cells,
 )
 from apclab.agents.search import graph_search, state_id, world_table
 from apclab.config import InferenceConfig
@@ -135,6 +137,7 @@ def run_arm(ctx: Context, name: str, net: OptionNet, actions: dict[int, np.ndarr
         "plan_found_rate": float(np.mean([r["found"] for r in rows])),
         "graph_cost": float(np.mean([r["graph_cost"] for r in ok])) if ok else float("nan"),
         "actions_per_room": float(np.mean([len(a) for a in actions.values()])),
+        "imagined_steps_offline": planner.offline_steps,
     }
 
 
@@ -173,7 +176,11 @@ def run(ctx: Context) -> dict:
     net = OptionNet(n_cells, model.cfg.d, p.a2_dim)
     fit_learned = fit_options(net, seg, p.option_updates, seed=p.seed)
     a2 = infer_a2(net, seg, steps=p.infer_steps).numpy()
-    learned_actions = offered_actions(net, seg, a2, tables, s2, exits)
+    learned_actions, assign = offered_actions(net, seg, a2, tables, s2, exits)
+    # Learning with a2 frozen at each segment's abstract action (eq. 3-4): each then runs from every cell.
+    kept = np.flatnonzero(assign >= 0)
+    grouped = replace(seg.subset(kept), a2=np.stack([learned_actions[int(seg.place[i])][assign[i]] for i in kept]))
+    refit = fit_options(net, grouped, p.option_updates // 2, seed=p.seed + 1)
     # How the inferred a2 cluster, against the exit each segment went to (k-means, k = the place's exits seen).
     aris = []
     for pl in places:
@@ -185,9 +192,8 @@ def run(ctx: Context) -> dict:
     match = [len(learned_actions.get(pl, ())) == len(doors[pl]) for pl in places]
 
     # The fixed set: the four exits at edge middles, one-hot a2 given, the same network, learned the same way.
-    entered = {pl: set(t[t != np.arange(len(t))[:, None]].tolist()) for pl, t in tables.items()}
     fixed = [(pl, c, m) for pl in places for c, m in fixed_exits(shape)
-             if c in entered[pl]]  # a middle cell the room walls up (no move enters it) offers no exit
+             if c in room_cells(tables[pl])]  # a middle cell the room walls up offers no exit
     seg_f = exit_segments(tables, s2, fixed, a2=np.eye(N_ACTIONS)[[m for _, _, m in fixed]])
     torch.manual_seed(p.seed)
     net_f = OptionNet(n_cells, model.cfg.d, N_ACTIONS)
@@ -205,12 +211,16 @@ def run(ctx: Context) -> dict:
         queries.append((s_slot, (int(r), int(c)), g_slot, int(gr * w + gc)))
     metrics = {
         "fixed": {**run_arm(ctx, "fixed", net_f, fixed_actions, exits, tables, s2, layout, queries),
-                  "option_nll": fit_fixed["option_nll"]},
+                  "option_nll": fit_fixed["option_nll"],
+                  "option_optimal_share": option_optimal_share(net_f, fixed_actions, tables, s2)},
         "learned": {**run_arm(ctx, "learned", net, learned_actions, exits, tables, s2, layout, queries),
-                    "option_nll": fit_learned["option_nll"],
+                    "option_nll": fit_learned["option_nll"], "option_nll_grouped": refit["option_nll"],
+                    "option_optimal_share": option_optimal_share(net, learned_actions, tables, s2),
+                    "segments_in_an_action": float(len(kept) / len(seg)),
                     "a2_ari": float(np.mean(aris)) if aris else float("nan"),
                     "rooms_with_one_action_per_door": float(np.mean(match))},
         "doors_per_room": true_exits / layout.n_slots,
+        "bars": {"learned_success_rate": 1.0, "fixed_success_rate_below": 1.0},
         "door_sides": true_exits,
         "door_sides_found": len(exits),
         "exploration_steps": p.explorers * p.explore_steps,
@@ -219,6 +229,8 @@ def run(ctx: Context) -> dict:
         "n_queries": len(queries),
         "world": world.to_text(),
     }
+    # The claim: the learned set reaches every room (success 1.0) where the fixed set cannot (below 1.0).
+    metrics["meets_bars"] = metrics["learned"]["success_rate"] == 1.0 and metrics["fixed"]["success_rate"] < 1.0
     figures = [plot_world(ctx, layout, learned_actions, net, tables, s2), plot_arms(ctx, metrics)]
     return write_results(ctx, NAME, CLAIM, metrics, figures)
 

@@ -12,7 +12,8 @@ The experiment trains it on random abstract walks in a few floor types and shows
 - planning across the floors of a building: at the third level (a search over floors through the stairs map,
   then, on each floor of the route, a search over its places with the f2 its `s3` generates) against the second
   (one search over every (floor, place) with the same f2 tables and stairs). Both count one model evaluation per
-  (state, action) whose successor they ask for.
+  (state, action) whose successor they ask for, and both run closed loop: a step that goes elsewhere than f2
+  said is written into the agent's copy of f2 and the agent plans again from where it is (each plan counted).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from apclab.analysis import pca_2d
-from apclab.envs.building import Building, distinct_floors, floor_posterior, floor_table, floor_walks
+from apclab.collect import floors as floor_walks
+from apclab.envs.building import Building, distinct_floors, floor_posterior, floor_table
 from apclab.evaluation import evaluate, infer_dataset, prediction_scores, reference_s2
 from apclab.experiments.common import TEST_SEED, VALIDATION_SEED, Context, write_results
 from apclab.models.abstract import model_table
@@ -42,9 +44,10 @@ class Params:
     rows: int = 3  # places per floor: rows x cols
     cols: int = 3
     floor_types: int = 5
-    extra_doors: float = 0.35  # share of the non-tree neighbour pairs a door joins
-    tau: int = 15  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3)
-    train_episodes: int = 40_000
+    extra_doors: float = 0.2  # share of the non-tree neighbour pairs a door joins
+    tau: int = 20  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3): the
+    # exact ceiling on validation walks of 5 floors is 0.85 at 15 steps, 0.91 at 20, 0.95 at 30 (extra 0.2)
+    train_episodes: int = 24_000
     eval_episodes: int = 500
     by_floors: str = "2,4,8,16"
     queries: int = 30  # per building
@@ -117,13 +120,64 @@ def plan_level3(f2: np.ndarray, b: Building, start: tuple[int, int], goal: tuple
     return path, evals
 
 
-def follows(path, b: Building, tables: np.ndarray) -> bool:
-    """The plan's states, stepped through with the true building: each next state is one true abstract step."""
-    for (k, p), (k2, p2) in zip(path, path[1:], strict=False):
-        ok = any(b.step(tables, k, p, a) == (k2, p2) for a in range(6))
-        if not ok:
-            return False
-    return True
+def believed_step(f2: np.ndarray, b: Building, state: tuple[int, int], action: int) -> tuple[int, int]:
+    """Where the agent's model says an abstract step goes: its f2 copy for exits 0-3, the stairs for 4-5."""
+    k, p = state
+    if action < 4:
+        return k, int(f2[k, p, action])
+    if action == 4 and k + 1 < len(b.floors) and b.stairs[k] == p:
+        return k + 1, p
+    if action == 5 and k > 0 and b.stairs[k - 1] == p:
+        return k - 1, p
+    return state
+
+
+def grid_neighbours(rows: int, cols: int) -> np.ndarray:
+    """(P, 4) the place next to each place in each direction on the floor's grid (itself at the edge)."""
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    out = np.empty((rows * cols, 4), dtype=np.int64)
+    for a, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+        rr, cc = r + dr, c + dc
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        out[:, a] = np.where(inside, rr * cols + cc, r * cols + c)
+    return out
+
+
+def execute(plan, f2: np.ndarray, seen: np.ndarray, b: Building, tables: np.ndarray, start: tuple[int, int],
+            goal: tuple[int, int], neighbours: np.ndarray, replans: int = 30) -> tuple[bool, int, int]:
+    """Plan with `plan(f2, b, state, goal)` and step through the true building; a step that goes elsewhere than
+    f2 said is written into the agent's copy of f2 (what it saw overrides what the model predicted) and the agent
+    plans again from where it is. Where f2 leaves the goal unreachable, the agent plans once more with every
+    "no door" f2 predicted but nobody saw (`seen` (F, P, 4) False) taken as a door, and finds out by going.
+    Returns (reached, model evaluations of every plan, abstract steps taken)."""
+    f2, seen = f2.copy(), seen.copy()
+    state, evals, steps = start, 0, 0
+    stay = np.arange(f2.shape[1])[None, :, None]
+    for _ in range(replans + 1):
+        path, e = plan(f2, b, state, goal)
+        evals += e
+        belief = f2
+        if path is None:  # optimism about the doors the model ruled out and nobody tried
+            belief = np.where(~seen & (f2 == stay), neighbours[None], f2)
+            path, e = plan(belief, b, state, goal)
+            evals += e
+            if path is None:
+                return False, evals, steps
+        path = _dedupe(path)
+        for y in path[1:]:
+            a = next(a for a in range(6) if believed_step(belief, b, state, a) == y)
+            actual = b.step(tables, *state, a)
+            steps += 1
+            if a < 4:
+                f2[state[0], state[1], a] = actual[1]
+                seen[state[0], state[1], a] = True
+            if actual != y:
+                state = actual
+                break
+            state = y
+        else:
+            return state == goal, evals, steps
+    return False, evals, steps
 
 
 def run(ctx: Context) -> dict:
@@ -175,39 +229,50 @@ def run(ctx: Context) -> dict:
 
     # Buildings: each floor's s3 from one walk of tau abstract steps on it, f2 as the table it generates.
     rng = np.random.default_rng([p.seed, 11])
+    neighbours = grid_neighbours(p.rows, p.cols)
     rows = []
     for n_floors in (int(x) for x in p.by_floors.split(",")):
         b = Building.random(n_floors, p.floor_types, places, rng)
-        walks = floor_walks([known[k] for k in sorted(set(b.floors))], len(set(b.floors)), p.tau,
-                            seed=int(rng.integers(2**31)))
-        s3_types = infer_dataset(model, walks, cfg)  # one walk per floor type present, in label order
-        type_of = {k: int(np.flatnonzero(walks.labels == i)[0]) for i, k in enumerate(sorted(set(b.floors)))}
-        gen = model_table(model, s3_types, (p.rows, p.cols))  # (types present, P, 4)
-        f2 = np.stack([gen[type_of[k]] for k in b.floors])
+        # Each floor's s3 from one walk of tau abstract steps on it; f2 is the table s3 generates, with the steps
+        # the walk saw written over it (what the agent saw overrides what the model predicted).
+        walks = floor_walks([known[k] for k in b.floors], n_floors, p.tau, seed=int(rng.integers(2**31)))
+        gen = model_table(model, infer_dataset(model, walks, cfg), (p.rows, p.cols))  # (F, P, 4), walk order
+        f2 = np.empty_like(gen)
+        f2[walks.labels] = gen  # walk j was on floor labels[j]
+        predicted = f2.copy()
+        seen = np.zeros(f2.shape, dtype=bool)
+        seen_slots, seen_actions = walks.extra["slots"], walks.actions
+        for j, k in enumerate(walks.labels):
+            f2[k, seen_slots[j, :-1], seen_actions[j]] = seen_slots[j, 1:]
+            seen[k, seen_slots[j, :-1], seen_actions[j]] = True
         row = {"floors": n_floors, "queries": p.queries}
         c2, c3, ok2, ok3, steps = [], [], [], [], []
         for _ in range(p.queries):
             start = (int(rng.integers(n_floors)), int(rng.integers(places)))
             goal = (int(rng.integers(n_floors)), int(rng.integers(places)))
             true_path, _ = plan_level2(tables[list(b.floors)], b, start, goal)
-            path2, e2 = plan_level2(f2, b, start, goal)
-            path3, e3 = plan_level3(f2, b, start, goal)
+            reached2, e2, _ = execute(plan_level2, f2, seen, b, tables, start, goal, neighbours)
+            reached3, e3, n3 = execute(plan_level3, f2, seen, b, tables, start, goal, neighbours)
             c2.append(e2)
             c3.append(e3)
-            ok2.append(path2 is not None and follows(path2, b, tables))
-            ok3.append(path3 is not None and follows(path3, b, tables))
-            if ok3[-1] and len(true_path) > 1:
-                steps.append((len(_dedupe(path3)) - 1) / (len(true_path) - 1))
+            ok2.append(reached2)
+            ok3.append(reached3)
+            if reached3 and len(true_path) > 1:
+                steps.append(n3 / (len(true_path) - 1))
         row.update({"level2_cost": float(np.mean(c2)), "level3_cost": float(np.mean(c3)),
                     "level3_saving": float(np.mean(c2) / np.mean(c3)), "level2_success": float(np.mean(ok2)),
                     "level3_success": float(np.mean(ok3)),
                     "level3_path_over_optimal": float(np.mean(steps)) if steps else float("nan"),
+                    "f2_generated_accuracy": float((predicted == tables[list(b.floors)]).mean()),
                     "f2_table_accuracy": float((f2 == tables[list(b.floors)]).mean())})
         ctx.log(f"{n_floors} floors: level 3 {row['level3_cost']:.0f} vs level 2 {row['level2_cost']:.0f} "
                 f"evaluations, success {row['level3_success']:.2f}")
         rows.append(row)
     metrics = {**scores, "by_floors": rows, "floors": [f.to_text() for f in floors],
-               "level3_cheaper_at_largest": rows[-1]["level3_cost"] < rows[-1]["level2_cost"]}
+               "level3_cheaper_at_largest": rows[-1]["level3_cost"] < rows[-1]["level2_cost"],
+               "bars": {"s3_ari": 0.8, "level3_success": 1.0}}
+    metrics["meets_bars"] = bool(metrics["s3_ari"] >= 0.8 and metrics["level3_cheaper_at_largest"]
+                                 and all(r["level3_success"] == 1.0 for r in rows))
     figures = [plot_s3(ctx, ref, train_ds.labels[:len(ref)], new_s3), plot_costs(ctx, rows)]
     return write_results(ctx, NAME, CLAIM, metrics, figures)
 
