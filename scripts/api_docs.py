@@ -26,8 +26,8 @@ PUBLIC_MODULES: dict[str, str] = {
     "apclab.envs.gridworld": "the vectorized gridworld (`Layout`) and its Gymnasium env (`GridEnv`)",
     "apclab.envs.context_goal": "a goal whose side depends on a room the observation does not show (`ContextGoalEnv`)",
     "apclab.data": "the `.npz` dataset of random walks (`Dataset`)",
-    "apclab.collect": "random walks from rooms, worlds, Gymnasium envs and the 3D home (`rooms`, `world`, `gym`, "
-                      "`home`)",
+    "apclab.collect": "random walks from rooms, worlds, floors, Gymnasium envs and the 3D home (`rooms`, `world`, "
+                      "`floors`, `gym`, `home`)",
     "apclab.models.apc": "the two-level APC world model (`APC`)",
     "apclab.models.abstract": "abstract actions, the subgoal policy and the abstract transition model f2 (`fit_f2`)",
     "apclab.inference": "`s2` from prediction errors: batched (`infer`, `S2Inference`) and online "
@@ -36,6 +36,10 @@ PUBLIC_MODULES: dict[str, str] = {
     "apclab.evaluation": "the metrics of `apclab evaluate` (`evaluate`)",
     "apclab.agents.learn": "the subgoal policy, learned through the model (`learn_policy`)",
     "apclab.agents.hierarchy": "exploration and planning over abstract actions (`explore`, `Planner`)",
+    "apclab.agents.options": "abstract actions learned as inferred `a2` (`OptionNet`, `infer_a2`, `fit_options`, "
+                             "`OptionPlanner`)",
+    "apclab.envs.building": "floors (worlds of one-cell rooms) and buildings of floors, one level up "
+                            "(`random_floor`, `Building`)",
     "apclab.wrappers": "`S2Observation`: a Gymnasium wrapper that appends the online `s2` to each observation",
     "apclab.vision.frames": "the chunked frames dataset of the image model (`open_frames`, `frames_hash`)",
     "apclab.vision.training": "the image model's trainer (`train_vision`, `load_vision_run`)",

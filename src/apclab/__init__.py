@@ -16,7 +16,7 @@ The Python API (`make docs` builds this reference; docs/api.md):
 - `apclab.envs.context_goal`: a goal whose side depends on a room the observation does not show
   (`ContextGoalEnv`).
 - `apclab.data`: the `.npz` dataset of random walks.
-- `apclab.collect`: random walks from rooms, worlds, Gymnasium envs and the 3D home.
+- `apclab.collect`: random walks from rooms, worlds, floors, Gymnasium envs and the 3D home.
 - `apclab.models.apc`: the two-level APC world model.
 - `apclab.models.abstract`: abstract actions, the subgoal policy and the abstract transition model f2.
 - `apclab.inference`: `s2` from prediction errors, batched and online (`OnlineInference`).
@@ -24,6 +24,8 @@ The Python API (`make docs` builds this reference; docs/api.md):
 - `apclab.evaluation`: the metrics of `apclab evaluate`.
 - `apclab.agents.learn`: the subgoal policy, learned through the model.
 - `apclab.agents.hierarchy`: exploration and planning over abstract actions (`explore`, `Planner`).
+- `apclab.agents.options`: abstract actions learned as inferred `a2` (`OptionNet`, `infer_a2`, `OptionPlanner`).
+- `apclab.envs.building`: floors and buildings of floors, one level up (`random_floor`, `Building`).
 - `apclab.wrappers`: `S2Observation`, a Gymnasium wrapper that appends the online `s2` to each observation.
 - `apclab.vision.frames`: the frames dataset of the image model.
 - `apclab.vision.training`: the image model's trainer.

@@ -180,7 +180,7 @@ def run(ctx: Context) -> dict:
     # Learning with a2 frozen at each segment's abstract action (eq. 3-4): each then runs from every cell.
     kept = np.flatnonzero(assign >= 0)
     grouped = replace(seg.subset(kept), a2=np.stack([learned_actions[int(seg.place[i])][assign[i]] for i in kept]))
-    refit = fit_options(net, grouped, p.option_updates // 2, seed=p.seed + 1)
+    refit = fit_options(net, grouped, p.option_updates, seed=p.seed + 1)
     # How the inferred a2 cluster, against the exit each segment went to (k-means, k = the place's exits seen).
     aris = []
     for pl in places:

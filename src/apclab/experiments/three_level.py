@@ -48,6 +48,8 @@ class Params:
     tau: int = 20  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3): the
     # exact ceiling on validation walks of 5 floors is 0.85 at 15 steps, 0.91 at 20, 0.95 at 30 (extra 0.2)
     train_episodes: int = 24_000
+    final_steps: int = 100  # inference run on over the whole walk after its last step, for every s3 scored or
+    # planned with (as clusters' s2; chosen there on validation walks, kept here after checking ours)
     eval_episodes: int = 500
     by_floors: str = "2,4,8,16"
     queries: int = 30  # per building
@@ -148,17 +150,17 @@ def execute(plan, f2: np.ndarray, seen: np.ndarray, b: Building, tables: np.ndar
     """Plan with `plan(f2, b, state, goal)` and step through the true building; a step that goes elsewhere than
     f2 said is written into the agent's copy of f2 (what it saw overrides what the model predicted) and the agent
     plans again from where it is. Where f2 leaves the goal unreachable, the agent plans once more with every
-    "no door" f2 predicted but nobody saw (`seen` (F, P, 4) False) taken as a door, and finds out by going.
+    exit nobody took yet (`seen` (F, P, 4) False) taken as a door to the neighbouring place, and finds out by
+    going.
     Returns (reached, model evaluations of every plan, abstract steps taken)."""
     f2, seen = f2.copy(), seen.copy()
     state, evals, steps = start, 0, 0
-    stay = np.arange(f2.shape[1])[None, :, None]
     for _ in range(replans + 1):
         path, e = plan(f2, b, state, goal)
         evals += e
         belief = f2
-        if path is None:  # optimism about the doors the model ruled out and nobody tried
-            belief = np.where(~seen & (f2 == stay), neighbours[None], f2)
+        if path is None:  # optimism about what nobody tried: every such exit taken as a door to its neighbour
+            belief = np.where(seen, f2, neighbours[None])
             path, e = plan(belief, b, state, goal)
             evals += e
             if path is None:
@@ -195,6 +197,7 @@ def run(ctx: Context) -> dict:
                   .is_dir(), progress=ctx.progress).model
     ctx.timings["train_floors_seconds"] = time.perf_counter() - t0
 
+    cfg = replace(cfg, inference=replace(cfg.inference, final_steps=p.final_steps))  # for the s3 scored
     ref = reference_s2(model, cfg, train_ds)
     scores = {}
     for tag, seed in (("val_", VALIDATION_SEED), ("", TEST_SEED)):
