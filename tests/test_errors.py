@@ -555,6 +555,11 @@ ROWS: list[Row] = [
         "--set exp.tau: must be >= 1, got 0"),
     Row("experiment", "--set: negative episodes", "experiment one-shot --out x --set exp.train_episodes=-5",
         "--set exp.train_episodes: must be >= 1, got -5"),
+    Row("experiment", "fixed exits in a world with doors off the edge middles",
+        "experiment planning --out x --world w.world",
+        "w.world: this experiment's abstract actions are the fixed exits at edge middles, and this world has doors "
+        "elsewhere (apclab experiment learned-subgoals plans in it)",
+        {"w.world": "kitchen bedroom\n[doors]\n0 0 right 0\n"}),
     Row("experiment", "--set: a negative learning rate", "experiment planning-scale --out x --set exp.lr=-1",
         "--set exp.lr: must be >= 0 (0: train.lr of the config), got -1.0"),
     Row("experiment", "--set: a bad list of counts", "experiment sweep-length --out x --set exp.taus=2,x",
