@@ -27,6 +27,7 @@ import numpy as np
 
 from apclab.analysis import pca_2d
 from apclab.collect import floors as floor_walks
+from apclab.config import ConfigError
 from apclab.envs.building import Building, distinct_floors, floor_posterior, floor_table
 from apclab.evaluation import evaluate, infer_dataset, prediction_scores, reference_s2
 from apclab.experiments.common import TEST_SEED, VALIDATION_SEED, Context, write_results
@@ -47,13 +48,19 @@ class Params:
     extra_doors: float = 0.2  # share of the non-tree neighbour pairs a door joins
     tau: int = 20  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3): the
     # exact ceiling on validation walks of 5 floors is 0.85 at 15 steps, 0.91 at 20, 0.95 at 30 (extra 0.2)
-    train_episodes: int = 24_000
+    train_episodes: int = 96_000
+    window: str = "current"  # the third level's inference window: each step descends the newest abstract step's
+    # error (chosen on validation walks: ARI 0.75 against 0.60 with "seen", at a tenth of the cost per update)
     final_steps: int = 100  # inference run on over the whole walk after its last step, for every s3 scored or
     # planned with (as clusters' s2; chosen there on validation walks, kept here after checking ours)
     eval_episodes: int = 500
     by_floors: str = "2,4,8,16"
     queries: int = 30  # per building
     seed: int = 0
+
+    def __post_init__(self):  # checked when `--set exp.window=...` is applied, before anything is written
+        if self.window not in ("current", "seen"):
+            raise ConfigError(f"--set exp.window: must be one of current, seen, got {self.window!r}")
 
 
 def params_for(preset: str) -> Params:
@@ -188,7 +195,8 @@ def run(ctx: Context) -> dict:
     known, unseen = floors[:p.floor_types], floors[p.floor_types]
     tables = np.stack([floor_table(f) for f in floors])  # (F + 1, P, 4) true next places
     places = p.rows * p.cols
-    cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes))
+    cfg = replace(ctx.cfg, train=replace(ctx.cfg.train, episodes=p.train_episodes),
+                  inference=replace(ctx.cfg.inference, window=p.window))
     train_ds = floor_walks(known, p.train_episodes, p.tau, seed=p.seed + 1)
     ctx.log(f"training the third level on {p.train_episodes} walks of {p.tau} abstract steps in "
             f"{p.floor_types} floors of {places} places")
