@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import matplotlib.pyplot as plt
 import numpy as np
 
-from apclab.analysis import pca_2d
+from apclab.analysis import cluster_scores, pca_2d
 from apclab.collect import floors as floor_walks
 from apclab.config import ConfigError
 from apclab.envs.building import Building, distinct_floors, floor_posterior, floor_table
@@ -46,11 +46,12 @@ class Params:
     cols: int = 3
     floor_types: int = 5
     extra_doors: float = 0.2  # share of the non-tree neighbour pairs a door joins
-    tau: int = 20  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3): the
-    # exact ceiling on validation walks of 5 floors is 0.85 at 15 steps, 0.91 at 20, 0.95 at 30 (extra 0.2)
-    train_episodes: int = 96_000
+    tau: int = 30  # abstract steps per walk (training, evaluation, and the walk that infers a floor's s3): the
+    # exact ceiling on validation walks of 5 floors is 0.85 at 15 steps, 0.91 at 20, 0.95 at 30 (extra 0.2);
+    # validation ARI 0.75 at 20 (96,000 walks), 0.88 at 30 (64,000 walks)
+    train_episodes: int = 64_000
     window: str = "current"  # the third level's inference window: each step descends the newest abstract step's
-    # error (chosen on validation walks: ARI 0.75 against 0.60 with "seen", at a tenth of the cost per update)
+    # error (chosen on validation walks at tau 20: ARI 0.75 against 0.60 with "seen", at a tenth of the cost)
     final_steps: int = 100  # inference run on over the whole walk after its last step, for every s3 scored or
     # planned with (as clusters' s2; chosen there on validation walks, kept here after checking ours)
     eval_episodes: int = 500
@@ -212,6 +213,10 @@ def run(ctx: Context) -> dict:
         ds = floor_walks(known, p.eval_episodes, p.tau, seed=seed)
         m = evaluate(model, cfg, train_ds, ds, ref_s2=ref)
         post = floor_posterior(tables[:p.floor_types], ds.extra["slots"], ds.actions)
+        clear = post.max(1) == 1.0  # walks only one floor explains: any floor the posterior can tell
+        s3 = infer_dataset(model, ds, cfg)
+        scores[f"{tag}s3_ari_unambiguous"] = cluster_scores(s3[clear], ds.labels[clear], seed=p.seed)["ari"]
+        scores[f"{tag}unambiguous_share"] = float(clear.mean())
         scores.update({f"{tag}s3_accuracy": m["room_accuracy"], f"{tag}s3_ari": m["ari"],
                        f"{tag}s3_ceiling": float(post.max(1).mean()),
                        f"{tag}next_place_accuracy": m["next_state_accuracy"],
@@ -219,7 +224,7 @@ def run(ctx: Context) -> dict:
                        f"{tag}copy_next_place_accuracy": m.get("copy_next_state_accuracy", float("nan")),
                        f"{tag}walks_in_training_share": m.get("test_walks_in_training_share", float("nan"))})
         if not tag:
-            test_ds, test_s3 = ds, infer_dataset(model, ds, cfg)
+            test_ds, test_s3 = ds, s3
     scores["s3_accuracy_ratio"] = scores["s3_accuracy"] / scores["s3_ceiling"]
 
     # A floor never trained on: the f2 its own inferred s3 generates, against the nearest known floor's.
