@@ -172,15 +172,16 @@ def run(ctx: Context) -> dict:
     # The learned set: a2 inferred from segments to each exit seen; the abstract actions are where they lead.
     found = sorted(exits)
     seg = exit_segments(tables, s2, found)
-    torch.manual_seed(p.seed)
+    learner = p.seed + cfg.train.seed  # the option networks' seed follows the training seed (`--seeds N`)
+    torch.manual_seed(learner)
     net = OptionNet(n_cells, model.cfg.d, p.a2_dim)
-    fit_learned = fit_options(net, seg, p.option_updates, seed=p.seed)
+    fit_learned = fit_options(net, seg, p.option_updates, seed=learner)
     a2 = infer_a2(net, seg, steps=p.infer_steps).numpy()
     learned_actions, assign = offered_actions(net, seg, a2, tables, s2, exits)
     # Learning with a2 frozen at each segment's abstract action (eq. 3-4): each then runs from every cell.
     kept = np.flatnonzero(assign >= 0)
     grouped = replace(seg.subset(kept), a2=np.stack([learned_actions[int(seg.place[i])][assign[i]] for i in kept]))
-    refit = fit_options(net, grouped, p.option_updates, seed=p.seed + 1)
+    refit = fit_options(net, grouped, p.option_updates, seed=learner + 1)
     # How the inferred a2 cluster, against the exit each segment went to (k-means, k = the place's exits seen).
     aris = []
     for pl in places:
@@ -195,9 +196,9 @@ def run(ctx: Context) -> dict:
     fixed = [(pl, c, m) for pl in places for c, m in fixed_exits(shape)
              if c in room_cells(tables[pl])]  # a middle cell the room walls up offers no exit
     seg_f = exit_segments(tables, s2, fixed, a2=np.eye(N_ACTIONS)[[m for _, _, m in fixed]])
-    torch.manual_seed(p.seed)
+    torch.manual_seed(learner)
     net_f = OptionNet(n_cells, model.cfg.d, N_ACTIONS)
-    fit_fixed = fit_options(net_f, seg_f, p.option_updates, seed=p.seed)
+    fit_fixed = fit_options(net_f, seg_f, p.option_updates, seed=learner)
     fixed_actions = {pl: np.eye(N_ACTIONS)[sorted({m for q, _, m in fixed if q == pl})] for pl in places}
 
     qrng = np.random.default_rng([p.seed, 7])
