@@ -8,7 +8,7 @@ import numpy as np
 from apclab.collect import floors as floor_walks
 from apclab.config import preset
 from apclab.envs.building import CELL, Building, distinct_floors, floor_posterior, floor_table, random_floor
-from apclab.envs.layouts import _connected, parse_world
+from apclab.envs.layouts import parse_world
 from apclab.experiments import run_experiment
 from apclab.experiments.three_level import execute, grid_neighbours, plan_level2, plan_level3
 
@@ -35,7 +35,6 @@ def test_random_floors_are_connected_and_distinct():
             reach[0, t[reach[0]].reshape(-1)] = True
         assert reach[0].all()
     assert random_floor(2, 2, np.random.default_rng(0)).grid_shape == (2, 2)
-    assert _connected(np.ones((1, 1), dtype=bool))
 
 
 def test_posterior_over_floors_by_hand():

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from apclab.agents.search import graph_search
 from apclab.envs.gridworld import MOVES, N_ACTIONS, Layout
 from apclab.models.abstract import UNREACHABLE, door_cells, reachable, value_iteration
 
@@ -330,25 +331,13 @@ class OptionPlanner:
 
 
 def table_distance(table: np.ndarray, start: int, goal: int) -> tuple[int, int]:
-    """Breadth-first search on a learned table (n, 4) from `start` to `goal`: (steps or UNREACHABLE, (cell,
-    action) entries read)."""
-    if start == goal:
-        return 0, 0
-    seen, frontier, reads, depth = {start}, [start], 0, 0
-    while frontier:
-        depth += 1
-        nxt = []
-        for x in frontier:
-            for y in table[x]:
-                reads += 1
-                y = int(y)
-                if y == goal:
-                    return depth, reads
-                if y not in seen:
-                    seen.add(y)
-                    nxt.append(y)
-        frontier = nxt
-    return UNREACHABLE, reads
+    """Breadth-first search on a learned table (n, 4) from `start` to `goal` (`agents.search.graph_search`):
+    (steps or UNREACHABLE, (cell, action) entries read)."""
+    try:
+        steps, reads, _ = graph_search(table, start, goal)
+    except ValueError:  # the table joins no path: every entry reachable from start was read
+        return UNREACHABLE, 4 * int(reachable(table[None], np.array([start]))[0].sum())
+    return steps, reads
 
 
 def offered_actions(net: OptionNet, seg: Segments, a2: np.ndarray, tables: dict[int, np.ndarray],

@@ -92,10 +92,12 @@ class Building:
         return Building(tuple(int(x) for x in rng.integers(n_types, size=n_floors)),
                         tuple(int(x) for x in rng.integers(places, size=n_floors - 1)))
 
-    def step(self, tables: np.ndarray, floor: int, place: int, action: int) -> tuple[int, int]:
-        """The true abstract step: exits 0-3 on the floor, 4 up and 5 down where a stair is."""
+    def step(self, per_floor: np.ndarray, floor: int, place: int, action: int) -> tuple[int, int]:
+        """An abstract step under the floors' tables `per_floor` (F, P, 4), one per floor of the building (the true
+        ones, `tables[list(floors)]`, or an agent's f2): exits 0-3 on the floor, 4 up and 5 down where a stair
+        is."""
         if action < N_ACTIONS:
-            return floor, int(tables[self.floors[floor], place, action])
+            return floor, int(per_floor[floor, place, action])
         if action == 4 and floor + 1 < len(self.floors) and self.stairs[floor] == place:
             return floor + 1, place
         if action == 5 and floor > 0 and self.stairs[floor - 1] == place:

@@ -96,13 +96,7 @@ def bfs(start, goal, successors) -> tuple[list | None, int]:
 
 def plan_level2(f2: np.ndarray, b: Building, start: tuple[int, int], goal: tuple[int, int]):
     """One search over (floor, place) with each floor's f2 (F, P, 4) and the stairs."""
-    def succ(state):
-        k, p = state
-        out = [(k, int(f2[k, p, a])) for a in range(4)]
-        out.append((k + 1, p) if k + 1 < len(b.floors) and b.stairs[k] == p else state)  # up
-        out.append((k - 1, p) if k > 0 and b.stairs[k - 1] == p else state)  # down
-        return out
-    return bfs(start, goal, succ)
+    return bfs(start, goal, lambda state: [b.step(f2, *state, a) for a in range(6)])
 
 
 def plan_level3(f2: np.ndarray, b: Building, start: tuple[int, int], goal: tuple[int, int]):
@@ -130,18 +124,6 @@ def plan_level3(f2: np.ndarray, b: Building, start: tuple[int, int], goal: tuple
     return path, evals
 
 
-def believed_step(f2: np.ndarray, b: Building, state: tuple[int, int], action: int) -> tuple[int, int]:
-    """Where the agent's model says an abstract step goes: its f2 copy for exits 0-3, the stairs for 4-5."""
-    k, p = state
-    if action < 4:
-        return k, int(f2[k, p, action])
-    if action == 4 and k + 1 < len(b.floors) and b.stairs[k] == p:
-        return k + 1, p
-    if action == 5 and k > 0 and b.stairs[k - 1] == p:
-        return k - 1, p
-    return state
-
-
 def grid_neighbours(rows: int, cols: int) -> np.ndarray:
     """(P, 4) the place next to each place in each direction on the floor's grid (itself at the edge)."""
     r, c = np.divmod(np.arange(rows * cols), cols)
@@ -162,6 +144,7 @@ def execute(plan, f2: np.ndarray, seen: np.ndarray, b: Building, tables: np.ndar
     going.
     Returns (reached, model evaluations of every plan, abstract steps taken)."""
     f2, seen = f2.copy(), seen.copy()
+    truth = tables[list(b.floors)]
     state, evals, steps = start, 0, 0
     for _ in range(replans + 1):
         path, e = plan(f2, b, state, goal)
@@ -175,8 +158,8 @@ def execute(plan, f2: np.ndarray, seen: np.ndarray, b: Building, tables: np.ndar
                 return False, evals, steps
         path = _dedupe(path)
         for y in path[1:]:
-            a = next(a for a in range(6) if believed_step(belief, b, state, a) == y)
-            actual = b.step(tables, *state, a)
+            a = next(a for a in range(6) if b.step(belief, *state, a) == y)
+            actual = b.step(truth, *state, a)
             steps += 1
             if a < 4:
                 f2[state[0], state[1], a] = actual[1]
