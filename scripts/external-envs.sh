@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The external-environments table of docs/core.md: Gymnasium envs nobody in this project wrote, one context per
 # env id, collect -> train (small preset) -> evaluate on held-out walks (another seed), as a user would run them.
+# MiniGrid views one-hot (collect's default --gym-encoding): 980 values a view, too many for the basis variant's
+# K x A x n x n matrices (0.86 GB at K = 32), so the embedding-RNN variant (eq. 11-13) learns them.
 # Usage: bash scripts/external-envs.sh [OUTDIR]   (about 10 minutes on 2 CPU cores)
 set -euo pipefail
 out=${1:-runs/external}
@@ -15,8 +17,8 @@ $A collect "${ids[@]}" --episodes 5000 --length 10 --seed 1 --force --out "$out/
 $A collect "${ids[@]}" --episodes 1000 --length 10 --seed 2 --force --out "$out/minigrid5-test.npz" 2>/dev/null
 collect_s=$((SECONDS - t0))
 t0=$SECONDS
-$A train --data "$out/minigrid5-train.npz" --preset small --set train.episodes=40000 --out "$out/minigrid5" \
-  2>/dev/null
+$A train --data "$out/minigrid5-train.npz" --preset small --set model.variant=rnn --set train.episodes=40000 \
+  --out "$out/minigrid5" 2>/dev/null
 train_s=$((SECONDS - t0))
 $A evaluate --run "$out/minigrid5" --data "$out/minigrid5-test.npz" --json | python3 -c "import json,sys; \
 m=json.load(sys.stdin); m['collect_seconds']=$collect_s; m['train_seconds']=$train_s; \

@@ -7,7 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from apclab import data
 
@@ -47,3 +49,34 @@ def test_an_env_of_a_package_in_the_current_directory_is_found_by_the_console_sc
     assert proc.returncode == 0, proc.stderr
     ds = data.load(tmp_path / "d.npz")
     assert ds.n_episodes == 4 and ds.label_names == ["mypkg.envs:Kitchen-v0"]
+
+
+def test_minigrid_views_are_one_hot_by_category_and_decode_to_the_raw_codes():
+    from apclab import collect
+    from apclab.analysis import state_matches
+
+    ids = ["MiniGrid-Empty-8x8-v0", "MiniGrid-DoorKey-8x8-v0"]
+    hot = collect.gym(ids, episodes=12, length=4, seed=3)
+    raw = collect.gym(ids, episodes=12, length=4, seed=3, encoding="raw")
+    assert hot.obs.shape == (12, 5, 980) and hot.obs.dtype == np.uint8 and raw.obs.shape == (12, 5, 147)
+    assert hot.meta["encoding"] == "onehot" and len(hot.spec) == 147
+    cells = hot.obs.reshape(12, 5, 49, 20).astype(int)
+    parts = np.split(cells, [11, 17], axis=-1)  # object, colour, state
+    assert all((p.sum(-1) == 1).all() for p in parts)  # one category of each kind in every cell
+    codes = np.stack([p.argmax(-1) for p in parts], -1).reshape(12, 5, 147)
+    np.testing.assert_array_equal(codes, raw.obs)  # the same walks: one-hot is the raw codes, re-encoded
+    # evaluation reads a view as right only when every category of every cell is
+    true = torch.as_tensor(hot.obs[:, 1:], dtype=torch.float32)
+    pred = true.clone()
+    assert state_matches(pred, true, hot.spec).all()
+    wrong = 11 + (int(true[0, 0, 11:17].argmax()) + 1) % 6
+    pred[0, 0, wrong] = 2.0  # another colour outvotes cell 0's true one
+    assert not state_matches(pred, true, hot.spec)[0, 0] and state_matches(pred, true, hot.spec)[0, 1]
+
+
+def test_an_unknown_gym_encoding_is_refused():
+    from apclab.envs.gym_adapter import make
+    from apclab.errors import ApclabError
+
+    with pytest.raises(ApclabError, match="gym encoding 'bits': must be one of onehot, raw"):
+        make("MiniGrid-Empty-8x8-v0", "bits")

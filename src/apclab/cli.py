@@ -146,7 +146,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     w = args.workers
     t0 = time.perf_counter()
     if args.gym_env:
-        ds = collect.in_parts(collect.gym, {"env_ids": args.gym_env, "length": args.length, "seed": args.seed},
+        ds = collect.in_parts(collect.gym, {"env_ids": args.gym_env, "length": args.length, "seed": args.seed,
+                                            "encoding": args.gym_encoding},
                               args.episodes, w, parts=4 * w, progress=_bar("episodes"))
     elif args.world:
         rooms = load_rooms(args.rooms)
@@ -483,6 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "--rooms, the five built-in inference rooms)")
     c.add_argument("--world", help="world file (rooms from --rooms)")
     c.add_argument("--gym-env", action="append", help="a Gymnasium env id, one context each (repeat)")
+    c.add_argument("--gym-encoding", choices=["onehot", "raw"], default="onehot", help="MiniGrid views: onehot "
+                   "(default; each cell's object, colour and state one-hot, 980 values, scored by argmax per "
+                   "category) or raw (the 147 integer codes, scored by rounding); other envs: their flat Box")
     c.add_argument("--home", help="home file (.toml/.json) of the egocentric 3D home, or `builtin`: RGB-D "
                    "episodes into a chunked frames dataset (a directory; docs/formats.md)")
     c.add_argument("--random-rooms", type=int, metavar="N", help="N distinct random rooms (walls at random, free "

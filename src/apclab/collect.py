@@ -247,15 +247,16 @@ def floors(floors: list[World], episodes: int, tau: int, seed: int, names: list[
 
 
 def gym(env_ids: list[str], episodes: int, length: int, seed: int = 0, progress: Progress | None = None,
-        part: tuple[int, int] | None = None) -> Dataset:
+        part: tuple[int, int] | None = None, encoding: str = "onehot") -> Dataset:
     """Random-policy episodes of `length` steps (plus a continuation of `length`), an equal share per env id
-    (envs/gym_adapter.py makes and checks them). An episode that terminates or truncates before 2 * length steps
-    is dropped and a new one drawn from a stream of its own, `default_rng([seed, episode, attempt])`."""
-    from apclab.envs.gym_adapter import check_envs, make
+    (envs/gym_adapter.py makes, encodes and checks them: MiniGrid views one-hot by default). An episode that
+    terminates or truncates before 2 * length steps is dropped and a new one drawn from a stream of its own,
+    `default_rng([seed, episode, attempt])`."""
+    from apclab.envs.gym_adapter import check_envs, make, obs_spec
 
     check_counts(episodes, length)
     cut = part_slice(part, episodes)
-    envs = [make(e) for e in env_ids]
+    envs = [make(e, encoding) for e in env_ids]
     obs_size, n_actions = check_envs(env_ids, envs)
     rng = np.random.default_rng(seed)
     # The whole dataset's first draws (cheap), then this part's: the draws of episode i do not depend on the part.
@@ -286,10 +287,11 @@ def gym(env_ids: list[str], episodes: int, length: int, seed: int = 0, progress:
                                   f"{MAX_RETRIES} times in a row; use a shorter length")
         if progress is not None:
             progress(i + 1, n, None)
-    box = envs[0].observation_space
-    kind = "integer" if np.issubdtype(box.dtype, np.integer) else "real"
+    spec = obs_spec(env_ids, envs[0], encoding)
+    if all(seg["kind"] == "onehot" for seg in spec):
+        obs = obs.astype(np.uint8)  # 0/1: a quarter of the bytes (gridworld datasets are stored so too)
     meta = {"generator": "gym", "env_ids": list(env_ids), "seed": seed, "n_actions": n_actions,
-            "obs_spec": [{"name": "obs", "kind": kind, "size": obs.shape[2]}], "apclab_version": apclab.__version__}
+            "encoding": encoding, "obs_spec": spec, "apclab_version": apclab.__version__}
     for env in envs:
         env.close()
     return Dataset(obs[:, : length + 1], actions[:, :length], labels.astype(np.int64), list(env_ids), meta,

@@ -1,8 +1,15 @@
 """Any Gymnasium env as a context source: each env id is one context label.
 
-The env needs a Discrete action space and an array observation (a Box). MiniGrid envs (`MiniGrid-*`) are
-wrapped in `ImgObsWrapper`, so the observation is the agent's egocentric 7x7x3 view. Observations are
-flattened; all env ids of one dataset must agree on observation size and number of actions.
+The env needs a Discrete action space and an array observation (a Box). Observations are flattened; all env
+ids of one dataset must agree on observation size and number of actions.
+
+MiniGrid envs (`MiniGrid-*`) are seen through the agent's egocentric 7x7 view (`ImgObsWrapper`). Each cell of
+it is three categories (object, colour, state), which the `onehot` encoding (the default) gives as MiniGrid's
+own `OneHotPartialObsWrapper` does: 11 + 6 + 3 = 20 values a cell, 980 a view, described to evaluation as
+three one-hot segments per cell (a prediction is right where each segment's argmax is). `raw` keeps the 147
+integer codes (regressed as numbers, which is what made APC predict worse than copying the last view).
+
+    env = make("MiniGrid-FourRooms-v0")            # the flat Box collection used; S2Observation takes it as is
 """
 
 from __future__ import annotations
@@ -16,16 +23,29 @@ import numpy as np
 
 from apclab.errors import ApclabError
 
+ENCODINGS = ("onehot", "raw")
+MINIGRID_PARTS = (("object", 11), ("colour", 6), ("state", 3))  # minigrid.core.constants' category sizes
 
-def make(env_id: str) -> gym.Env:
-    if env_id.startswith("MiniGrid-"):
+
+def is_minigrid(env_id: str) -> bool:
+    return env_id.startswith("MiniGrid-")
+
+
+def make(env_id: str, encoding: str = "onehot") -> gym.Env:
+    """The env as collection sees it: a flat Box observation (MiniGrid: its view, encoded by `encoding`)."""
+    if encoding not in ENCODINGS:
+        raise ApclabError(f"gym encoding {encoding!r}: must be one of {', '.join(ENCODINGS)}")
+    if is_minigrid(env_id):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
-        from minigrid.wrappers import ImgObsWrapper
+        from minigrid.wrappers import ImgObsWrapper, OneHotPartialObsWrapper
 
         try:
-            return ImgObsWrapper(gym.make(env_id))
+            env = gym.make(env_id)
         except gym.error.Error as e:
             raise ApclabError(f"gym env {env_id}: {e}") from None
+        if encoding == "onehot":
+            env = OneHotPartialObsWrapper(env)
+        return gym.wrappers.FlattenObservation(ImgObsWrapper(env))
     try:
         with _cwd_importable(env_id):
             env = gym.make(env_id)
@@ -51,6 +71,18 @@ def _cwd_importable(env_id: str):
     finally:
         if add and cwd in sys.path:
             sys.path.remove(cwd)
+
+
+def obs_spec(env_ids: list[str], env: gym.Env, encoding: str = "onehot") -> list[dict]:
+    """How evaluation reads the observation (analysis.state_matches): for one-hot MiniGrid views three one-hot
+    segments per cell; otherwise one segment, `integer` for an integer Box and `real` for a float one."""
+    size = int(np.prod(env.observation_space.shape))
+    if encoding == "onehot" and all(is_minigrid(e) for e in env_ids):
+        per_cell = sum(n for _, n in MINIGRID_PARTS)
+        return [{"name": f"cell{c}.{name}", "kind": "onehot", "size": n}
+                for c in range(size // per_cell) for name, n in MINIGRID_PARTS]
+    kind = "integer" if np.issubdtype(env.observation_space.dtype, np.integer) else "real"
+    return [{"name": "obs", "kind": kind, "size": size}]
 
 
 def check_envs(env_ids: list[str], envs: list[gym.Env]) -> tuple[int, int]:
