@@ -9,6 +9,9 @@
 3. Online inference latency: one `observe()` for one agent, one thread.
 4. Scaling: episodes/s and peak memory as tau, d and the number of (generated) rooms grow, each in a process
    of its own.
+5. Online inference for N agents at once (`observe_batch_us`, online_agents.py), the planners' model evaluations
+   per second (planning_rate.py, debug hierarchy) and the image model's training frames/s (vision_rate.py,
+   `--vision-presets`, default small; the paper preset's step takes a minute or more on 2 CPU cores).
 Writes benchmarks/results.json and prints a table. docs/performance.md has the numbers and the machine.
 """
 
@@ -34,6 +37,11 @@ from apclab.envs.layouts import INFERENCE_ROOMS, LayoutError, load_rooms, parse_
 from apclab.inference import OnlineInference, infer
 from apclab.models.apc import APC
 from apclab.training import build, to_tensors, train_step
+
+sys.path.insert(0, str(Path(__file__).parent))  # the sibling benchmarks, also when imported from elsewhere
+from online_agents import agent_latencies  # noqa: E402
+from planning_rate import planning_rates  # noqa: E402
+from vision_rate import vision_rate  # noqa: E402
 
 
 def naive_episode(model: APC, opt: torch.optim.Optimizer, cfg: Config, obs: torch.Tensor, actions: torch.Tensor):
@@ -199,6 +207,7 @@ def main() -> None:
     ap.add_argument("--naive-episodes", type=int, default=60)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--no-scaling", action="store_true", help="skip the scaling table (item 4)")
+    ap.add_argument("--vision-presets", default="small", help="image-model presets to time (comma-separated)")
     ap.add_argument("--scaling-case", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).with_name("results.json")))
     args = ap.parse_args()
@@ -282,6 +291,11 @@ def main() -> None:
     # 4. Scaling.
     scale = [] if args.no_scaling else scaling(512)
 
+    # 5. Many agents, planning, the image model.
+    agents = agent_latencies(model, cfg.inference, [1, 16, 64, 256])
+    planning = planning_rates("debug")
+    vision = [vision_rate(p) for p in args.vision_presets.split(",")]
+
     at_batch = next(r for r in by_batch if r["batch"] == 1024)
     results = {
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
@@ -298,6 +312,11 @@ def main() -> None:
         "observe_reference_paths_median_us": float(np.median(ref_lat)),
         "observe_reference_paths_p99_us": float(np.percentile(ref_lat, 99)),
         "scaling": scale,
+        "observe_batch_us": {str(k): v["per_call_us"] for k, v in agents.items()},
+        "observe_batch_per_agent_us": {str(k): v["per_agent_us"] for k, v in agents.items()},
+        "planner_evaluations_per_s": planning["apc_evaluations_per_s"],
+        "graph_search_evaluations_per_s": planning["graph_evaluations_per_s"], "planning": planning,
+        "vision_frames_per_s": vision[0]["frames_per_s"], "vision_gflops": vision[0]["gflops"], "vision": vision,
     }
     Path(args.out).write_text(json.dumps(results, indent=1))
     print(f"machine: {results['machine']['cpu']}, {os.cpu_count()} cores; load {load_start:.1f} -> {load():.1f}")
@@ -319,6 +338,15 @@ def main() -> None:
     print(f"online observe(): median {results['observe_median_us']:.0f} us, p99 {results['observe_p99_us']:.0f} us "
           f"(reference paths: {results['observe_reference_paths_median_us']:.0f}, "
           f"{results['observe_reference_paths_p99_us']:.0f})")
+    print("online observe() of N agents (per call / per agent, us): " + ", ".join(
+        f"N={k}: {v['per_call_us']:.0f} / {v['per_agent_us']:.1f}" for k, v in agents.items()))
+    print(f"planning ({planning['world_rooms']} rooms, {planning['queries']} queries): APC "
+          f"{planning['apc_evaluations_per_s']:.0f} evaluations/s "
+          f"({planning['apc_evaluations_per_query']:.1f} a query), "
+          f"graph search {planning['graph_evaluations_per_s']:.0f} ({planning['graph_evaluations_per_query']:.1f})")
+    for v in vision:
+        print(f"image model, {v['preset']}: {v['frames_per_s']:.1f} frames/s, {v['gflops']:.1f} GFLOP/s "
+              f"({v['flops_per_step'] / 1e9:.1f} GFLOP a step of {v['frames_per_step']} frames)")
     if scale:
         print("  tau    d  rooms (generated)  episodes/s  us/episode  us/transition  +MiB (RSS MiB)  MFLOP/episode")
         for r in scale:

@@ -24,6 +24,31 @@ from apclab.inference import OnlineInference
 from apclab.models.apc import APC
 
 
+def agent_latencies(model: APC, inf, agents_list: list[int], steps: int = 200) -> dict[int, dict[str, float]]:
+    """Median time of one `observe` of N agents (one transition each, random one-hot observations of the model's
+    size, some agents restarted every 15 calls as in a vector env), per call and per agent, one torch thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    n, rows = model.obs_dim, {}
+    for agents in agents_list:
+        online = OnlineInference(model, inf, agents=agents)
+        rng = np.random.default_rng(0)
+        obs = np.eye(n, dtype=np.float32)[rng.integers(0, n, size=(steps + 20, agents))]
+        act = rng.integers(0, model.n_actions, size=(steps + 20, agents))
+        times = []
+        for t in range(steps + 19):
+            if t % 15 == 0 and inf.window == "current":
+                online.reset(np.arange(0, agents, 3))  # some agents start new episodes, as in a vector env
+            t0 = time.perf_counter()
+            online.observe(obs[t], act[t], obs[t + 1])
+            if t >= 19:
+                times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        rows[agents] = {"per_call_us": med * 1e6, "per_agent_us": med * 1e6 / agents}
+    torch.set_num_threads(threads)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="small")
@@ -39,24 +64,8 @@ def main() -> None:
     cfg = preset(args.preset)
     cfg = replace(cfg, model=replace(cfg.model, matmul=args.kernels),
                   inference=replace(cfg.inference, window="current", steps_per_transition=args.steps_per_transition))
-    n = 25
-    model = APC(cfg.model, n, 4).eval()
-    rows = {}
-    for agents in (int(x) for x in args.agents.split(",")):
-        online = OnlineInference(model, cfg.inference, agents=agents)
-        rng = np.random.default_rng(0)
-        obs = np.eye(n, dtype=np.float32)[rng.integers(0, n, size=(args.steps + 20, agents))]
-        act = rng.integers(0, 4, size=(args.steps + 20, agents))
-        times = []
-        for t in range(args.steps + 19):
-            if t % 15 == 0:
-                online.reset(np.arange(0, agents, 3))  # some agents start new episodes, as in a vector env
-            t0 = time.perf_counter()
-            online.observe(obs[t], act[t], obs[t + 1])
-            if t >= 19:
-                times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
-        rows[agents] = {"per_call_us": med * 1e6, "per_agent_us": med * 1e6 / agents}
+    model = APC(cfg.model, 25, 4).eval()
+    rows = agent_latencies(model, cfg.inference, [int(x) for x in args.agents.split(",")], args.steps)
     print(json.dumps({"preset": args.preset, "kernels": args.kernels, "window": "current",
                       "steps_per_transition": cfg.inference.steps_per_transition, "agents": rows,
                       "cpu": platform.processor() or platform.machine(), "torch": torch.__version__}))
