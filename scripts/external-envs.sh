@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
-# The external-environments table of docs/core.md: Gymnasium envs nobody in this project wrote, one context per
+# The external-environments tables of docs/core.md: Gymnasium envs nobody in this project wrote, one context per
 # env id, collect -> train (small preset) -> evaluate on held-out walks (another seed), as a user would run them.
 # MiniGrid views one-hot (collect's default --gym-encoding): 980 values a view, too many for the basis variant's
 # K x A x n x n matrices (0.86 GB at K = 32), so the embedding-RNN variant (eq. 11-13) learns them.
-# Usage: bash scripts/external-envs.sh [OUTDIR]   (about 10 minutes on 2 CPU cores)
+# MiniWorld envs are image contexts: collect writes a frames dataset (64x64 RGB-D), the image model learns it.
+# Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|miniworld|all]
+#   (minigrid about 10 minutes on 2 CPU cores; miniworld about 30)
 set -euo pipefail
 out=${1:-runs/external}
+part=${2:-all}
 mkdir -p "$out"
 A=${APCLAB:-.venv/bin/apclab}
+
+if [[ $part == minigrid || $part == all ]]; then
 MINIGRID=(MiniGrid-Empty-8x8-v0 MiniGrid-FourRooms-v0 MiniGrid-DoorKey-8x8-v0 MiniGrid-LavaGapS7-v0
           MiniGrid-SimpleCrossingS9N1-v0)
 ids=()
@@ -22,4 +27,23 @@ $A train --data "$out/minigrid5-train.npz" --preset small --set model.variant=rn
 train_s=$((SECONDS - t0))
 $A evaluate --run "$out/minigrid5" --data "$out/minigrid5-test.npz" --json | python3 -c "import json,sys; \
 m=json.load(sys.stdin); m['collect_seconds']=$collect_s; m['train_seconds']=$train_s; \
-print(json.dumps({'minigrid5': m}))" | tee "$out/results.jsonl"
+print(json.dumps({'minigrid5': m}))" | tee -a "$out/results.jsonl"
+fi
+
+if [[ $part == miniworld || $part == all ]]; then
+MINIWORLD=(MiniWorld-OneRoom-v0 MiniWorld-Hallway-v0 MiniWorld-FourRooms-v0 MiniWorld-TMaze-v0
+           MiniWorld-Sidewalk-v0)
+ids=()
+for e in "${MINIWORLD[@]}"; do ids+=(--gym-env "$e"); done
+rm -rf "$out/miniworld5-train.frames" "$out/miniworld5-test.frames"
+t0=$SECONDS
+$A collect "${ids[@]}" --episodes 1500 --length 10 --seed 1 --out "$out/miniworld5-train.frames" 2>/dev/null
+$A collect "${ids[@]}" --episodes 500 --length 10 --seed 2 --out "$out/miniworld5-test.frames" 2>/dev/null
+collect_s=$((SECONDS - t0))
+t0=$SECONDS
+$A train --data "$out/miniworld5-train.frames" --preset small --out "$out/miniworld5" 2>/dev/null
+train_s=$((SECONDS - t0))
+$A evaluate --run "$out/miniworld5" --data "$out/miniworld5-test.frames" --json | python3 -c "import json,sys; \
+m=json.load(sys.stdin); m['collect_seconds']=$collect_s; m['train_seconds']=$train_s; \
+print(json.dumps({'miniworld5': m}))" | tee -a "$out/results.jsonl"
+fi

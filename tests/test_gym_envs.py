@@ -80,3 +80,29 @@ def test_an_unknown_gym_encoding_is_refused():
 
     with pytest.raises(ApclabError, match="gym encoding 'bits': must be one of onehot, raw"):
         make("MiniGrid-Empty-8x8-v0", "bits")
+
+
+def test_miniworld_envs_are_collected_as_image_contexts_into_a_frames_dataset(tmp_path):
+    from apclab import collect
+    from apclab.vision.frames import frames_hash, open_frames
+
+    ids = ["MiniWorld-OneRoom-v0", "MiniWorld-Hallway-v0"]
+    r = collect.gym_frames(ids, episodes=5, tau=3, out=tmp_path / "a.frames", seed=1, chunk_size=2)
+    ds = open_frames(tmp_path / "a.frames")  # verifies every chunk against its hash
+    assert (ds.n_episodes, ds.tau, ds.size, ds.n_actions, ds.label_names) == (5, 3, 64, 3, ids)
+    b = ds.read(np.arange(5), ("rgb", "depth", "rooms", "actions"))
+    assert b["rgb"].shape == (5, 4, 64, 64, 3) and (b["rooms"] == (np.arange(5) % 2)[:, None]).all()
+    assert b["depth"].min() > 0 and len({frame.tobytes() for frame in b["rgb"][:, 0]}) == 5  # own starts
+    assert r.frames == 20
+    again = collect.gym_frames(ids, episodes=5, tau=3, out=tmp_path / "b.frames", seed=1, chunk_size=2)
+    assert frames_hash(again.path) == frames_hash(r.path)  # the same seed, the same frames
+
+
+def test_collect_refuses_miniworld_and_array_envs_together(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "apclab", "collect", "--gym-env", "MiniWorld-OneRoom-v0",
+                          "--gym-env", "MiniGrid-Empty-8x8-v0", "--episodes", "2", "--length", "3",
+                          "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "--gym-env MiniGrid-Empty-8x8-v0 with MiniWorld envs" in out.stderr
+    assert not (tmp_path / "x").exists()

@@ -137,6 +137,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
         from apclab.vision.cli import collect_home_cmd
 
         return collect_home_cmd(args, _bar)
+    if args.gym_env and any(e.startswith("MiniWorld-") for e in args.gym_env):  # image contexts: frames too
+        from apclab.vision.cli import collect_gym_frames_cmd
+
+        return collect_gym_frames_cmd(args, _bar)
     out = _writable_target(args.out)
     sources = [bool(args.world), bool(args.gym_env), args.random_rooms is not None]
     if sum(sources) > 1 or (args.random_rooms is not None and (args.rooms or args.room)):

@@ -298,6 +298,80 @@ def gym(env_ids: list[str], episodes: int, length: int, seed: int = 0, progress:
                    obs[:, length + 1 :], actions[:, length:])
 
 
+# --- MiniWorld envs as image contexts -----------------------------------------------------------------------
+
+
+def gym_frames(env_ids: list[str], episodes: int, tau: int, out: str | Path, seed: int = 0, size: int = 64,
+               chunk_size: int = 64, progress: Progress | None = None) -> HomeResult:
+    """MiniWorld env ids (`MiniWorld-*`) as contexts, one label each, into a frames dataset `out` of the image
+    model (64x64 RGB from the env's own camera, depth from `render_depth`): episode i in env i % len(env_ids),
+    reset with a seed of its own, then `tau` random actions of the env's action space. An episode that ends
+    early (the goal reached) is redrawn from `default_rng([seed, i, attempt])`, as `gym` does."""
+    from apclab.envs.gym_adapter import make_miniworld
+    from apclab.vision.frames import FramesWriter, base_meta, write_chunk
+
+    check_counts(episodes, tau)
+    envs = [make_miniworld(e, size) for e in env_ids]
+    n_act = {int(env.action_space.n) for env in envs}
+    if len(n_act) > 1:
+        raise ApclabError(f"gym envs {', '.join(env_ids)}: disagree on the number of actions {sorted(n_act)}; "
+                          f"one dataset needs one")
+    n_actions = n_act.pop()
+    writer = FramesWriter(out)
+    t0 = time.perf_counter()
+    chunks = []
+    try:
+        for c in range(-(-episodes // chunk_size)):
+            eps = [_miniworld_episode(envs, env_ids, i, tau, seed, n_actions)
+                   for i in range(c * chunk_size, min((c + 1) * chunk_size, episodes))]
+            arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+            chunks.append({"index": c, "episodes": len(eps), "sha256": write_chunk(writer.tmp, c, arrays)})
+            if progress is not None:
+                progress(min((c + 1) * chunk_size, episodes), episodes, None)
+        seconds = time.perf_counter() - t0
+        names = [str(a).rpartition(".")[2] for a in envs[0].unwrapped.actions][:n_actions]
+        meta = base_meta(episodes, tau, size, chunk_size, list(env_ids), n_actions=n_actions, action_names=names,
+                         generator="gym", env_ids=list(env_ids), seed=seed, chunks=chunks)
+        writer.commit(meta)
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        for env in envs:
+            env.close()
+    from apclab.vision.frames import open_frames
+
+    return HomeResult(Path(out), episodes, episodes * (tau + 1), seconds, list(env_ids), open_frames(out).nbytes)
+
+
+def _miniworld_episode(envs: list, env_ids: list[str], i: int, tau: int, seed: int, n_actions: int) -> dict:
+    label = i % len(envs)
+    env = envs[label]
+    for attempt in range(MAX_RETRIES):
+        rng = np.random.default_rng([seed, i, attempt])
+        obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        actions = rng.integers(0, n_actions, size=tau)
+        rgb, depth, pose = [obs], [env.unwrapped.render_depth()], [_pose(env)]
+        for t, a in enumerate(actions):
+            obs, _, term, trunc, _ = env.step(int(a))
+            rgb.append(obs)
+            depth.append(env.unwrapped.render_depth())
+            pose.append(_pose(env))
+            if (term or trunc) and t < tau - 1:
+                break
+        if len(rgb) == tau + 1:
+            mm = np.rint(np.clip(np.stack(depth)[..., 0], 0.0, 65.535) * 1000.0).astype(np.uint16)
+            return {"rgb": np.stack(rgb), "depth": mm, "actions": actions.astype(np.int64),
+                    "rooms": np.full(tau + 1, label, dtype=np.int64), "pose": np.array(pose, dtype=np.float32)}
+    raise ApclabError(f"gym env {env_ids[label]}: episodes end before {tau} steps {MAX_RETRIES} times in a row; "
+                      f"use a shorter length")
+
+
+def _pose(env) -> tuple[float, float, float]:
+    agent = env.unwrapped.agent
+    return float(agent.pos[0]), float(agent.pos[2]), float(agent.dir)
+
+
 # --- the egocentric home ----------------------------------------------------------------------------------------
 
 _ENV = None  # one home env (one headless OpenGL context) per worker process, made once

@@ -15,6 +15,7 @@ integer codes (regressed as numbers, which is what made APC predict worse than c
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import sys
 
@@ -29,6 +30,24 @@ MINIGRID_PARTS = (("object", 11), ("colour", 6), ("state", 3))  # minigrid.core.
 
 def is_minigrid(env_id: str) -> bool:
     return env_id.startswith("MiniGrid-")
+
+
+def is_miniworld(env_id: str) -> bool:
+    return env_id.startswith("MiniWorld-")
+
+
+def make_miniworld(env_id: str, size: int = 64) -> gym.Env:
+    """A MiniWorld env rendering headless (EGL) at size x size, as an image context (collect.gym_frames)."""
+    from apclab.envs.egocentric import _import_miniworld
+
+    _import_miniworld()
+    import miniworld  # noqa: F401  (registers the MiniWorld ids)
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # MiniWorld prints its anti-aliasing fallback
+            return gym.make(env_id, obs_width=size, obs_height=size)
+    except gym.error.Error as e:
+        raise ApclabError(f"gym env {env_id}: {e}") from None
 
 
 def make(env_id: str, encoding: str = "onehot") -> gym.Env:

@@ -13,18 +13,12 @@ from apclab.errors import ApclabError
 
 def collect_home_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -> int:
     from apclab import collect
-    from apclab.vision.frames import is_frames_dataset
 
     for flag, given in (("--rooms", args.rooms), ("--room", args.room), ("--world", args.world),
                         ("--gym-env", args.gym_env)):
         if given:
             raise ApclabError(f"collect: --home and {flag} are different sources; give one")
-    out = Path(args.out)
-    if out.exists() and not is_frames_dataset(out):
-        kind = "directory" if out.is_dir() else "file"
-        raise ApclabError(f"--out {out}: exists and is a {kind} that is not a frames dataset; choose a new path")
-    if not out.parent.is_dir():
-        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
+    out = _frames_out(args.out)
     progress = bar("episodes")
     try:
         home = None if args.home == "builtin" else args.home
@@ -36,6 +30,41 @@ def collect_home_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -
     print(f"wrote {r.path}: {r.episodes} episodes x {args.length} steps in {len(r.label_names)} rooms "
           f"({', '.join(r.label_names)}), {r.frames} RGB-D frames, {r.nbytes / 2**20:.1f} MiB; "
           f"{r.seconds:.1f}s, {r.frames_per_s:.0f} frames/s with {args.workers} worker(s)")
+    return 0
+
+
+def _frames_out(path: str) -> Path:
+    from apclab.vision.frames import is_frames_dataset
+
+    out = Path(path)
+    if out.exists() and not is_frames_dataset(out):
+        kind = "directory" if out.is_dir() else "file"
+        raise ApclabError(f"--out {out}: exists and is a {kind} that is not a frames dataset; choose a new path")
+    if not out.parent.is_dir():
+        raise ApclabError(f"--out {out}: directory {out.parent} does not exist")
+    return out
+
+
+def collect_gym_frames_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -> int:
+    """`collect --gym-env MiniWorld-...`: MiniWorld envs as image contexts, into a frames dataset."""
+    from apclab import collect
+    from apclab.envs.gym_adapter import is_miniworld
+
+    others = [e for e in args.gym_env if not is_miniworld(e)]
+    if others:
+        raise ApclabError(f"collect: --gym-env {others[0]} with MiniWorld envs: MiniWorld envs are image contexts "
+                          f"(a frames dataset), others array contexts (.npz); collect them apart")
+    if args.workers != 1:
+        raise ApclabError("--workers: MiniWorld envs are collected in one process; give --workers 1")
+    out = _frames_out(args.out)
+    progress = bar("episodes")
+    try:
+        r = collect.gym_frames(args.gym_env, args.episodes, args.length, out, seed=args.seed, progress=progress)
+    finally:
+        if hasattr(progress, "close"):
+            progress.close()
+    print(f"wrote {r.path}: {r.episodes} episodes x {args.length} steps in {len(r.label_names)} MiniWorld envs, "
+          f"{r.frames} RGB-D frames, {r.nbytes / 2**20:.1f} MiB; {r.seconds:.1f}s, {r.frames_per_s:.0f} frames/s")
     return 0
 
 
