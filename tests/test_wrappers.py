@@ -118,3 +118,24 @@ def test_the_sb3_vec_wrapper_refuses_the_seen_window(model_cfg):
     model, cfg = model_cfg
     with pytest.raises(ApclabError, match=r"^S2VecObservation: needs inference.window = 'current'"):
         S2VecObservation(DummyVecEnv([_env]), model, replace(cfg.inference, window="seen"))
+
+
+def test_a_minigrid_env_as_collection_makes_it_is_wrapped_as_is():
+    from apclab.config import preset
+    from apclab.envs.gym_adapter import make
+    from apclab.models.apc import APC
+
+    cfg = preset("debug")
+    model = APC(cfg.model, 980, 7).eval()  # the one-hot view's size and MiniGrid's actions
+    env = S2Observation(make("MiniGrid-Empty-8x8-v0"), model, cfg.inference)
+    # (gymnasium's check_env cannot recreate MiniGrid's OneHotPartialObsWrapper from its spec: checked by hand)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and obs.shape == (980 + cfg.model.d,)
+    assert set(np.unique(obs[:980])) == {0.0, 1.0} and np.all(obs[980:] == 0)
+    online, last = OnlineInference(model, cfg.inference), obs[:980]
+    for a in (2, 1, 2):  # forward, turn right, forward
+        obs, *_ = env.step(a)
+        assert env.observation_space.contains(obs)
+        np.testing.assert_allclose(obs[980:], online.observe(last, a, obs[:980]), rtol=0, atol=1e-6)
+        last = obs[:980]
+    assert np.abs(obs[980:]).sum() > 0
