@@ -25,6 +25,8 @@ PUBLIC_MODULES: dict[str, str] = {
     "apclab.envs.layouts": "rooms and world files (`load_rooms`, `load_world`, `select_rooms`, `Room`, `World`)",
     "apclab.envs.gridworld": "the vectorized gridworld (`Layout`) and its Gymnasium env (`GridEnv`)",
     "apclab.envs.context_goal": "a goal whose side depends on a room the observation does not show (`ContextGoalEnv`)",
+    "apclab.envs.gym_adapter": "Gymnasium env ids as contexts as collection makes them (`make`, MiniGrid one-hot "
+                               "views; `make_miniworld`)",
     "apclab.data": "the `.npz` dataset of random walks (`Dataset`)",
     "apclab.collect": "random walks from rooms, worlds, floors, Gymnasium envs and the 3D home (`rooms`, `world`, "
                       "`floors`, `gym`, `home`)",

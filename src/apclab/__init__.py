@@ -15,6 +15,7 @@ The Python API (`make docs` builds this reference; docs/api.md):
   `apclab/GridRoom-v0` and `apclab/GridWorld-v0`.
 - `apclab.envs.context_goal`: a goal whose side depends on a room the observation does not show
   (`ContextGoalEnv`).
+- `apclab.envs.gym_adapter`: Gymnasium env ids as contexts, as collection makes them (`make`).
 - `apclab.data`: the `.npz` dataset of random walks.
 - `apclab.collect`: random walks from rooms, worlds, floors, Gymnasium envs and the 3D home.
 - `apclab.models.apc`: the two-level APC world model.
