@@ -206,7 +206,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--naive-episodes", type=int, default=60)
     ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--no-scaling", action="store_true", help="skip the scaling table (item 4)")
+    ap.add_argument("--scaling", action="store_true", help="also the scaling table (item 4: 22 fresh processes, "
+                    "about 3 minutes on 2 Xeon cores; docs/performance.md's table comes from such a run)")
     ap.add_argument("--vision-presets", default="small", help="image-model presets to time (comma-separated)")
     ap.add_argument("--scaling-case", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).with_name("results.json")))
@@ -222,6 +223,7 @@ def main() -> None:
     ds = collect.rooms(rooms, 8192, tau, seed=1)
     obs, act = to_tensors(ds)
 
+    marks = [("setup", time.perf_counter())]  # the wall time of each part, into results.json
     # Correctness: the same initial weights and data give the same s2 for one episode.
     model, _ = build(cfg, ds.obs_dim, 4)
     batched_s2 = infer(model, obs[:64], act[:64], cfg.inference)[0]
@@ -247,6 +249,7 @@ def main() -> None:
     naive, batched, bf16 = (statistics.median(x) for x in (naive_rates, batched_rates, bf16_rates))
     load_train = load()
 
+    marks.append(("training_ratio", time.perf_counter()))
     # 2. Arithmetic efficiency.
     peaks = matmul_peaks()
     peak = max(peaks["mkl_fp32"], peaks.get("onednn_fp32", 0.0))
@@ -264,6 +267,7 @@ def main() -> None:
         row["peak_share"] = row["fp32_gflops"] / peak
         by_batch.append(row)
 
+    marks.append(("peak_share", time.perf_counter()))
     # Each fast path's share: the reference paths, then the switches turned on one by one (alternating rounds).
     ladder = {"reference: torch.matmul, autograd, Adam written out": replace(
         bcfg, model=replace(bcfg.model, matmul="torch"),
@@ -282,24 +286,32 @@ def main() -> None:
             path_rates[name].append(rate_of_train_steps(*built[name], c, obs[idx], act[idx], 2))
     paths = [{"path": name, "episodes_per_s": max(r)} for name, r in path_rates.items()]
 
+    marks.append(("fast_paths", time.perf_counter()))
     # 3. Online latency.
     lat = online_latency(model, cfg.inference, ds, tau)
     ref_inf = replace(cfg.inference, gradient="autograd", fused_adam=False)
     ref_model, _ = build(replace(cfg, model=replace(cfg.model, matmul="torch")), ds.obs_dim, 4)
     ref_lat = online_latency(ref_model, ref_inf, ds, tau)
 
+    marks.append(("online", time.perf_counter()))
     # 4. Scaling.
-    scale = [] if args.no_scaling else scaling(512)
+    scale = scaling(512) if args.scaling else []
 
+    marks.append(("scaling", time.perf_counter()))
     # 5. Many agents, planning, the image model.
     agents = agent_latencies(model, cfg.inference, [1, 16, 64, 256])
+    marks.append(("agents", time.perf_counter()))
     planning = planning_rates("debug")
+    marks.append(("planning", time.perf_counter()))
     vision = [vision_rate(p) for p in args.vision_presets.split(",")]
+    marks.append(("vision", time.perf_counter()))
+    seconds = {tag: t - marks[i][1] for i, (tag, t) in enumerate(marks[1:])}
 
     at_batch = next(r for r in by_batch if r["batch"] == 1024)
     results = {
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
                     "torch": torch.__version__, "python": platform.python_version()},
+        "section_seconds": seconds, "total_seconds": marks[-1][1] - marks[0][1],
         "load_1min": {"start": load_start, "after_training_rounds": load_train, "end": load()},
         "naive_episodes_per_s": naive, "batched_episodes_per_s": batched, "train_ratio": batched / naive,
         "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": bf16 / naive, "batch": args.batch,
@@ -353,6 +365,8 @@ def main() -> None:
             print(f"  {r['tau']:3d}  {r['d']:3d}  {r['rooms']:5d} {'yes' if r['generated'] else 'no ':>11s}  "
                   f"{r['episodes_per_s']:10.0f}  {r['us_per_episode']:10.1f}  {r['us_per_transition']:13.2f}  "
                   f"{r['peak_mib']:5.0f} ({r['rss_mib']:5.0f})  {r['mflop_per_episode']:13.2f}")
+    print("seconds by part: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items())
+          + f"; total {results['total_seconds']:.0f}")
     print(f"wrote {args.out}")
 
 
