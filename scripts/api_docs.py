@@ -29,7 +29,7 @@ PUBLIC_MODULES: dict[str, str] = {
                                "views; `make_miniworld`)",
     "apclab.data": "the `.npz` dataset of random walks (`Dataset`)",
     "apclab.collect": "random walks from rooms, worlds, floors, Gymnasium envs and the 3D home (`rooms`, `world`, "
-                      "`floors`, `gym`, `home`)",
+                      "`floors`, `gym`, `gym_frames`, `home`)",
     "apclab.models.apc": "the two-level APC world model (`APC`)",
     "apclab.models.abstract": "abstract actions, the subgoal policy and the abstract transition model f2 (`fit_f2`)",
     "apclab.inference": "`s2` from prediction errors: batched (`infer`, `S2Inference`) and online "

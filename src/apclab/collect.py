@@ -360,11 +360,15 @@ def _miniworld_episode(envs: list, env_ids: list[str], i: int, tau: int, seed: i
             if (term or trunc) and t < tau - 1:
                 break
         if len(rgb) == tau + 1:
-            mm = np.rint(np.clip(np.stack(depth)[..., 0], 0.0, 65.535) * 1000.0).astype(np.uint16)
-            return {"rgb": np.stack(rgb), "depth": mm, "actions": actions.astype(np.int64),
+            return {"rgb": np.stack(rgb), "depth": depth_mm(depth), "actions": actions.astype(np.int64),
                     "rooms": np.full(tau + 1, label, dtype=np.int64), "pose": np.array(pose, dtype=np.float32)}
     raise ApclabError(f"gym env {env_ids[label]}: episodes end before {tau} steps {MAX_RETRIES} times in a row; "
                       f"use a shorter length")
+
+
+def depth_mm(depth: list[np.ndarray]) -> np.ndarray:
+    """Depth frames (each (S, S, 1), metres) as the frames dataset stores them: uint16 millimetres (T+1, S, S)."""
+    return np.rint(np.clip(np.stack(depth)[..., 0], 0.0, 65.535) * 1000.0).astype(np.uint16)
 
 
 def _pose(env) -> tuple[float, float, float]:
@@ -406,8 +410,7 @@ def home_episode(env: Env, i: int, n_rooms: int, tau: int, seed: int) -> dict[st
         depth.append(obs["depth"])
         rooms_.append(info["room"])
         pose.append((*info["pos"], info["dir"]))
-    mm = np.rint(np.clip(np.stack(depth)[..., 0], 0.0, 65.535) * 1000.0).astype(np.uint16)  # millimetres
-    return {"rgb": np.stack(rgb), "depth": mm, "actions": actions.astype(np.int64),
+    return {"rgb": np.stack(rgb), "depth": depth_mm(depth), "actions": actions.astype(np.int64),
             "rooms": np.array(rooms_, dtype=np.int64), "pose": np.array(pose, dtype=np.float32)}
 
 
