@@ -5,7 +5,7 @@
 # K x A x n x n matrices (0.86 GB at K = 32), so the embedding-RNN variant (eq. 11-13) learns them.
 # MiniWorld envs are image contexts: collect writes a frames dataset (64x64 RGB-D), the image model learns it.
 # Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|miniworld|all]
-#   (minigrid about 10 minutes on 2 CPU cores; miniworld about 30)
+#   (minigrid about 13 minutes on 2 Xeon cores; miniworld about 2 hours, most of it evaluate)
 set -euo pipefail
 out=${1:-runs/external}
 part=${2:-all}
