@@ -269,6 +269,11 @@ def test_cli_train_and_evaluate_on_frames(tmp_path):
         assert key in m, key
     assert set(m["rollout_psnr"]) == set(m["rollout_psnr_copy"]) == {"1", "2", "3", "4"}  # tau = 4
     assert m["n_episodes"] == 16 and -1 <= m["ari"] <= 1 and 0 <= m["room_accuracy"] <= 1
+    r = subprocess.run(cmd + ["evaluate", "--run", str(run), "--data", str(ds.path), "--json",
+                              "--no-prediction-errors"], capture_output=True, text=True, timeout=300)
+    quick = json.loads(r.stdout)
+    assert r.returncode == 0 and not any(k.endswith(("_pe", "_pe_refined")) for k in quick), r.stderr
+    assert quick["ari"] == m["ari"] and quick["psnr_causal"] == m["psnr_causal"]  # the rest unchanged
     for extra, message in ((["--nproc", "2"], "--nproc 2: the image model trains in one process"),
                            (["--set", "vision.width=0"], "vision.width: must be > 0, got 0")):
         r = subprocess.run(cmd + ["train", "--data", str(ds.path), "--preset", "debug", "--out",

@@ -599,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--val-data", help="validation walks (a .npz collected with another --seed): the walks settings "
                    "are chosen on; their metrics are printed beside --data's as val_<metric>, so --data stays the "
                    "test set no choice has seen")
+    e.add_argument("--no-prediction-errors", action="store_true", help="image model: skip s2 inferred by "
+                   "prediction errors (the *_pe and *_pe_refined metrics: 50 gradient steps through the model for "
+                   "every episode, twice, most of evaluate's time)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
     return p

@@ -104,6 +104,7 @@ def evaluate_frames(args: argparse.Namespace) -> dict:
     ds = open_frames(args.data)
     train_path = training_dataset(args.run, state, is_frames_dataset, frames_hash)
     t0 = time.perf_counter()
-    metrics = evaluate_vision(model, cfg, open_frames(train_path), ds, device=device)
+    metrics = evaluate_vision(model, cfg, open_frames(train_path), ds, device=device,
+                              prediction_errors=not getattr(args, "no_prediction_errors", False))
     metrics["seconds"] = time.perf_counter() - t0
     return metrics
