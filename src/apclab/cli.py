@@ -137,7 +137,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
         from apclab.vision.cli import collect_home_cmd
 
         return collect_home_cmd(args, _bar)
-    if args.gym_env and any(e.startswith("MiniWorld-") for e in args.gym_env):  # image contexts: frames too
+    from apclab.envs.gym_adapter import is_miniworld
+
+    if args.gym_env and any(is_miniworld(e) for e in args.gym_env):  # image contexts: frames too
         from apclab.vision.cli import collect_gym_frames_cmd
 
         return collect_gym_frames_cmd(args, _bar)

@@ -339,9 +339,7 @@ def gym_frames(env_ids: list[str], episodes: int, tau: int, out: str | Path, see
     finally:
         for env in envs:
             env.close()
-    from apclab.vision.frames import open_frames
-
-    return HomeResult(Path(out), episodes, episodes * (tau + 1), seconds, list(env_ids), open_frames(out).nbytes)
+    return HomeResult(Path(out), episodes, episodes * (tau + 1), seconds, list(env_ids), _bytes_in(out))
 
 
 def _miniworld_episode(envs: list, env_ids: list[str], i: int, tau: int, seed: int, n_actions: int) -> dict:
@@ -485,5 +483,9 @@ def home(home: Home | str | Path | None, episodes: int, tau: int, out: str | Pat
         writer.abort()
         raise
     frames = episodes * (tau + 1)
-    return HomeResult(Path(out), episodes, frames, seconds, home.room_names,
-                      sum(f.stat().st_size for f in Path(out).iterdir()))
+    return HomeResult(Path(out), episodes, frames, seconds, home.room_names, _bytes_in(out))
+
+
+def _bytes_in(folder: str | Path) -> int:
+    """Bytes on disk of a frames dataset just written (its files)."""
+    return sum(f.stat().st_size for f in Path(folder).iterdir())
