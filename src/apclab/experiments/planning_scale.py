@@ -44,7 +44,8 @@ class Params(HierarchyParams):
     world_sides: tuple[int, ...] = (3, 5, 7, 10)  # square worlds of 9, 25, 49 and 100 rooms
     room_types: int = 3  # random room types per side (from --rooms FILE instead: its rooms of each side)
     wall_share: float = 0.2  # share of interior cells drawn as walls in a random room type
-    queries: int = 12  # planning queries per (room side, world size)
+    queries: int = 48  # planning queries per (room side, world size) (12 before: a path ratio's spread of
+    # about 0.05 between two query draws of one world)
     train_episodes: int = 32_000
     lr: float = 0.01  # the lower level's (chosen on validation walks: the learned tables' accuracy)
     paper_inference: bool = True  # (chosen on validation walks, and 5x faster to train than `small`'s)
@@ -102,12 +103,15 @@ def run(ctx: Context) -> dict:
                 qs.append(query_costs(planner, layout, table, coords, s_slot, start, g_slot,
                                       random_goal(layout, g_slot, rng)))
             ok = [q["success"] for q in qs]
-            row = {"rooms": int(layout.n_slots), "room_side": side, "queries": len(qs),
+            # every planner's cost is a mean over the same queries: those APC found a plan for (a query it
+            # gives up on has no APC cost, and leaving it in the others' means would compare different sets)
+            same = [q for q in qs if q["apc_found"]] or qs
+            row = {"rooms": int(layout.n_slots), "room_side": side, "queries": len(qs), "cost_queries": len(same),
                    "success_rate": float(np.mean(ok)),
                    "path_over_optimal": float(np.nansum([q["apc_path_steps"] for q in qs])
                                               / sum(q["optimal_path_steps"] for q, s in zip(qs, ok, strict=True)
                                                     if s)) if any(ok) else float("nan"),
-                   **{k: float(np.nanmean([q[k] for q in qs])) for k in COSTS},
+                   **{k: float(np.nanmean([q[k] for q in same])) for k in COSTS},
                    "optimal_path_steps": float(np.mean([q["optimal_path_steps"] for q in qs])),
                    "plan_found_rate": float(np.mean([q["apc_found"] for q in qs])),  # else the learned
                    # models (f2's open exits, the places explored) give no way to the goal
