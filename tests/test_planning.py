@@ -278,6 +278,41 @@ def test_table_walk_corrects_what_the_model_got_wrong():
     assert wrong_steps > 0  # the wrong table did cost detours: the corrections were exercised
 
 
+def test_optimistic_walker_tries_walls_the_table_made_up():
+    """A learned table that closes openings that are there (up and down out of the start's row bump, in the
+    model) gives the plain walker no way to a target in another row: it presses its first move, into a true
+    wall, for its whole budget. The optimistic walker tries those unseen walls, only because its table gives
+    no way, and gets there; told that every entry was witnessed (`known`), it believes the walls as the plain
+    one does; where the table is right, both walk the same shortest path."""
+    room = next(iter(random_rooms(7, 1, seed=2).values()))
+    layout = Layout.from_rooms([room])
+    true = world_table(layout)
+    h, w = room.shape
+    free = np.flatnonzero(room.free.reshape(-1))
+    starts = [int(c) for c in free if true[c, 0] == c and true[c, 1] != c]  # below a true wall
+    assert starts
+    plain, hopeful = _lower_of(room), _lower_of(room)
+    hopeful.optimistic = True
+    slot, budget = np.zeros(1, dtype=np.int64), 4 * h * w
+    for start in starts:
+        target = np.array([next(int(c) for c in free[::-1] if c // w != start // w)])
+        table = true.copy()
+        for c in range(h * w):
+            if c // w == start // w:
+                table[c, 0] = table[c, 1] = c
+        pos = np.array([divmod(start, w)])
+        *_, steps, done, _ = plain.run_to_cell(layout, slot, pos.copy(), table[None], target, budget)
+        assert not done[0] and steps[0] == budget
+        *_, done, crossed = hopeful.run_to_cell(layout, slot, pos.copy(), table[None], target, budget)
+        assert done[0] and crossed[0] < 0
+        told = hopeful.run_to_cell(layout, slot, pos.copy(), table[None], target, budget,
+                                   known=np.ones((1, h * w, 4), dtype=bool))
+        assert not told[3][0]
+        a = plain.run_to_cell(layout, slot, pos.copy(), true[None], target, budget)
+        b = hopeful.run_to_cell(layout, slot, pos.copy(), true[None], target, budget)
+        assert a[2][0] == b[2][0] == int(distances_to(true, int(target[0]))[start])
+
+
 def test_policy_that_goes_round_stops_at_once():
     """A deterministic policy back on a cell it stood on would loop for ever: `run_subgoal` stops it there (one
     bump into the wall), and `done` stays False, so the caller can hand over."""

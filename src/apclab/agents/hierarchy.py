@@ -29,10 +29,11 @@ import numpy as np
 import torch
 
 from apclab.config import InferenceConfig
-from apclab.envs.gridworld import MOVES, Layout, observe
+from apclab.envs.gridworld import MOVES, N_ACTIONS, Layout, observe
 from apclab.inference import S2Inference
 from apclab.models.abstract import (
     EXITS,
+    UNREACHABLE,
     AbstractTransition,
     SubgoalPolicy,
     door_cells,
@@ -55,6 +56,8 @@ class Lower:
     policy: SubgoalPolicy
     shape: tuple[int, int]
     walk: int = 15  # steps of the inference walk on entering a room
+    optimistic: bool = False  # the table walker, where its table gives no way to the target, tries moves into
+    # walls it has not seen (`run_to_cell`)
 
     @property
     def doors(self) -> np.ndarray:
@@ -125,7 +128,7 @@ class Lower:
     def run_exit(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, a2: np.ndarray, s2: np.ndarray,
                  max_steps: int, stop: tuple[int, int] | None = None, trace: list[int] | None = None,
                  budget: np.ndarray | None = None, table: np.ndarray | None = None,
-                 policy: bool = True) -> OptionOutcome:
+                 policy: bool = True, known: np.ndarray | None = None) -> OptionOutcome:
         """Exit `a2` (B,) by the policy; where the policy does not complete it (from the start, with `policy`
         False), by the room's table (B, n, 4): `table`, else the one generated from the same s2 (walk to the
         door cell, then the exit move), with what is left of the budget. Same returns as `run_subgoal`; `done`
@@ -146,7 +149,8 @@ class Lower:
         table = model_table(self.model, s2[retry], self.shape) if table is None else table[retry]
         door = self.doors[a2[retry]]
         rs, rp, rsteps, at_door, rcross = self.run_to_cell(layout, slot[retry], pos[retry], table, door,
-                                                           max_steps, stop, trace, budget[retry] - steps[retry])
+                                                           max_steps, stop, trace, budget[retry] - steps[retry],
+                                                           None if known is None else known[retry])
         go = at_door & (rsteps + steps[retry] < budget[retry])  # one step left for the exit move
         ns, npos = layout.step(rs, rp, a2[retry])
         new_cell = npos[:, 0] * w + npos[:, 1]
@@ -184,39 +188,98 @@ class Lower:
 
     def run_to_cell(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, table: np.ndarray,
                     target: np.ndarray, max_steps: int, stop: tuple[int, int] | None = None,
-                    trace: list[int] | None = None, budget: np.ndarray | None = None) -> OptionOutcome:
+                    trace: list[int] | None = None, budget: np.ndarray | None = None,
+                    known: np.ndarray | None = None) -> OptionOutcome:
         """Walk to cell `target` (B,) of the current room, greedily on value iteration over the room's learned
         table (B, n, 4), re-read from the observed cell at every step (closed loop). A step that ends elsewhere
         than the table says (a wall it did not know, an opening it did not know) corrects that entry of the
         agent's copy of the table, and the values are computed again: what the agent saw overrides what the
         model predicted. Same returns as `run_subgoal` (a step through a door, which the table does not
-        foresee, ends the walk there)."""
+        foresee, ends the walk there).
+
+        With `optimistic`, a move the table says bumps into a wall, and that was never seen to (`known` (B, n, 4):
+        entries witnessed before; the walker's own steps add to it), may still lead to the neighbouring cell,
+        at a cost of n steps (the room's cells): more than any path the table believes in, so such a move is
+        tried only where the table gives no way to the target, the fewest of them first. Without it a walker
+        the table gives no way presses its first move, into a wall, for the rest of its budget."""
         w = self.shape[1]
         b = len(slot)
         table = table.copy()
-        v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
+        rows = np.arange(b)
+        if self.optimistic:
+            known = np.zeros(table.shape, dtype=bool) if known is None else known.copy()
+            guess = _wall_guesses(table, known, self.shape)
+            v = _values_with_guesses(table, guess, target)
+        else:
+            guess = None
+            v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
         steps = np.zeros(b, dtype=np.int64)
         cell = pos[:, 0] * w + pos[:, 1]
         done = cell == target
         crossed = np.full(b, -1, dtype=np.int64)
         halted = np.zeros(b, dtype=bool)
-        rows = np.arange(b)
+        n = table.shape[1]
         for _ in range(max_steps):
             if budget is not None:
                 halted |= steps >= budget
             if (done | halted).all():
                 break
-            act = np.take_along_axis(v, table[rows, cell], axis=1).argmin(1)  # (B,)
+            q = 1 + np.take_along_axis(v, table[rows, cell], axis=1)  # (B, 4) steps to go after each move
+            if guess is not None:
+                g = guess[rows, cell]
+                q = np.minimum(q, np.where(g >= 0, n + np.take_along_axis(v, np.maximum(g, 0), axis=1),
+                                           UNREACHABLE))
+            act = q.argmin(1)  # (B,)
             live = ~done & ~halted
             before = cell
             slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
                                                      stop, trace)
             done |= live & (cell == target)
-            wrong = np.flatnonzero(live & (crossed < 0) & (table[rows, before, act] != cell))
-            if len(wrong):
-                table[wrong, before[wrong], act[wrong]] = cell[wrong]
-                v[wrong] = value_iteration(table[wrong], target[wrong, None])[:, 0]
+            seen_now = live & (crossed < 0)
+            wrong = seen_now & (table[rows, before, act] != cell)
+            table[rows[wrong], before[wrong], act[wrong]] = cell[wrong]
+            if guess is None:
+                again = np.flatnonzero(wrong)
+                if len(again):
+                    v[again] = value_iteration(table[again], target[again, None])[:, 0]
+                continue
+            again = np.flatnonzero(wrong | (seen_now & (guess[rows, before, act] >= 0)))
+            known[rows[seen_now], before[seen_now], act[seen_now]] = True
+            if len(again):
+                guess[again] = _wall_guesses(table[again], known[again], self.shape)
+                v[again] = _values_with_guesses(table[again], guess[again], target[again])
         return slot, pos, steps, done, crossed
+
+
+def _wall_guesses(table: np.ndarray, known: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(B, n, 4) the neighbouring cell of each (cell, action) the table says stays put (a bump into a wall) and
+    that was never witnessed (`known` False), where that neighbour lies inside the room; -1 elsewhere."""
+    h, w = shape
+    n = h * w
+    r, c = np.divmod(np.arange(n), w)
+    nr, nc = r[:, None] + MOVES[None, :, 0], c[:, None] + MOVES[None, :, 1]  # (n, 4)
+    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
+    neighbour = np.where(inside, nr * w + nc, -1)
+    stays = table == np.arange(n)[None, :, None]
+    return np.where(stays & ~known & inside[None], neighbour[None], -1)
+
+
+def _values_with_guesses(table: np.ndarray, guess: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(B, n) steps to `target` (B,) by Bellman iteration on the table (cost 1 a move) and on the guessed
+    openings `guess` (cost n a move, `_wall_guesses`)."""
+    b, n, _ = table.shape
+    v = np.full((b, n), UNREACHABLE, dtype=np.int64)
+    v[np.arange(b), target] = 0
+    opened = guess >= 0
+    for _ in range(n):
+        succ = np.take_along_axis(v[:, :, None].repeat(N_ACTIONS, -1), table, axis=1) + 1  # (B, n, 4)
+        viag = np.take_along_axis(v[:, :, None].repeat(N_ACTIONS, -1), np.maximum(guess, 0), axis=1) + n
+        best = np.minimum(succ.min(-1), np.where(opened, viag, UNREACHABLE).min(-1))
+        new = np.minimum(v, np.minimum(best, UNREACHABLE))
+        if (new == v).all():
+            break
+        v = new
+    return v
 
 
 @dataclass
@@ -410,6 +473,7 @@ class Planner:
     walk_exits: bool = False  # execute exits on the place's remembered table (closed loop), not by the policy
     _ids: dict = field(init=False)
     _tables: np.ndarray = field(init=False)
+    _known: np.ndarray = field(init=False)  # (P, n, 4) the entries of `_tables` the exploration witnessed
 
     def __post_init__(self):
         self._ids = self.memory.place_id()
@@ -417,12 +481,14 @@ class Planner:
         # the cells and actions a search reads count as model evaluations), where the exploration saw a step
         # happen otherwise, as it happened
         self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
+        self._known = np.zeros(self._tables.shape, dtype=bool)
         self._witnessed(np.arange(len(self._tables)))
 
     def _witnessed(self, places: np.ndarray) -> None:
         seen = self.memory.seen
         seen = seen[np.isin(seen[:, 0], places)]
         self._tables[seen[:, 0], seen[:, 1], seen[:, 2]] = seen[:, 3]
+        self._known[seen[:, 0], seen[:, 1], seen[:, 2]] = True
 
     def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
@@ -541,12 +607,13 @@ class Planner:
         """One abstract action of a plan in the true world, for a batch of one: an exit by the policy (with
         `walk_exits`, on `place`'s remembered table), GOTO on that table (an exit the policy fails falls back on
         the table generated from the plan's s2: `Lower.run_exit`). Returns what `Lower.run_subgoal` returns."""
+        known = self._known[self._ids[place]][None]
         if a2 == GOTO:
             return self.lower.run_to_cell(layout, slot, pos, self.table(place)[None], np.array([target]),
-                                          max_steps, stop, trace)
+                                          max_steps, stop, trace, known=known)
         return self.lower.run_exit(layout, slot, pos, np.array([a2]), s2[None], max_steps, stop, trace,
                                    table=self.table(place)[None] if self.walk_exits else None,
-                                   policy=not self.walk_exits)
+                                   policy=not self.walk_exits, known=known if self.walk_exits else None)
 
     def execute(self, layout: Layout, plan: Plan, slot: int, pos: tuple[int, int], max_steps: int = 0,
                 replans: int = 3) -> tuple[int, tuple[int, int], int, bool]:

@@ -33,6 +33,7 @@ class HierarchyParams:
     lr: float = 0.0  # the lower level's learning rate; 0 = train.lr of the config
     paper_inference: bool = False  # the lower level infers s2 as the paper does (one Adam step per transition at
     # eta 0.1 on its error alone), in training and in the rooms, in place of the config's inference section
+    optimistic_walk: bool = False  # the table walker tries unseen walls where its table gives no way (Lower.optimistic)
     seed: int = 0
 
     def __post_init__(self):  # checked when `--set exp.lr=...` is applied, before anything is written
@@ -77,6 +78,7 @@ def learn_lower(ctx: Context, world: World, tag: str = "rooms") -> tuple[Lower, 
     model, _, _ = train_rooms(ctx, tag, rooms, p.tau, p.train_episodes, cfg=cfg, seed=p.seed + 1)
     lower, fit = learn_policy(model, cfg.inference, rooms, p.walks_per_room, p.tau, seed=p.seed,
                               fit_steps=p.policy_fit_steps)
+    lower.optimistic = p.optimistic_walk
     scores = score_policy(lower, rooms, seed=p.seed + 1)
     ctx.log(f"policy: success {scores['policy_success_rate']:.3f}, optimal share {scores['policy_optimal_share']:.3f}")
     return lower, {**fit, **scores}

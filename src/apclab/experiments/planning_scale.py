@@ -51,6 +51,9 @@ class Params(HierarchyParams):
     paper_inference: bool = True  # (chosen on validation walks, and 5x faster to train than `small`'s)
     walk_exits: bool = True  # exits walked on the remembered table, not by the policy (chosen on a validation
     # world: path over optimal 1.13 against 1.19 at 100 rooms of side 9)
+    optimistic_walk: bool = True  # where a remembered table gives no way, the walker tries the walls it never
+    # saw (chosen on the validation world, exp.seed=1 at side 9: with learner seed 1 paths 2.53 -> 1.20 x
+    # optimal at 9 rooms, 1.21 -> 1.20 at 100; with seed 0 no walk got stuck, and nothing changed)
     explore_per_room: int = 20  # most higher-level steps of each world's exploration, per room (it stops
     # by itself once every exit of every place it found has been tried)
 
