@@ -46,8 +46,10 @@ class Params(HierarchyParams):
     wall_share: float = 0.2  # share of interior cells drawn as walls in a random room type
     queries: int = 48  # planning queries per (room side, world size) (12 before: a path ratio's spread of
     # about 0.05 between two query draws of one world)
-    train_episodes: int = 32_000
-    lr: float = 0.01  # the lower level's (chosen on validation walks: the learned tables' accuracy)
+    train_episodes: int = 64_000
+    lr: float = 3e-3  # the lower level's; with train_episodes chosen on the validation world (exp.seed=1, side 9,
+    # learner seeds 0 and 1): 64,000 walks at 3e-3 gave paths 1.00-1.06x optimal, 32,000 at 0.01 1.05-1.20x, and
+    # 64,000 at 0.01 1.05-1.11x (a rate that high does not keep improving)
     paper_inference: bool = True  # (chosen on validation walks, and 5x faster to train than `small`'s)
     walk_exits: bool = True  # exits walked on the remembered table, not by the policy (chosen on a validation
     # world: path over optimal 1.13 against 1.19 at 100 rooms of side 9)
@@ -59,12 +61,12 @@ class Params(HierarchyParams):
 
 
 def params_for(preset: str) -> Params:
-    """`small` runs room sides 5, 7 and 9 on 32,000 walks each; `paper` on 64,000."""
+    """`small` runs room sides 5, 7 and 9 on 64,000 walks each; `paper` on 128,000."""
     if preset == "debug":
         return Params(room_sides=(5,), world_sides=(2, 3), train_episodes=6_400, walks_per_room=8,
                       policy_fit_steps=300, queries=4, n_basis=16)
     if preset == "paper":
-        return Params(train_episodes=64_000)
+        return Params(train_episodes=128_000)
     return Params()
 
 
