@@ -4,7 +4,10 @@
 # MiniGrid views one-hot (collect's default --gym-encoding): 980 values a view, too many for the basis variant's
 # K x A x n x n matrices (0.86 GB at K = 32), so the embedding-RNN variant (eq. 11-13) learns them.
 # MiniWorld envs are image contexts: collect writes a frames dataset (64x64 RGB-D), the image model learns it.
-# Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|miniworld|all]
+# `minigrid-basis`: the same five envs learnt by the basis variant (eq. 8-10) at K = 4 (4 x 7 x 980 x 980
+# matrices, 108 MB; fixed before any run, nothing tuned), scored on the test walks with validation walks
+# (seed 3) beside them.
+# Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|minigrid-basis|miniworld|all]
 #   (minigrid about 13 minutes on 2 Xeon cores; miniworld about 2 hours, most of it evaluate)
 set -euo pipefail
 out=${1:-runs/external}
@@ -28,6 +31,26 @@ train_s=$((SECONDS - t0))
 $A evaluate --run "$out/minigrid5" --data "$out/minigrid5-test.npz" --json | python3 -c "import json,sys; \
 m=json.load(sys.stdin); m['collect_seconds']=$collect_s; m['train_seconds']=$train_s; \
 print(json.dumps({'minigrid5': m}))" | tee -a "$out/results.jsonl"
+fi
+
+if [[ $part == minigrid-basis || $part == all ]]; then
+ids=()
+for e in MiniGrid-Empty-8x8-v0 MiniGrid-FourRooms-v0 MiniGrid-DoorKey-8x8-v0 MiniGrid-LavaGapS7-v0 \
+         MiniGrid-SimpleCrossingS9N1-v0; do ids+=(--gym-env "$e"); done
+t0=$SECONDS
+for split in train:5000:1 val:1000:3 test:1000:2; do
+  IFS=: read -r name n seed <<< "$split"
+  [[ -f "$out/minigrid5-$name.npz" ]] || \
+    $A collect "${ids[@]}" --episodes "$n" --length 10 --seed "$seed" --out "$out/minigrid5-$name.npz" 2>/dev/null
+done
+collect_s=$((SECONDS - t0))
+t0=$SECONDS
+$A train --data "$out/minigrid5-train.npz" --preset small --set model.n_basis=4 --set train.episodes=40000 \
+  --out "$out/minigrid5-basis" 2>/dev/null
+train_s=$((SECONDS - t0))
+$A evaluate --run "$out/minigrid5-basis" --data "$out/minigrid5-test.npz" --val-data "$out/minigrid5-val.npz" --json \
+  | python3 -c "import json,sys; m=json.load(sys.stdin); m['collect_seconds']=$collect_s; \
+m['train_seconds']=$train_s; print(json.dumps({'minigrid5-basis': m}))" | tee -a "$out/results.jsonl"
 fi
 
 if [[ $part == miniworld || $part == all ]]; then
