@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from apclab.config import InferenceConfig
-from apclab.envs.gridworld import MOVES, N_ACTIONS, Layout, observe
+from apclab.envs.gridworld import MOVES, Layout, observe
 from apclab.inference import S2Inference
 from apclab.models.abstract import (
     EXITS,
@@ -206,13 +206,11 @@ class Lower:
         b = len(slot)
         table = table.copy()
         rows = np.arange(b)
+        guess = None
         if self.optimistic:
             known = np.zeros(table.shape, dtype=bool) if known is None else known.copy()
             guess = _wall_guesses(table, known, self.shape)
-            v = _values_with_guesses(table, guess, target)
-        else:
-            guess = None
-            v = value_iteration(table, target[:, None])[:, 0]  # (B, n) predicted steps to the target
+        v = value_iteration(table, target[:, None], guess)[:, 0]  # (B, n) predicted steps to the target
         steps = np.zeros(b, dtype=np.int64)
         cell = pos[:, 0] * w + pos[:, 1]
         done = cell == target
@@ -236,18 +234,16 @@ class Lower:
                                                      stop, trace)
             done |= live & (cell == target)
             seen_now = live & (crossed < 0)
-            wrong = seen_now & (table[rows, before, act] != cell)
-            table[rows[wrong], before[wrong], act[wrong]] = cell[wrong]
-            if guess is None:
-                again = np.flatnonzero(wrong)
-                if len(again):
-                    v[again] = value_iteration(table[again], target[again, None])[:, 0]
-                continue
-            again = np.flatnonzero(wrong | (seen_now & (guess[rows, before, act] >= 0)))
-            known[rows[seen_now], before[seen_now], act[seen_now]] = True
-            if len(again):
+            again = seen_now & (table[rows, before, act] != cell)  # a surprise: the table was wrong there
+            table[rows[again], before[again], act[again]] = cell[again]
+            if guess is not None:  # a wall tried is a wall known, whatever it turned out to be
+                again |= seen_now & (guess[rows, before, act] >= 0)
+                known[rows[seen_now], before[seen_now], act[seen_now]] = True
                 guess[again] = _wall_guesses(table[again], known[again], self.shape)
-                v[again] = _values_with_guesses(table[again], guess[again], target[again])
+            again = np.flatnonzero(again)
+            if len(again):
+                v[again] = value_iteration(table[again], target[again, None],
+                                           None if guess is None else guess[again])[:, 0]
         return slot, pos, steps, done, crossed
 
 
@@ -262,24 +258,6 @@ def _wall_guesses(table: np.ndarray, known: np.ndarray, shape: tuple[int, int]) 
     neighbour = np.where(inside, nr * w + nc, -1)
     stays = table == np.arange(n)[None, :, None]
     return np.where(stays & ~known & inside[None], neighbour[None], -1)
-
-
-def _values_with_guesses(table: np.ndarray, guess: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(B, n) steps to `target` (B,) by Bellman iteration on the table (cost 1 a move) and on the guessed
-    openings `guess` (cost n a move, `_wall_guesses`)."""
-    b, n, _ = table.shape
-    v = np.full((b, n), UNREACHABLE, dtype=np.int64)
-    v[np.arange(b), target] = 0
-    opened = guess >= 0
-    for _ in range(n):
-        succ = np.take_along_axis(v[:, :, None].repeat(N_ACTIONS, -1), table, axis=1) + 1  # (B, n, 4)
-        viag = np.take_along_axis(v[:, :, None].repeat(N_ACTIONS, -1), np.maximum(guess, 0), axis=1) + n
-        best = np.minimum(succ.min(-1), np.where(opened, viag, UNREACHABLE).min(-1))
-        new = np.minimum(v, np.minimum(best, UNREACHABLE))
-        if (new == v).all():
-            break
-        v = new
-    return v
 
 
 @dataclass

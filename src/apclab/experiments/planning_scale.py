@@ -44,8 +44,8 @@ class Params(HierarchyParams):
     world_sides: tuple[int, ...] = (3, 5, 7, 10)  # square worlds of 9, 25, 49 and 100 rooms
     room_types: int = 3  # random room types per side (from --rooms FILE instead: its rooms of each side)
     wall_share: float = 0.2  # share of interior cells drawn as walls in a random room type
-    queries: int = 48  # planning queries per (room side, world size) (12 before: a path ratio's spread of
-    # about 0.05 between two query draws of one world)
+    queries: int = 48  # planning queries per (room side, world size) (12 before: one bad query among them moved
+    # a path ratio by up to 0.3)
     train_episodes: int = 64_000
     lr: float = 3e-3  # the lower level's; with train_episodes chosen on the validation world (exp.seed=1, side 9,
     # learner seeds 0 and 1): 64,000 walks at 3e-3 gave paths 1.00-1.06x optimal, 32,000 at 0.01 1.05-1.20x, and

@@ -93,19 +93,27 @@ def subgoal_cells(table: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def value_iteration(table: np.ndarray, targets: np.ndarray) -> np.ndarray:
+def value_iteration(table: np.ndarray, targets: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
     """Steps from every cell to each target under each predicted table: (P, n, 4), (P, G) -> (P, G, n).
 
-    Bellman iteration V(c) = min_a 1 + V(T[c, a]), V(target) = 0, on the learned model's table."""
+    Bellman iteration V(c) = min_a 1 + V(T[c, a]), V(target) = 0, on the learned model's table. `guess`
+    (P, n, 4), where >= 0, names a second possible successor of (cell, action) at a cost of n steps instead of 1
+    (the optimistic walker's untried walls, `agents.hierarchy`)."""
     p, n, _ = table.shape
     g = targets.shape[1]
     v = np.full((p, g, n), UNREACHABLE, dtype=np.int64)
     ok = targets >= 0
     v[np.arange(p)[:, None].repeat(g, 1)[ok], np.nonzero(ok)[1], targets[ok]] = 0
     nxt = table[:, None, :, :].repeat(g, 1)  # (P, G, n, 4)
+    if guess is not None:
+        opened = guess[:, None].repeat(g, 1) >= 0
+        alt = np.maximum(guess, 0)[:, None].repeat(g, 1)
     for _ in range(n):
         succ = np.take_along_axis(v[..., None].repeat(N_ACTIONS, -1), nxt, axis=2)  # (P, G, n, 4)
         new = np.minimum(v, succ.min(-1) + 1)
+        if guess is not None:
+            via = np.take_along_axis(v[..., None].repeat(N_ACTIONS, -1), alt, axis=2) + n
+            new = np.minimum(new, np.where(opened, via, UNREACHABLE).min(-1))
         if (new == v).all():
             break
         v = new
