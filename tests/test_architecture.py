@@ -21,7 +21,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("trainers and evaluation", ("apclab.training", "apclab.vision.training", "apclab.evaluation",
                                  "apclab.vision.evaluation", "apclab.analysis", "apclab.bayes", "apclab.plots")),
     ("run loop", ("apclab.runloop", "apclab.checkpoint", "apclab.distributed", "apclab.inference")),
-    ("models", ("apclab.models", "apclab.models.", "apclab.vision.model", "apclab.kernels")),
+    ("models", ("apclab.models", "apclab.models.", "apclab.vision.model", "apclab.kernels", "apclab.online_kernels")),
     ("collection", ("apclab.collect",)),
     ("data formats", ("apclab.data", "apclab.vision.frames")),
     ("environments", ("apclab.envs", "apclab.envs.")),

@@ -10,7 +10,7 @@ import torch
 from apclab import collect
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.inference import OnlineInference, infer
+from apclab.inference import OneAgentS2Inference, OnlineInference, S2Inference, infer
 from apclab.models.apc import APC
 from apclab.training import to_tensors
 
@@ -48,6 +48,47 @@ def test_online_api_equals_batched(variant):
     np.testing.assert_allclose(s2, batched[0].numpy(), atol=1e-6)
     online.reset()
     assert np.all(online.s2 == 0)
+
+
+@pytest.mark.parametrize("window,steps,dtype", [("current", 1, torch.float32), ("seen", 3, torch.float32),
+                                                ("current", 2, torch.float64)])
+def test_one_agent_path_equals_the_torch_one(window, steps, dtype):
+    """One online agent of the basis variant runs on the compiled `OneAgentS2Inference`: every s2 along 20 walks
+    (restarted each 6 steps) is `S2Inference`'s with a batch of one, to rounding."""
+    cfg, ds, model = _setup("basis", window, steps, episodes=20)
+    model = model.to(dtype)
+    obs, act = to_tensors(ds)
+    obs = obs.to(dtype)
+    fast = OnlineInference(model, cfg.inference)
+    assert isinstance(fast._state, OneAgentS2Inference)
+    for e in range(ds.n_episodes):
+        fast.reset()
+        torch_path = S2Inference(model, cfg.inference)
+        for t in range(ds.tau):
+            got = fast.observe(ds.obs[e, t], int(ds.actions[e, t]), ds.obs[e, t + 1])
+            want = torch_path.observe_batch(obs[e, t : t + 1], act[e, t : t + 1], obs[e, t + 1 : t + 2])[0]
+            assert got.dtype == want.numpy().dtype
+            np.testing.assert_allclose(got, want.numpy(), atol=2e-6 if dtype == torch.float32 else 1e-12, rtol=0)
+    assert np.abs(got).max() > 0.05  # s2 moved away from its prior
+
+
+def test_one_agent_path_reads_weights_changed_between_transitions():
+    """A model updated in place (an optimizer step, load_state_dict) between two transitions is read as it is
+    now: the compiled path keeps step with the torch one, which reads the parameters themselves."""
+    cfg, ds, model = _setup("basis")
+    fast, torch_path = OnlineInference(model, cfg.inference), S2Inference(model, cfg.inference)
+    obs = torch.as_tensor(ds.obs[0], dtype=torch.float32)
+    for t in range(ds.tau):
+        got = fast.observe(ds.obs[0, t], int(ds.actions[0, t]), ds.obs[0, t + 1])
+        want = torch_path.observe_batch(obs[t : t + 1], torch.as_tensor(ds.actions[0, t : t + 1]), obs[t + 1 : t + 2])
+        np.testing.assert_allclose(got, want[0].numpy(), atol=2e-6, rtol=0)
+        with torch.no_grad():
+            model.hypernet.linears[t % 3].weight.mul_(-1.5)
+            model.transition.M.add_(0.01)
+    changed = OnlineInference(model, cfg.inference)
+    assert not np.allclose(changed.observe(ds.obs[0, 0], int(ds.actions[0, 0]), ds.obs[0, 1]),
+                           OnlineInference(_setup("basis")[2], cfg.inference).observe(
+                               ds.obs[0, 0], int(ds.actions[0, 0]), ds.obs[0, 1]))
 
 
 def test_inference_leaves_model_untouched():

@@ -9,8 +9,9 @@ Adam steps at rate eta descend
 of the episodes' losses and Adam is elementwise, so every episode's s2 follows exactly the path it would
 follow alone: batching changes speed, not results (tests/test_inference.py).
 
-`S2Inference` is the one mechanism: batched inference loops it over time, and the online API is the same
-object with a batch of one.
+`S2Inference` is the mechanism: batched inference loops it over time, and the online API for N agents is the
+same object with a batch of N. `OneAgentS2Inference` is its one-episode case compiled with numba, for one
+online agent of the basis variant, where torch's per-op overhead is most of the time.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from apclab.config import InferenceConfig
 from apclab.errors import ApclabError
 from apclab.kernels import linear
 from apclab.models.apc import APC
+from apclab.models.transition import BasisTransition
 
 
 class S2Inference:
@@ -150,6 +152,91 @@ class S2Inference:
         return self.s2
 
 
+class OneAgentS2Inference:
+    """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
+
+    The same steps (eq. 1-2: the hypernet's forward, `BasisTransition.error_grad`, `Hypernet.input_grad`,
+    Adam) for the one transition at a time of an online agent, where the arrays are vectors of a few hundred
+    values and torch's dispatch (about 20 us an op here) is most of the time: `online_kernels.inference_steps`
+    runs a whole step in one numba call (docs/performance.md has the times). It reads the model's weights from
+    copies laid out for it, made again whenever a parameter has changed (torch's version counter), so a model
+    trained between transitions is read as it is now. Same s2 as `S2Inference` to rounding
+    (tests/test_inference.py).
+    """
+
+    def __init__(self, model: APC, cfg: InferenceConfig):
+        if not one_agent_path_fits(model, cfg):
+            raise ApclabError("OneAgentS2Inference: needs the basis variant on the CPU in fp32 or fp64, products "
+                              "in fp32 and inference.gradient = 'analytic'")
+        from apclab import online_kernels  # numba compiles (or loads its cache) on first use
+
+        self._kernels = online_kernels
+        self.model, self.cfg = model, cfg
+        self.dtype = next(model.parameters()).detach().numpy().dtype
+        self._params = list(model.parameters())
+        self._versions: tuple[int, ...] | None = None
+        self.s2 = np.zeros(model.cfg.d, dtype=self.dtype)
+        self._m = np.zeros_like(self.s2)  # Adam first moment
+        self._v = np.zeros_like(self.s2)  # Adam second moment
+        self._k = 0
+        self._acts = np.empty((model.cfg.hyper_layers, model.cfg.hyper_hidden), dtype=self.dtype)
+        n_basis, obs_dim = model.transition.n_basis, model.obs_dim
+        self._u_now = np.empty((1, n_basis, obs_dim), dtype=self.dtype)
+        self._u = np.empty((0, n_basis, obs_dim), dtype=self.dtype)  # window "seen": inputs, targets so far
+        self._targets = np.empty((0, obs_dim), dtype=self.dtype)
+        self._t = 0
+
+    def _layout(self) -> None:
+        """The weights as the kernel reads them, again if any parameter changed since the last time."""
+        versions = tuple(p._version for p in self._params)
+        if versions == self._versions:
+            return
+        layers = self.model.hypernet.linears
+        ws = [layer.weight.detach().numpy() for layer in layers]
+        bs = [layer.bias.detach().numpy() for layer in layers]
+        hidden, n_hid = self.model.cfg.hyper_hidden, len(layers) - 2
+        w_hid = np.stack(ws[1:-1]) if n_hid else np.empty((0, hidden, hidden), self.dtype)
+        b_hid = np.stack(bs[1:-1]) if n_hid else np.empty((0, hidden), self.dtype)
+        self._weights = (np.ascontiguousarray(ws[0].T), ws[0].copy(), bs[0].copy(),
+                         np.ascontiguousarray(w_hid.transpose(0, 2, 1)), w_hid.copy(), b_hid.copy(),
+                         np.ascontiguousarray(ws[-1].T), ws[-1].copy(), bs[-1].copy())
+        self._M = self.model.transition.M.detach().numpy().copy()  # (K, A, n, n)
+        self._versions = versions
+
+    def _remember(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Window `seen`: append the newest transition; the inputs and targets of all so far, (t, K, n), (t, n)."""
+        if self._t == len(self._u):  # grow by doubling: appending stays O(1) a transition
+            cap = max(16, 2 * len(self._u))
+            u, targets = np.empty((cap, *self._u.shape[1:]), self.dtype), np.empty((cap, target.size), self.dtype)
+            u[: self._t], targets[: self._t] = self._u[: self._t], self._targets[: self._t]
+            self._u, self._targets = u, targets
+        self._u[self._t], self._targets[self._t] = self._u_now[0], target
+        self._t += 1
+        return self._u[: self._t], self._targets[: self._t]
+
+    def observe(self, s_t: np.ndarray, a_t: int, s_next: np.ndarray) -> np.ndarray:
+        """One transition: s_t (n,), a_t, s_next (n,) -> s2 (d,) after `steps_per_transition` steps (updated in
+        place by the next call: copy it to keep it)."""
+        c = self.cfg
+        self._layout()
+        s = np.asarray(s_t, dtype=self.dtype).reshape(-1)
+        target = np.asarray(s_next, dtype=self.dtype).reshape(1, -1)
+        self._kernels.lower_inputs(s, self._M, int(a_t), self._u_now[0])
+        u, targets = self._remember(target[0]) if c.window == "seen" else (self._u_now, target)
+        self._k = self._kernels.inference_steps(
+            self.s2, self._m, self._v, self._k, *self._weights, u, targets, c.lam, c.eta, c.adam_beta1,
+            c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts)
+        return self.s2
+
+
+def one_agent_path_fits(model: APC, cfg: InferenceConfig) -> bool:
+    """Whether `OneAgentS2Inference` computes what `S2Inference` would for one episode of `model` under `cfg`."""
+    param = next(model.parameters())
+    return (isinstance(model.transition, BasisTransition) and cfg.gradient == "analytic"
+            and model.hypernet.precision == "fp32" and param.device.type == "cpu"
+            and param.dtype in (torch.float32, torch.float64))
+
+
 def infer(
     model: APC, obs: torch.Tensor, actions: torch.Tensor, cfg: InferenceConfig, trajectory: bool = False
 ) -> torch.Tensor:
@@ -177,7 +264,9 @@ class OnlineInference:
     >>> s2 = many.observe(obs, actions, next_obs)    # (8, n), (8,), (8, n) -> numpy (8, d)
     >>> many.reset([3])                               # agent 3 starts a new episode; the others go on
 
-    With N agents every agent's s2 is the one it would have alone (to rounding), whenever each started.
+    One agent of the basis variant runs on `OneAgentS2Inference` (one compiled call a step); everything else
+    on `S2Inference`, with the same s2 to rounding. With N agents every agent's s2 is the one it would have
+    alone (to rounding), whenever each started.
     Restarting some agents while the others go on needs `window = "current"` (S2Inference.restart).
     """
 
@@ -191,7 +280,10 @@ class OnlineInference:
         """Forget the episode: s2 back to the prior 0 (e.g. on entering a new room); with `agents` (indices, or a
         bool mask over the N agents) only theirs."""
         if agents is None:
-            self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)
+            if self.agents is None and one_agent_path_fits(self.model, self.cfg):
+                self._state = OneAgentS2Inference(self.model, self.cfg)
+            else:
+                self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)
             return
         if self.agents is None:
             raise ApclabError("OnlineInference.reset(agents): this inference is for one agent; make it with "
@@ -203,6 +295,8 @@ class OnlineInference:
     @property
     def s2(self) -> np.ndarray:
         """The current s2: (d,) for one agent, (N, d) for N."""
+        if isinstance(self._state, OneAgentS2Inference):
+            return self._state.s2.copy()
         s2 = self._state.s2.numpy().copy()
         return s2[0] if self.agents is None else s2
 
@@ -210,6 +304,8 @@ class OnlineInference:
         """One transition `(s_t, a_t, s_next)` per agent (observations as arrays, or anything `np.asarray`
         takes; for N agents their rows): `steps_per_transition` inference steps on its prediction error.
         Returns the updated s2, (d,) or (N, d)."""
+        if isinstance(self._state, OneAgentS2Inference):
+            return self._state.observe(s_t, a_t, s_next).copy()
         n = self.agents or 1
         dtype = self._state.s2.dtype
         s = torch.as_tensor(np.asarray(s_t), dtype=dtype).reshape(n, -1)

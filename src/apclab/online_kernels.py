@@ -1,0 +1,111 @@
+"""One online inference step of the basis variant for one agent, compiled with numba.
+
+For one agent the arrays of eq. 1-2 are vectors of a few hundred values: a torch op's dispatch (about 20 us
+here) and even a numpy call's (about 1 us) cost more than its arithmetic, so `OneAgentS2Inference` runs the
+whole step (the hypernet's forward, the error's gradient in the mixture weights, its way back to s2, Adam) as
+one compiled call. Every product is written as a sum of rows (`_axpy`), each output accumulated in the order of
+its inputs, so the loops vectorize without reassociating sums; a row whose coefficient is 0 (a ReLU unit that is
+off, a one-hot observation's zeros) is skipped, which leaves every finite result as it was.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _axpy(y: np.ndarray, a: float, row: np.ndarray) -> None:  # y += a * row
+    if a != 0:
+        for j in range(y.shape[0]):
+            y[j] += a * row[j]
+
+
+@numba.njit(cache=True, nogil=True)
+def lower_inputs(s: np.ndarray, M: np.ndarray, a: int, u: np.ndarray) -> None:
+    """u[k] = s^T M[k, a] (eq. 9's s2-independent part): s (n,), M (K, A, n, n) -> u (K, n), written in place."""
+    u[:] = 0
+    for k in range(M.shape[0]):
+        for i in range(s.shape[0]):
+            _axpy(u[k], s[i], M[k, a, i])
+
+
+@numba.njit(cache=True, nogil=True)
+def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndarray, w_in: np.ndarray,
+                    b_in: np.ndarray, w_hid_t: np.ndarray, w_hid: np.ndarray, b_hid: np.ndarray,
+                    w_out_t: np.ndarray, w_out: np.ndarray, b_out: np.ndarray, u: np.ndarray, target: np.ndarray,
+                    lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
+                    acts: np.ndarray) -> int:
+    """`steps` Adam steps on s2 down eq. 1 for one agent, in place on s2 (d,), m (d,), v (d,); returns the new
+    Adam step count (k is the count before).
+
+    The hypernet's layers come as W^T (for the forward pass, rows are inputs) and W (for the gradient, rows are
+    outputs): w_in (H, d), w_hid (L-1, H, H), w_out (K, H), and their biases. u (t, K, n) and target (t, n) are
+    the transitions whose mean error is descended (t = 1: the newest, window `current`). acts (L, H) holds the
+    hidden activations."""
+    d, layers, n_basis = s2.shape[0], acts.shape[0], w_out.shape[0]
+    t_len, n = u.shape[0], u.shape[2]
+    w = np.empty(n_basis, s2.dtype)
+    g_w = np.empty(n_basis, s2.dtype)
+    pre = np.empty(n, s2.dtype)
+    g = np.empty(acts.shape[1], s2.dtype)
+    g_next = np.empty(acts.shape[1], s2.dtype)
+    g_s2 = np.empty(d, s2.dtype)
+    scale = 2.0 / t_len
+    for _ in range(steps):
+        # forward: acts[l] = ReLU(W_l acts[l-1] + b_l), w = W_out acts[L-1] + b_out (eq. 8)
+        x = acts[0]
+        x[:] = b_in
+        for i in range(d):
+            _axpy(x, s2[i], w_in_t[i])
+        np.maximum(x, 0, x)
+        for layer in range(layers - 1):
+            y = acts[layer + 1]
+            y[:] = b_hid[layer]
+            for i in range(y.shape[0]):
+                _axpy(y, acts[layer, i], w_hid_t[layer, i])
+            np.maximum(y, 0, y)
+        w[:] = b_out
+        for i in range(acts.shape[1]):
+            _axpy(w, acts[layers - 1, i], w_out_t[i])
+        # the error's gradient in w: mean over t of 2 (ReLU(w u_t) - target_t) ReLU'(w u_t) u_t^T (eq. 9-10)
+        g_w[:] = 0
+        for t in range(t_len):
+            pre[:] = 0
+            for kk in range(n_basis):
+                _axpy(pre, w[kk], u[t, kk])
+            for j in range(n):
+                pre[j] = pre[j] - target[t, j] if pre[j] > 0 else 0.0
+            for kk in range(n_basis):
+                acc = 0.0
+                for j in range(n):
+                    acc += u[t, kk, j] * pre[j]
+                g_w[kk] += acc
+        # back through the hypernet to s2
+        g[:] = 0
+        for o in range(n_basis):
+            _axpy(g, g_w[o], w_out[o])
+        for layer in range(layers - 1, 0, -1):
+            for j in range(g.shape[0]):
+                if acts[layer, j] <= 0:
+                    g[j] = 0.0
+            g_next[:] = 0
+            for o in range(g.shape[0]):
+                _axpy(g_next, g[o], w_hid[layer - 1, o])
+            g, g_next = g_next, g
+        for j in range(g.shape[0]):
+            if acts[0, j] <= 0:
+                g[j] = 0.0
+        g_s2[:] = 0
+        for o in range(g.shape[0]):
+            _axpy(g_s2, g[o], w_in[o])
+        # Adam (torch.optim.Adam's update), with the prior's gradient 2 lam s2
+        k += 1
+        bias1 = 1.0 - beta1**k
+        root2 = (1.0 - beta2**k) ** 0.5
+        for i in range(d):
+            gi = g_s2[i] * scale + 2.0 * lam * s2[i]
+            m[i] = beta1 * m[i] + (1.0 - beta1) * gi
+            v[i] = beta2 * v[i] + (1.0 - beta2) * gi * gi
+            s2[i] -= (eta / bias1) * m[i] / (np.sqrt(v[i]) / root2 + eps)
+    return k
