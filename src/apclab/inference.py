@@ -175,15 +175,20 @@ class OneAgentS2Inference:
         self.dtype = next(model.parameters()).detach().numpy().dtype
         self._params = list(model.parameters())
         self._versions: tuple[int, ...] | None = None
-        self.s2 = np.zeros(model.cfg.d, dtype=self.dtype)
-        self._m = np.zeros_like(self.s2)  # Adam first moment
-        self._v = np.zeros_like(self.s2)  # Adam second moment
-        self._k = 0
         self._acts = np.empty((model.cfg.hyper_layers, model.cfg.hyper_hidden), dtype=self.dtype)
         n_basis, obs_dim = model.transition.n_basis, model.obs_dim
         self._u_now = np.empty((1, n_basis, obs_dim), dtype=self.dtype)
         self._u = np.empty((0, n_basis, obs_dim), dtype=self.dtype)  # window "seen": inputs, targets so far
         self._targets = np.empty((0, obs_dim), dtype=self.dtype)
+        self.restart()
+
+    def restart(self) -> None:
+        """A new episode: s2 back to the prior 0, Adam's state and the seen transitions to none (the weights'
+        layout is kept)."""
+        self.s2 = np.zeros(self.model.cfg.d, dtype=self.dtype)
+        self._m = np.zeros_like(self.s2)  # Adam first moment
+        self._v = np.zeros_like(self.s2)  # Adam second moment
+        self._k = 0
         self._t = 0
 
     def _layout(self) -> None:
@@ -274,13 +279,16 @@ class OnlineInference:
         if agents is not None and agents < 1:
             raise ApclabError(f"OnlineInference: agents must be >= 1, got {agents}")
         self.model, self.cfg, self.agents = model, cfg, agents
+        self._state: S2Inference | OneAgentS2Inference | None = None
         self.reset()
 
     def reset(self, agents: np.ndarray | list[int] | None = None) -> None:
         """Forget the episode: s2 back to the prior 0 (e.g. on entering a new room); with `agents` (indices, or a
         bool mask over the N agents) only theirs."""
         if agents is None:
-            if self.agents is None and one_agent_path_fits(self.model, self.cfg):
+            if isinstance(self._state, OneAgentS2Inference):
+                self._state.restart()
+            elif self.agents is None and one_agent_path_fits(self.model, self.cfg):
                 self._state = OneAgentS2Inference(self.model, self.cfg)
             else:
                 self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)
