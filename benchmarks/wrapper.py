@@ -1,8 +1,10 @@
 """What `S2Observation` costs per step, as a ratio to the wrapped env's own step, measured in one process.
 
-    python benchmarks/wrapper.py [--run RUN] [--steps N]
+    python benchmarks/wrapper.py [--run RUN | --preset debug|small|paper] [--steps N]
 
-Without --run it trains a debug-preset model first (seconds). Prints one JSON line: the env's median step time,
+Without --run it trains a model of `--preset`'s size (default debug) for 20 updates first (seconds; the weights
+barely change the time, the preset's inference settings do: `small` takes 4 steps a transition over every
+transition seen, `paper` and `debug` one step on the newest). Prints one JSON line: the env's median step time,
 the wrapped env's, and their ratio (rounds alternate, so a busy moment hits both)."""
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ def per_step(env, actions) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", help="a trained gridworld run (default: train a debug one)")
+    ap.add_argument("--run", help="a trained gridworld run (default: train one of --preset's size)")
+    ap.add_argument("--preset", default="debug", choices=["debug", "small", "paper"])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
@@ -43,7 +46,9 @@ def main() -> None:
     if run is None:
         run = tempfile.mkdtemp() + "/run"
         rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "b")
-        train(collect.rooms(rooms, 400, 5, seed=1), parse_set(["train.episodes=640"], preset("debug")), run)
+        cfg = preset(args.preset)
+        episodes = 20 * cfg.train.batch_size
+        train(collect.rooms(rooms, 400, 5, seed=1), parse_set([f"train.episodes={episodes}"], cfg), run)
     model, cfg, _ = load_run(run)
     actions = np.random.default_rng(0).integers(0, 4, size=args.steps)
     raw = make_room_env(room="kitchen")
@@ -54,7 +59,11 @@ def main() -> None:
         wrap_t.append(per_step(wrapped, actions))
     e, w = statistics.median(env_t), statistics.median(wrap_t)
     print(json.dumps({"env_step_us": e * 1e6, "wrapped_step_us": w * 1e6, "ratio": w / e,
-                      "model": {"d": model.cfg.d, "hyper_hidden": model.cfg.hyper_hidden}, "steps": args.steps}))
+                      "model": {"d": model.cfg.d, "hyper_hidden": model.cfg.hyper_hidden,
+                                "hyper_layers": model.cfg.hyper_layers, "n_basis": model.cfg.n_basis},
+                      "inference": {"window": cfg.inference.window,
+                                    "steps_per_transition": cfg.inference.steps_per_transition},
+                      "steps": args.steps}))
 
 
 if __name__ == "__main__":

@@ -14,11 +14,32 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
 def _axpy(y: np.ndarray, a: float, row: np.ndarray) -> None:  # y += a * row
     if a != 0:
         for j in range(y.shape[0]):
             y[j] += a * row[j]
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _rows_times(y: np.ndarray, x: np.ndarray, rows: np.ndarray, nonzero: np.ndarray) -> None:
+    """y += sum_i x[i] rows[i] over the i with x[i] != 0 (found first, without a branch per row), four rows a
+    pass so that y is loaded and stored a quarter as often."""
+    count = 0
+    for i in range(x.shape[0]):
+        nonzero[count] = i
+        count += x[i] != 0
+    i = 0
+    while i + 4 <= count:
+        i0, i1, i2, i3 = nonzero[i], nonzero[i + 1], nonzero[i + 2], nonzero[i + 3]
+        a0, a1, a2, a3 = x[i0], x[i1], x[i2], x[i3]
+        r0, r1, r2, r3 = rows[i0], rows[i1], rows[i2], rows[i3]
+        for j in range(y.shape[0]):
+            y[j] += a0 * r0[j] + a1 * r1[j] + a2 * r2[j] + a3 * r3[j]
+        i += 4
+    while i < count:
+        _axpy(y, x[nonzero[i]], rows[nonzero[i]])
+        i += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -51,23 +72,21 @@ def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t
     g = np.empty(acts.shape[1], s2.dtype)
     g_next = np.empty(acts.shape[1], s2.dtype)
     g_s2 = np.empty(d, s2.dtype)
+    nonzero = np.empty(max(d, n_basis, acts.shape[1]), np.int64)
     scale = 2.0 / t_len
     for _ in range(steps):
         # forward: acts[l] = ReLU(W_l acts[l-1] + b_l), w = W_out acts[L-1] + b_out (eq. 8)
         x = acts[0]
         x[:] = b_in
-        for i in range(d):
-            _axpy(x, s2[i], w_in_t[i])
+        _rows_times(x, s2, w_in_t, nonzero)
         np.maximum(x, 0, x)
         for layer in range(layers - 1):
             y = acts[layer + 1]
             y[:] = b_hid[layer]
-            for i in range(y.shape[0]):
-                _axpy(y, acts[layer, i], w_hid_t[layer, i])
+            _rows_times(y, acts[layer], w_hid_t[layer], nonzero)
             np.maximum(y, 0, y)
         w[:] = b_out
-        for i in range(acts.shape[1]):
-            _axpy(w, acts[layers - 1, i], w_out_t[i])
+        _rows_times(w, acts[layers - 1], w_out_t, nonzero)
         # the error's gradient in w: mean over t of 2 (ReLU(w u_t) - target_t) ReLU'(w u_t) u_t^T (eq. 9-10)
         g_w[:] = 0
         for t in range(t_len):
@@ -83,22 +102,19 @@ def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t
                 g_w[kk] += acc
         # back through the hypernet to s2
         g[:] = 0
-        for o in range(n_basis):
-            _axpy(g, g_w[o], w_out[o])
+        _rows_times(g, g_w, w_out, nonzero)
         for layer in range(layers - 1, 0, -1):
             for j in range(g.shape[0]):
                 if acts[layer, j] <= 0:
                     g[j] = 0.0
             g_next[:] = 0
-            for o in range(g.shape[0]):
-                _axpy(g_next, g[o], w_hid[layer - 1, o])
+            _rows_times(g_next, g, w_hid[layer - 1], nonzero)
             g, g_next = g_next, g
         for j in range(g.shape[0]):
             if acts[0, j] <= 0:
                 g[j] = 0.0
         g_s2[:] = 0
-        for o in range(g.shape[0]):
-            _axpy(g_s2, g[o], w_in[o])
+        _rows_times(g_s2, g, w_in, nonzero)
         # Adam (torch.optim.Adam's update), with the prior's gradient 2 lam s2
         k += 1
         bias1 = 1.0 - beta1**k
