@@ -47,6 +47,22 @@ def test_learns_two_small_rooms_to_threshold(tmp_path):
     assert m["next_state_accuracy"] >= 0.85
 
 
+def test_identity_init_starts_as_copying(five_room_walks):
+    """`model.basis_init = "identity"`: before any update the model predicts the cell it was given (the argmax of
+    s_hat is s_t's on every transition); with `random` (the default) it does not."""
+    from apclab.models.apc import APC
+
+    walks, _ = five_room_walks
+    obs, act = to_tensors(walks)
+    cfg = preset("debug")
+    torch.manual_seed(0)
+    copying = APC(replace(cfg.model, basis_init="identity"), walks.obs_dim, 4)
+    pred, _ = copying.predict(torch.zeros(len(obs), cfg.model.d), obs[:, :-1], act)
+    assert torch.equal(pred.argmax(-1), obs[:, :-1].argmax(-1))
+    pred, _ = APC(cfg.model, walks.obs_dim, 4).predict(torch.zeros(len(obs), cfg.model.d), obs[:, :-1], act)
+    assert (pred.argmax(-1) == obs[:, :-1].argmax(-1)).float().mean() < 0.5
+
+
 def test_same_seed_same_metrics(five_room_walks, tmp_path):
     ds, ev = five_room_walks
     cfg = parse_set(["train.episodes=640"], preset("debug"))

@@ -32,6 +32,8 @@ class ModelConfig:
     """number of hidden ReLU layers of the hypernetwork (paper: 4)"""
     n_basis: int = 32
     """K, the number of basis transition matrices M_k mixed by the hypernet's weights (basis variant)"""
+    basis_init: str = "random"
+    """M_k's start (basis variant): `random` (randn/sqrt(n)) or `identity` (I + 1% noise, output bias 1/K: copying)"""
     embed_dim: int = 64
     """size of the top-down embedding e = H(s2) (rnn variant)"""
     rnn_hidden: int = 128
@@ -43,6 +45,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         _choice("model.variant", self.variant, ("basis", "rnn"))
+        _choice("model.basis_init", self.basis_init, ("random", "identity"))
         _choice("model.matmul", self.matmul, ("auto", "torch"))
         _choice("model.precision", self.precision, ("fp32", "bf16"))
         for name in ("d", "hyper_hidden", "hyper_layers", "n_basis", "embed_dim", "rnn_hidden"):
@@ -343,8 +346,8 @@ def parse_set(items: list[str], base: Config) -> Config:
 # vision.epochs, vision.rnn_hidden; its s2 and hypernet take model.d, embed_dim, hyper_hidden, hyper_layers).
 NOT_READ_BY: dict[str, tuple[str, ...]] = {
     "episodes": tuple(f"vision.{f.name}" for f in fields(VisionConfig)),
-    "frames": ("model.variant", "model.n_basis", "model.rnn_hidden", "model.matmul", "model.precision",
-               "inference.steps_per_transition", "inference.window", "inference.final_steps",
+    "frames": ("model.variant", "model.n_basis", "model.basis_init", "model.rnn_hidden", "model.matmul",
+               "model.precision", "inference.steps_per_transition", "inference.window", "inference.final_steps",
                "inference.gradient", "inference.fused_adam", "train.batch_size", "train.episodes"),
 }
 MODEL_NAMES = {"episodes": "the gridworld model (.npz dataset)", "frames": "the image model (frames dataset)"}

@@ -20,7 +20,10 @@ class APC(nn.Module):
             self.hypernet = Hypernet(cfg.d, cfg.n_basis, cfg.hyper_hidden, cfg.hyper_layers, cfg.matmul,
                                      cfg.precision)
             self.transition: BasisTransition | RNNTransition = BasisTransition(obs_dim, n_actions, cfg.n_basis,
-                                                                               cfg.matmul)
+                                                                               cfg.matmul, cfg.basis_init)
+            if cfg.basis_init == "identity":  # the K weights start summing to about 1: the mixture copies s_t
+                with torch.no_grad():
+                    self.hypernet.linears[-1].bias.fill_(1.0 / cfg.n_basis)
         else:
             self.hypernet = Hypernet(cfg.d, cfg.embed_dim, cfg.hyper_hidden, cfg.hyper_layers, cfg.matmul,
                                      cfg.precision)

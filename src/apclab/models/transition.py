@@ -23,11 +23,14 @@ from apclab.kernels import linear, matmul_autograd
 
 
 class BasisTransition(nn.Module):
-    def __init__(self, obs_dim: int, n_actions: int, n_basis: int, matmul: str = "torch"):
+    def __init__(self, obs_dim: int, n_actions: int, n_basis: int, matmul: str = "torch", init: str = "random"):
         super().__init__()
         self.obs_dim, self.n_actions, self.n_basis = obs_dim, n_actions, n_basis
         # M: (K, A, n, n); row i of M_k[a] is the k-th basis prediction of the next state from state i.
-        self.M = nn.Parameter(torch.randn(n_basis, n_actions, obs_dim, obs_dim) / math.sqrt(obs_dim))
+        noise = torch.randn(n_basis, n_actions, obs_dim, obs_dim) / math.sqrt(obs_dim)
+        if init == "identity":  # every M_k[a] starts as copying s_t, the noise tells the K apart
+            noise = torch.eye(obs_dim) + 0.01 * noise
+        self.M = nn.Parameter(noise)
         self.matmul = matmul  # kernels of the frozen-model products (kernels.py)
         self._regrouped: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A, n, K*n), while M is unchanged
 
