@@ -7,7 +7,8 @@
 # `minigrid-basis`: the same five envs learnt by the basis variant (eq. 8-10) at K = 4 (4 x 7 x 980 x 980
 # matrices, 108 MB; fixed before any run, nothing tuned), scored on the test walks with validation walks
 # (seed 3) beside them.
-# Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|minigrid-basis|miniworld|all]
+# `minigrid-identity`: the same, M_k started at the identity (model.basis_init = identity).
+# Usage: bash scripts/external-envs.sh [OUTDIR] [minigrid|minigrid-basis|minigrid-identity|miniworld|all]
 #   (minigrid about 13 minutes on 2 Xeon cores; miniworld about 2 hours, most of it evaluate)
 set -euo pipefail
 out=${1:-runs/external}
@@ -51,6 +52,20 @@ train_s=$((SECONDS - t0))
 $A evaluate --run "$out/minigrid5-basis" --data "$out/minigrid5-test.npz" --val-data "$out/minigrid5-val.npz" --json \
   | python3 -c "import json,sys; m=json.load(sys.stdin); m['collect_seconds']=$collect_s; \
 m['train_seconds']=$train_s; print(json.dumps({'minigrid5-basis': m}))" | tee -a "$out/results.jsonl"
+fi
+
+if [[ $part == minigrid-identity || $part == all ]]; then
+# the basis variant as minigrid-basis, its matrices started at the identity (model.basis_init = identity: the
+# untrained mixture copies the view), scored with the same validation walks beside the test walks
+[[ -f "$out/minigrid5-train.npz" && -f "$out/minigrid5-val.npz" && -f "$out/minigrid5-test.npz" ]] || \
+  { echo "run the minigrid-basis part first (its walks)" >&2; exit 2; }
+t0=$SECONDS
+$A train --data "$out/minigrid5-train.npz" --preset small --set model.n_basis=4 --set model.basis_init=identity \
+  --set train.episodes=40000 --out "$out/minigrid5-identity" 2>/dev/null
+train_s=$((SECONDS - t0))
+$A evaluate --run "$out/minigrid5-identity" --data "$out/minigrid5-test.npz" --val-data "$out/minigrid5-val.npz" \
+  --json | python3 -c "import json,sys; m=json.load(sys.stdin); m['train_seconds']=$train_s; \
+print(json.dumps({'minigrid5-identity': m}))" | tee -a "$out/results.jsonl"
 fi
 
 if [[ $part == miniworld || $part == all ]]; then
