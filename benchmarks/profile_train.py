@@ -99,7 +99,7 @@ def main() -> None:
     flops = {  # per update, from the shapes; the first step's Jacobian product replaces H's forward + gradient
         "hypernet forward (inference)": b * f_h * (steps - 1) + k * f_h,
         "hypernet input gradient": b * f_h * (steps - 1) + k * f_h + b * 2 * k * d,
-        "s_t^T M_k[a_t]": b * tau * 2 * n * k * n,
+        "s_t^T M_k[a_t]": 0,  # one-hot observations: a row of M gathered, no products
         "error term and its gradient in w": b * steps * 4 * k * n,
         "Adam on s2": b * steps * 10 * d,
         "learning step (loss, backward, Adam on the weights)": b * 3 * (f_h + transition.flops_predict(tau)),

@@ -159,3 +159,24 @@ def test_bf16_products_are_within_bfloat16_rounding():
     assert got.dtype == torch.float32
     _close(got, ref, 2e-2)
     assert not torch.equal(got, ref)  # rounded to bfloat16: really the other path
+
+
+@pytest.mark.parametrize("matmul", ["auto", "torch"])
+def test_one_hot_inputs_are_gathered_to_the_products_values_bitwise(matmul):
+    """A one-hot s_t picks one row of M[:, a_t]: without autograd `lower_inputs` gathers it, and gets exactly
+    what the products give (the same rows run through them once a single value is off one-hot); actions
+    outside 0..A-1 still contribute nothing."""
+    ds, obs, act = _data(episodes=64, tau=6)
+    torch.manual_seed(0)
+    transition = BasisTransition(ds.obs_dim, 4, 8, matmul)
+    with torch.no_grad():
+        gathered = transition.lower_inputs(obs[:, :-1], act)
+        almost = obs[:, :-1].clone()
+        almost[0, 0, 0] += 1e-30  # no longer one-hot: the products for every row
+        products = transition.lower_inputs(almost, act)
+        assert torch.equal(gathered[1:], products[1:]) and torch.equal(gathered[0, 1:], products[0, 1:])
+        bad = act.clone()
+        bad[3, 2] = 7
+        out = transition.lower_inputs(obs[:, :-1], bad)
+        assert torch.equal(out[3, 2], torch.zeros_like(out[3, 2])) and torch.equal(out[4:], gathered[4:])
+    assert torch.equal(transition.lower_inputs(obs[:, :-1], act).detach(), gathered)  # with autograd: products

@@ -22,6 +22,11 @@ from torch import nn
 from apclab.kernels import linear, matmul_autograd
 
 
+def _one_hot(x: torch.Tensor) -> bool:
+    """Whether every row of x (R, n) is one-hot: values >= 0, each row's largest 1 and its sum 1."""
+    return bool(x.min() >= 0) and bool((x.amax(-1) == 1).all()) and bool((x.sum(-1) == 1).all())
+
+
 class BasisTransition(nn.Module):
     def __init__(self, obs_dim: int, n_actions: int, n_basis: int, matmul: str = "torch", init: str = "random"):
         super().__init__()
@@ -54,6 +59,11 @@ class BasisTransition(nn.Module):
             return torch.matmul(flat_s, self.M[:, int(flat_a)]).view(b, t, k, n)
         by_action = self._by_action()  # (A, n, K*n): M[:, a] per row
         grad = torch.is_grad_enabled() and self.M.requires_grad
+        if not grad and _one_hot(flat_s) and bool(((flat_a >= 0) & (flat_a < self.n_actions)).all()):
+            # a one-hot s_t picks one row of M[:, a_t]: gathered, the same values as the products (1 x and 0 x
+            # are exact), without their passes over the (B T, n) x (n, K n) operands
+            rows = flat_a * n + flat_s.argmax(-1)
+            return by_action.view(self.n_actions * n, k * n).index_select(0, rows).view(b, t, k, n)
         out = s.new_zeros(b * t, k, n) if grad else s.new_empty(b * t, k, n)
         covered = 0
         for act in range(self.n_actions):  # A is small (4 moves): one matmul per action
