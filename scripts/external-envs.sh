@@ -56,16 +56,20 @@ fi
 
 if [[ $part == minigrid-identity || $part == all ]]; then
 # the basis variant as minigrid-basis, its matrices started at the identity (model.basis_init = identity: the
-# untrained mixture copies the view), scored with the same validation walks beside the test walks
+# untrained mixture copies the view), scored with the same validation walks beside the test walks; one training
+# run per seed of SEEDS (default 0; the docs' table: SEEDS="0 1 2")
 [[ -f "$out/minigrid5-train.npz" && -f "$out/minigrid5-val.npz" && -f "$out/minigrid5-test.npz" ]] || \
   { echo "run the minigrid-basis part first (its walks)" >&2; exit 2; }
-t0=$SECONDS
-$A train --data "$out/minigrid5-train.npz" --preset small --set model.n_basis=4 --set model.basis_init=identity \
-  --set train.episodes=40000 --out "$out/minigrid5-identity" 2>/dev/null
-train_s=$((SECONDS - t0))
-$A evaluate --run "$out/minigrid5-identity" --data "$out/minigrid5-test.npz" --val-data "$out/minigrid5-val.npz" \
-  --json | python3 -c "import json,sys; m=json.load(sys.stdin); m['train_seconds']=$train_s; \
+for seed in ${SEEDS:-0}; do
+  run="$out/minigrid5-identity"; [[ $seed == 0 ]] || run="$run-seed$seed"
+  t0=$SECONDS
+  $A train --data "$out/minigrid5-train.npz" --preset small --set model.n_basis=4 --set model.basis_init=identity \
+    --set train.episodes=40000 --seed "$seed" --out "$run" 2>/dev/null
+  train_s=$((SECONDS - t0))
+  $A evaluate --run "$run" --data "$out/minigrid5-test.npz" --val-data "$out/minigrid5-val.npz" --json \
+    | python3 -c "import json,sys; m=json.load(sys.stdin); m['train_seconds']=$train_s; m['seed']=$seed; \
 print(json.dumps({'minigrid5-identity': m}))" | tee -a "$out/results.jsonl"
+done
 fi
 
 if [[ $part == miniworld || $part == all ]]; then
