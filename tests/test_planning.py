@@ -313,6 +313,36 @@ def test_optimistic_walker_tries_walls_the_table_made_up():
         assert a[2][0] == b[2][0] == int(distances_to(true, int(target[0]))[start])
 
 
+def test_planner_last_leg_tries_walls_the_table_made_up():
+    """The planner's last leg, where the goal room's learned table gives no way to the goal: with the optimistic
+    walker it plans through the made-up walls at a room's walk each (n steps), through as few as it can; what
+    the table reaches it leaves as the plain search finds it; a wall the exploration witnessed is believed."""
+    from apclab.agents.hierarchy import _guessed_legs, _legs, _wall_guesses
+
+    room = next(iter(random_rooms(7, 1, seed=2).values()))
+    layout = Layout.from_rooms([room])
+    true = world_table(layout)
+    h, w = room.shape
+    n = h * w
+    free = np.flatnonzero(room.free.reshape(-1))
+    start = next(int(c) for c in free if true[c, 0] == c and true[c, 1] != c)  # below a true wall
+    goal = next(int(c) for c in free[::-1] if c // w != start // w)
+    table = true.copy()
+    for c in range(n):  # the model closes every move up and down out of the start's row
+        if c // w == start // w:
+            table[c, 0] = table[c, 1] = c
+    assert goal not in _legs(table, start, {goal}, set())
+    guess = _wall_guesses(table[None], np.zeros((1, n, 4), dtype=bool), (h, w))[0]
+    legs = _guessed_legs(table, guess, start, {goal}, set())
+    true_steps = int(distances_to(true, goal)[start])
+    assert n + true_steps - 1 <= legs[goal] < 2 * n  # one made-up wall crossed (the down move), never two
+    same_row = next(int(c) for c in free if c // w == start // w and c != start and
+                    int(distances_to(table, c)[start]) < n)
+    assert _guessed_legs(table, guess, start, {same_row}, set()) == _legs(table, start, {same_row}, set())
+    witnessed = _wall_guesses(table[None], np.ones((1, n, 4), dtype=bool), (h, w))[0]
+    assert _guessed_legs(table, witnessed, start, {goal}, set()) == {}
+
+
 def test_policy_that_goes_round_stops_at_once():
     """A deterministic policy back on a cell it stood on would loop for ever: `run_subgoal` stops it there (one
     bump into the wall), and `done` stays False, so the caller can hand over."""

@@ -440,6 +440,30 @@ def _legs(table: np.ndarray, start: int, goals: set[int], reads: set[tuple[int, 
     return found
 
 
+def _guessed_legs(table: np.ndarray, guess: np.ndarray, start: int, goals: set[int],
+                  reads: set[tuple[int, int]]) -> dict[int, int]:
+    """`_legs` where the table gives no way: Dijkstra on one room's learned table (n, 4), each move 1 step,
+    plus the guessed openings (`_wall_guesses`, (n, 4), -1 for none) at n steps each, so that a leg takes as few
+    of them as it can. Steps to each of `goals` reached; every (cell, action) read is added to `reads`."""
+    n = table.shape[0]
+    dist = {start: 0}
+    heap = [(0, start)]
+    found: dict[int, int] = {}
+    while heap and len(found) < len(goals):
+        d, x = heapq.heappop(heap)
+        if d > dist[x]:
+            continue
+        if x in goals:
+            found[x] = d
+        for a in range(table.shape[1]):
+            reads.add((x, a))
+            for y, step in ((int(table[x, a]), 1), (int(guess[x, a]), n)):
+                if y >= 0 and d + step < dist.get(y, np.inf):
+                    dist[y] = d + step
+                    heapq.heappush(heap, (d + step, y))
+    return found
+
+
 @dataclass
 class Planner:
     """Plans over abstract actions with f2 (next place's s2, exit open?), the policy's duration head, and, in
@@ -532,7 +556,12 @@ class Planner:
             edges: list[tuple[int, float, object]] = []  # (a2, cost of the step, next node)
             if place in goals:
                 room_reads: set[tuple[int, int]] = set()
-                for cell, leg in _legs(self.table(place), entry, goals[place], room_reads).items():
+                legs = _legs(self.table(place), entry, goals[place], room_reads)
+                if self.lower.optimistic and len(legs) < len(goals[place]):  # as the walker will: try the walls
+                    # the table made up (never witnessed), each at the cost of a walk through the whole room
+                    guess = _wall_guesses(self.table(place)[None], self._known[ids[place]][None], self.lower.shape)
+                    legs |= _guessed_legs(self.table(place), guess[0], entry, goals[place] - legs.keys(), room_reads)
+                for cell, leg in legs.items():
                     edges.append((GOTO, float(leg), ("goal", place, cell)))
                 reads |= {(place, *r) for r in room_reads}
             # the door the agent came in by (none at the start, even on a door cell: it came in by no door)
