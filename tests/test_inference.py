@@ -91,6 +91,22 @@ def test_one_agent_path_reads_weights_changed_between_transitions():
                                ds.obs[0, 0], int(ds.actions[0, 0]), ds.obs[0, 1]))
 
 
+def test_one_agent_path_refuses_what_its_kernel_would_read_out_of_bounds():
+    from apclab.errors import ApclabError
+
+    cfg, ds, model = _setup("basis")
+    online = OnlineInference(model, cfg.inference)
+    s, s1 = ds.obs[0, 0], ds.obs[0, 1]
+    with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs observations of 25 values and an "
+                                          r"action in 0..3, got 25 and 25 values, action 4$"):
+        online.observe(s, 4, s1)
+    with pytest.raises(ApclabError, match=r"action -1$"):
+        online.observe(s, -1, s1)
+    with pytest.raises(ApclabError, match=r"got 26 and 25 values"):
+        online.observe(np.append(s, 0), 1, s1)
+    assert np.all(online.s2 == 0)  # nothing was inferred from the refused transitions
+
+
 def test_inference_leaves_model_untouched():
     cfg, ds, model = _setup("basis")
     before = {k: v.clone() for k, v in model.state_dict().items()}

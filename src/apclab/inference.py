@@ -226,6 +226,10 @@ class OneAgentS2Inference:
         self._layout()
         s = np.asarray(s_t, dtype=self.dtype).reshape(-1)
         target = np.asarray(s_next, dtype=self.dtype).reshape(1, -1)
+        n, actions = self.model.obs_dim, self.model.n_actions
+        if s.size != n or target.size != n or not 0 <= int(a_t) < actions:  # the kernel does not check bounds
+            raise ApclabError(f"OnlineInference.observe: needs observations of {n} values and an action in "
+                              f"0..{actions - 1}, got {s.size} and {target.size} values, action {int(a_t)}")
         self._kernels.lower_inputs(s, self._M, int(a_t), self._u_now[0])
         u, targets = self._remember(target[0]) if c.window == "seen" else (self._u_now, target)
         self._k = self._kernels.inference_steps(
