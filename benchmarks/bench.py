@@ -77,19 +77,19 @@ def flops_plain(model: APC, tau: int, steps: int) -> int:
     return tau * steps * (2 * f_h + lower + 2 * mix) + 3 * (f_h + tau * (lower + mix))
 
 
-def flops_batched(model: APC, tau: int, inf: InferenceConfig, one_hot: bool = True) -> int:
+def flops_batched(model: APC, tau: int, inf: InferenceConfig) -> int:
     """FLOPs of one trained episode as apclab's batched path computes it, from the shapes.
 
-    Inference: s_t^T M_k[a_t] once per transition (none for one-hot observations, whose row of M is gathered:
-    the gridworld's, which every benchmark here uses); per Adam step H forward + its input gradient (2 f_h) and the
-    error term and its gradient in w (4 K n per transition in the window); the first step maps through H's
+    Inference: s_t^T M_k[a_t] costs none (the gridworld's one-hot observations, which every benchmark here uses:
+    their row of M is gathered, not multiplied; other observations would add 2 n K n a transition); per Adam
+    step H forward + its input gradient (2 f_h) and the error term and its gradient in w (4 K n per transition
+    in the window); the first step maps through H's
     Jacobian at s2 = 0 instead (2 K d; the Jacobian itself is K rows per batch). Learning: forward + backward
     (3x a forward) of H and of `BasisTransition.predict` in the order it takes."""
     n, k, d = model.obs_dim, model.cfg.n_basis, model.cfg.d
     f_h = model.hypernet.flops()
     total, first = 0, True
     for t in range(1, tau + 1):
-        total += 0 if one_hot else 2 * n * k * n
         window = t if inf.window == "seen" else 1
         for _ in range(inf.steps_per_transition):
             total += 4 * k * n * window + (2 * k * d if first else 2 * f_h)

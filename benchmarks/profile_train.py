@@ -25,8 +25,8 @@ import torch
 from apclab import collect
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
-from apclab.inference import S2Inference
-from apclab.training import build, to_tensors, train_step
+from apclab.inference import S2Inference, infer
+from apclab.training import build, learning_loss, to_tensors, train_step
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench import matmul_peaks  # noqa: E402
@@ -66,24 +66,12 @@ def main() -> None:
     timed(transition, "lower_inputs", "s_t^T M_k[a_t]")
     timed(transition, "error_grad", "error term and its gradient in w")
     timed(S2Inference, "_adam", "Adam on s2")
-    learning = {"loss": 0.0}
-    import apclab.training as training
-
-    inner_loss = training.learning_loss
-
-    def loss_timed(*a, **k):
-        t0 = time.perf_counter()
-        out = inner_loss(*a, **k)
-        learning["loss"] += time.perf_counter() - t0
-        return out
-
-    training.learning_loss = loss_timed
     walls, learn_walls = [], []
-    for _ in range(args.updates):
+    for _ in range(args.updates):  # train_step's two halves, timed apart
         t0 = time.perf_counter()
-        s2 = training.infer(model, obs, act, cfg.inference)
+        s2 = infer(model, obs, act, cfg.inference)
         t1 = time.perf_counter()
-        loss = loss_timed(model, s2, obs, act)
+        loss = learning_loss(model, s2, obs, act)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -202,8 +202,9 @@ class OneAgentS2Inference:
         hidden, n_hid = self.model.cfg.hyper_hidden, len(layers) - 2
         w_hid = np.stack(ws[1:-1]) if n_hid else np.empty((0, hidden, hidden), self.dtype)
         b_hid = np.stack(bs[1:-1]) if n_hid else np.empty((0, hidden), self.dtype)
+        # copies (np.stack makes them for the hidden layers): what the kernel reads changes only here
         self._weights = (np.ascontiguousarray(ws[0].T), ws[0].copy(), bs[0].copy(),
-                         np.ascontiguousarray(w_hid.transpose(0, 2, 1)), w_hid.copy(), b_hid.copy(),
+                         np.ascontiguousarray(w_hid.transpose(0, 2, 1)), w_hid, b_hid,
                          np.ascontiguousarray(ws[-1].T), ws[-1].copy(), bs[-1].copy())
         self._M = self.model.transition.M.detach().numpy().copy()  # (K, A, n, n)
         self._versions = versions

@@ -3,9 +3,10 @@
 For one agent the arrays of eq. 1-2 are vectors of a few hundred values: a torch op's dispatch (about 20 us
 here) and even a numpy call's (about 1 us) cost more than its arithmetic, so `OneAgentS2Inference` runs the
 whole step (the hypernet's forward, the error's gradient in the mixture weights, its way back to s2, Adam) as
-one compiled call. Every product is written as a sum of rows (`_axpy`), each output accumulated in the order of
-its inputs, so the loops vectorize without reassociating sums; a row whose coefficient is 0 (a ReLU unit that is
-off, a one-hot observation's zeros) is skipped, which leaves every finite result as it was.
+one compiled call. Every product is written as a sum of rows (`_rows_times`: y += sum_i x[i] row_i, four rows a
+pass, multiply-adds fused), which vectorizes over the output; a row whose coefficient is 0 (a ReLU unit that is
+off, a one-hot observation's zeros) is skipped, which leaves every finite result as it was. Sums run in another
+order than torch's, so s2 agrees with `S2Inference` to rounding, not bitwise.
 """
 
 from __future__ import annotations
