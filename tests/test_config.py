@@ -36,6 +36,7 @@ def test_set_overrides_with_types():
     ("model.d=abc", "model.d: expected int, got str 'abc'"),
     ("model.d=1.5", "model.d: expected int, got float 1.5"),
     ("model.variant=lstm", "model.variant: must be one of basis, rnn, got 'lstm'"),
+    ("vision.context_input=depth", "vision.context_input: must be one of rgb, rgbd, got 'depth'"),
     ("train.bogus=1", "unknown key train.bogus"),
     ("nosection.d=1", "unknown section [nosection]"),
     ("inference.lam=-0.1", "inference.lam: must be >= 0"),

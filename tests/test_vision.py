@@ -96,13 +96,29 @@ def test_amortized_s2_by_pool(pool):
         assert float((repeated - s2).abs().max()) > 1e-4
 
 
-@pytest.mark.parametrize("pool", ["mean", "max"])
-def test_online_s2_and_causal_predictions_never_see_the_frame_they_predict(pool):
+def test_amortized_s2_reads_depth_only_when_told():
+    """`vision.context_input` "rgb" (the default): s2 ignores the depth channel; "rgbd": it reads it."""
+    torch.manual_seed(0)
+    x = torch.rand(2, 5, 4, 64, 64)
+    y = x.clone()
+    y[:, :, 3] = torch.rand_like(y[:, :, 3])
+    for given, reads_depth in (("rgb", False), ("rgbd", True)):
+        m = VisionAPC(parse_set([f"vision.context_input={given}"], DEBUG), 64, 3).eval()
+        assert m.context.frame[0].in_channels == (4 if reads_depth else 3)
+        with torch.no_grad():
+            moved = float((m.infer_s2(y) - m.infer_s2(x)).abs().max())
+            moved_online = float((m.infer_s2_causal(y) - m.infer_s2_causal(x)).abs().max())
+        assert (moved > 1e-5, moved_online > 1e-5) == (reads_depth, reads_depth)
+
+
+@pytest.mark.parametrize("pool,context_input", [("mean", "rgb"), ("max", "rgb"), ("max", "rgbd")])
+def test_online_s2_and_causal_predictions_never_see_the_frame_they_predict(pool, context_input):
     """s2_t reads frames 0..t only (its last row is the whole-sequence s2), so the prediction of x_{t+1} and
     every rollout from frame t are unchanged when frames after t are replaced; a rollout of one step is the
     causal next-frame prediction."""
     torch.manual_seed(0)
-    m = VisionAPC(parse_set([f"vision.context_pool={pool}"], DEBUG), 16, 3).eval()
+    m = VisionAPC(parse_set([f"vision.context_pool={pool}", f"vision.context_input={context_input}"], DEBUG), 16,
+                  3).eval()
     x, a = torch.rand(3, 5, 4, 16, 16), torch.randint(0, 3, (3, 4))
     with torch.no_grad():
         online = m.infer_s2_causal(x)

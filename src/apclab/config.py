@@ -158,6 +158,8 @@ class VisionConfig:
     """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
     context_pool: str = "mean"
     """how the amortized s2 encoder pools its feature maps over positions and frames: `mean` or `max`"""
+    context_input: str = "rgb"
+    """what the amortized s2 encoder reads of each 24x24 frame: `rgb` (the paper's resized images) or `rgbd`"""
     causal_s2: bool = True
     """train the image model with s2_t from frames 0..t only predicting x_{t+1}; false: one s2 from all T+1 frames"""
     batch_size: int = 32
@@ -183,6 +185,7 @@ class VisionConfig:
         _nonnegative("vision.latent_weight", self.latent_weight)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))
+        _choice("vision.context_input", self.context_input, ("rgb", "rgbd"))
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,9 @@ the same non-negative space as eq. 7's prediction s_hat_{t+1}.
 
 Options (docs/config.md): `vision.decoder_top_down` lets the decoder read e_T beside s_hat_{t+1};
 `vision.lower_input` "depth" feeds the frame encoder the depth channel alone, so that colour reaches the frame
-only through s2; `vision.context_pool` pools the amortized encoder's features by mean or max. Why each exists,
-and what was measured with and without it, is in docs/experiments/home-clusters.md.
+only through s2; `vision.context_pool` pools the amortized encoder's features by mean or max;
+`vision.context_input` "rgbd" lets it read depth beside colour. Why each exists, and what was measured with
+and without it, is in docs/experiments/home-clusters.md.
 
 Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm and a shortcut, He et al.)
 written in plain torch. BatchNorm rather than a per-frame normalisation, which would remove a frame's overall
@@ -110,7 +111,8 @@ class FrameDecoder(nn.Module):
 
 
 class ContextEncoder(nn.Module):
-    """Amortized inference of s2 (Fig. 3): low-res RGB frames (B, T, 3, L, L) -> s2 (B, d).
+    """Amortized inference of s2 (Fig. 3): low-res frames (B, T, C, L, L) -> s2 (B, d); C = 3 (RGB) or 4
+    (RGB-D, `vision.context_input`).
 
     Each frame goes through three stride-2 convolutions; their feature maps are pooled over the frame's
     positions and over the sequence (any length, order-free), then an MLP. Pooling over positions keeps what
@@ -123,17 +125,17 @@ class ContextEncoder(nn.Module):
     the lines across rooms (docs/experiments/home-clusters.md: ARI 0.62 with the mean against 0.87 with max,
     the same home and training)."""
 
-    def __init__(self, low_res: int, width: int, hidden: int, d: int, pool: str = "mean"):
+    def __init__(self, low_res: int, width: int, hidden: int, d: int, pool: str = "mean", channels: int = 3):
         super().__init__()
         c, self.pool = width, pool
         self.frame = nn.Sequential(
-            nn.Conv2d(3, c, 3, 2, 1), nn.ReLU(), nn.Conv2d(c, 2 * c, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(channels, c, 3, 2, 1), nn.ReLU(), nn.Conv2d(c, 2 * c, 3, 2, 1), nn.ReLU(),
             nn.Conv2d(2 * c, 4 * c, 3, 2, 1), nn.ReLU())
         self.mix = nn.Sequential(nn.Linear(4 * c, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, d))
 
     def features(self, low: torch.Tensor) -> torch.Tensor:
-        """Each frame's feature maps pooled over its positions: (B, T, 3, L, L) -> (B, T, 4c)."""
+        """Each frame's feature maps pooled over its positions: (B, T, C, L, L) -> (B, T, 4c)."""
         b, t = low.shape[:2]
         maps = self.frame(low.flatten(0, 1))  # (B*T, 4c, 3, 3) for 24x24 frames
         pooled = maps.amax((-2, -1)) if self.pool == "max" else maps.mean((-2, -1))
@@ -144,7 +146,7 @@ class ContextEncoder(nn.Module):
         return self.mix(f.amax(1) if self.pool == "max" else f.mean(1))  # positions, then frames
 
     def prefixes(self, low: torch.Tensor) -> torch.Tensor:
-        """s2 of every prefix of the sequence, online: (B, T, 3, L, L) -> (B, T, d), row t from frames 0..t
+        """s2 of every prefix of the sequence, online: (B, T, C, L, L) -> (B, T, d), row t from frames 0..t
         (a running max or mean over the frames' features; the last row is `forward`'s)."""
         f = self.features(low)
         if self.pool == "max":
@@ -181,7 +183,9 @@ class VisionAPC(nn.Module):
         self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim, 4 if v.lower_input == "rgbd" else 1)
         self.top_down_decoder = v.decoder_top_down
         self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
-        self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d, v.context_pool)
+        self.context_channels = slice(0, 3) if v.context_input == "rgb" else slice(0, 4)
+        self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d, v.context_pool,
+                                      3 if v.context_input == "rgb" else 4)
         self.hypernet = Hypernet(m.d, m.embed_dim, m.hyper_hidden, m.hyper_layers)
         self.W1 = nn.Linear(v.state_dim + n_actions, v.rnn_hidden)  # [s_t, a_t] W1 + b1
         self.W2 = nn.Linear(v.rnn_hidden, v.rnn_hidden)  # h_{t-1} W2 + b2
@@ -209,13 +213,13 @@ class VisionAPC(nn.Module):
 
     def infer_s2(self, x: torch.Tensor) -> torch.Tensor:
         """Amortized inference: the episode's frames (B, T+1, 4, S, S) -> s2 (B, d), from their 24x24 RGB
-        versions (the paper's "resized images"; depth, which says where the agent stands more than which room it
-        is in, stays with the lower level)."""
-        return self.context(low_res(x[:, :, :3], self.low_res_size))
+        versions (the paper's "resized images"), or RGB-D with `vision.context_input` "rgbd" (depth tells
+        rooms of one look apart by their size and shape)."""
+        return self.context(low_res(x[:, :, self.context_channels], self.low_res_size))
 
     def infer_s2_causal(self, x: torch.Tensor) -> torch.Tensor:
         """Amortized inference online: frames (B, T, 4, S, S) -> s2 (B, T, d), s2_t from frames 0..t only."""
-        return self.context.prefixes(low_res(x[:, :, :3], self.low_res_size))
+        return self.context.prefixes(low_res(x[:, :, self.context_channels], self.low_res_size))
 
     def top_down(self, s2: torch.Tensor) -> torch.Tensor:
         """Eq. 5: e_T = H(s2), (..., d) -> (..., E)."""
