@@ -58,6 +58,31 @@ def test_example_cottage_has_no_two_rooms_alike():
         assert home.rooms[d.a].contains(*mid) and home.rooms[d.b].contains(*mid)
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "examples").glob("*.home.toml")), ids=lambda p: p.name)
+def test_every_example_home_parses_and_each_room_is_reachable(path):
+    home = load_home(path)
+    reached, frontier = {0}, [0]
+    while frontier:
+        r = frontier.pop()
+        for d in home.doors:
+            for a, b in ((d.a, d.b), (d.b, d.a)):
+                if a == r and b not in reached:
+                    reached.add(b)
+                    frontier.append(b)
+    assert reached == set(range(len(home.rooms)))
+    for d in home.doors:
+        mid = (d.wall, (d.lo + d.hi) / 2) if d.axis == "x" else ((d.lo + d.hi) / 2, d.wall)
+        assert home.rooms[d.a].contains(*mid) and home.rooms[d.b].contains(*mid)
+
+
+def test_example_townhouse_has_two_look_alike_pairs_of_other_sizes():
+    home = load_home(ROOT / "examples" / "townhouse.home.toml")
+    rooms = {r.name: r for r in home.rooms}
+    for a, b in (("hall", "closet"), ("galley", "parlour")):
+        assert (rooms[a].wall, rooms[a].ceiling) == (rooms[b].wall, rooms[b].ceiling)
+        assert rooms[a].area > 1.2 * rooms[b].area
+
+
 def test_door_geometry_and_room_lookup():
     home = parse_home(TWO_ROOMS, "t.toml")
     (door,) = home.doors
