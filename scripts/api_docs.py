@@ -78,7 +78,11 @@ def build(out: Path, modules: list[str] | None = None) -> list[str]:
 
 def main(argv: list[str]) -> int:
     """`api_docs.py [OUT]`: build into OUT (default site/api); 1 on any warning, 0 otherwise."""
-    out = Path(argv[0]) if argv else DEFAULT_OUT
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="api_docs.py", description=__doc__.split("\n")[0])
+    parser.add_argument("out", nargs="?", type=Path, default=DEFAULT_OUT, help="output folder (default site/api)")
+    out = parser.parse_args(argv).out
     t0 = time.perf_counter()
     problems = build(out)
     seconds = time.perf_counter() - t0
