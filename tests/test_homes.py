@@ -53,9 +53,6 @@ def test_example_cottage_has_no_two_rooms_alike():
     home = load_home(ROOT / "examples" / "cottage.home.toml")
     assert home.room_names == ["hall", "den", "pool", "greenhouse"]
     assert len({r.wall for r in home.rooms}) == 4 and len(home.doors) == 5
-    for d in home.doors:  # each door's middle lies on the wall of the two rooms it joins
-        mid = (d.wall, (d.lo + d.hi) / 2) if d.axis == "x" else ((d.lo + d.hi) / 2, d.wall)
-        assert home.rooms[d.a].contains(*mid) and home.rooms[d.b].contains(*mid)
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "examples").glob("*.home.toml")), ids=lambda p: p.name)
@@ -70,7 +67,7 @@ def test_every_example_home_parses_and_each_room_is_reachable(path):
                     reached.add(b)
                     frontier.append(b)
     assert reached == set(range(len(home.rooms)))
-    for d in home.doors:
+    for d in home.doors:  # each door's middle lies on the wall of the two rooms it joins
         mid = (d.wall, (d.lo + d.hi) / 2) if d.axis == "x" else ((d.lo + d.hi) / 2, d.wall)
         assert home.rooms[d.a].contains(*mid) and home.rooms[d.b].contains(*mid)
 

@@ -517,7 +517,8 @@ class Planner:
     def plan_nearest(self, start_place: tuple[int, int], start_cell: int,
                      goals: dict[tuple[int, int], list[int]], heuristic: bool = False) -> Plan | None:
         """The cheapest plan to whichever of `goals` ({place: cells}) is nearest: one search for all of them.
-        The last leg, inside a goal's room, is a breadth-first search on that room's learned table."""
+        The last leg, inside a goal's room, is a breadth-first search on that room's learned table; where that
+        finds no way and the walker is optimistic, the walls the table made up are tried at n steps each."""
         ids, mem = self._ids, self.memory
         goals = {pl: set(int(c) for c in cs) for pl, cs in goals.items() if pl in ids and len(cs)}
         if start_place not in ids or not goals:
@@ -556,11 +557,12 @@ class Planner:
             edges: list[tuple[int, float, object]] = []  # (a2, cost of the step, next node)
             if place in goals:
                 room_reads: set[tuple[int, int]] = set()
-                legs = _legs(self.table(place), entry, goals[place], room_reads)
+                table = self.table(place)
+                legs = _legs(table, entry, goals[place], room_reads)
                 if self.lower.optimistic and len(legs) < len(goals[place]):  # as the walker will: try the walls
                     # the table made up (never witnessed), each at the cost of a walk through the whole room
-                    guess = _wall_guesses(self.table(place)[None], self._known[ids[place]][None], self.lower.shape)
-                    legs |= _guessed_legs(self.table(place), guess[0], entry, goals[place] - legs.keys(), room_reads)
+                    guess = _wall_guesses(table[None], self._known[ids[place]][None], self.lower.shape)
+                    legs |= _guessed_legs(table, guess[0], entry, goals[place] - legs.keys(), room_reads)
                 for cell, leg in legs.items():
                     edges.append((GOTO, float(leg), ("goal", place, cell)))
                 reads |= {(place, *r) for r in room_reads}

@@ -183,9 +183,10 @@ class VisionAPC(nn.Module):
         self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim, 4 if v.lower_input == "rgbd" else 1)
         self.top_down_decoder = v.decoder_top_down
         self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
-        self.context_channels = slice(0, 3) if v.context_input == "rgb" else slice(0, 4)
+        context_channels = len(v.context_input)  # rgb: 3, rgbd: 4
+        self.context_channels = slice(0, context_channels)
         self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d, v.context_pool,
-                                      3 if v.context_input == "rgb" else 4)
+                                      context_channels)
         self.hypernet = Hypernet(m.d, m.embed_dim, m.hyper_hidden, m.hyper_layers)
         self.W1 = nn.Linear(v.state_dim + n_actions, v.rnn_hidden)  # [s_t, a_t] W1 + b1
         self.W2 = nn.Linear(v.rnn_hidden, v.rnn_hidden)  # h_{t-1} W2 + b2
