@@ -152,6 +152,9 @@ class S2Inference:
         return self.s2
 
 
+_VERSION = torch.Tensor._version.__get__  # a tensor's in-place version count
+
+
 class OneAgentS2Inference:
     """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
 
@@ -173,7 +176,8 @@ class OneAgentS2Inference:
         self._kernels = online_kernels
         self.model, self.cfg = model, cfg
         self.dtype = next(model.parameters()).detach().numpy().dtype
-        self._params = list(model.parameters())
+        # detached views share each parameter's version counter and read it at half a parameter's cost
+        self._watched = [p.detach() for p in model.parameters()]
         self._versions: tuple[int, ...] | None = None
         self._acts = np.empty((model.cfg.hyper_layers, model.cfg.hyper_hidden), dtype=self.dtype)
         n_basis, obs_dim = model.transition.n_basis, model.obs_dim
@@ -193,7 +197,7 @@ class OneAgentS2Inference:
 
     def _layout(self) -> None:
         """The weights as the kernel reads them, again if any parameter changed since the last time."""
-        versions = tuple(p._version for p in self._params)
+        versions = tuple(map(_VERSION, self._watched))
         if versions == self._versions:
             return
         layers = self.model.hypernet.linears
@@ -202,21 +206,23 @@ class OneAgentS2Inference:
         hidden, n_hid = self.model.cfg.hyper_hidden, len(layers) - 2
         w_hid = np.stack(ws[1:-1]) if n_hid else np.empty((0, hidden, hidden), self.dtype)
         b_hid = np.stack(bs[1:-1]) if n_hid else np.empty((0, hidden), self.dtype)
-        # copies (np.stack makes them for the hidden layers): what the kernel reads changes only here
-        self._weights = (np.ascontiguousarray(ws[0].T), ws[0].copy(), bs[0].copy(),
-                         np.ascontiguousarray(w_hid.transpose(0, 2, 1)), w_hid, b_hid,
-                         np.ascontiguousarray(ws[-1].T), ws[-1].copy(), bs[-1].copy())
+        # copies (W^T, a row per input unit, for the forward pass and the gradient alike): what the kernel reads
+        # changes only here
+        self._weights = (np.ascontiguousarray(ws[0].T), bs[0].copy(),
+                         np.ascontiguousarray(w_hid.transpose(0, 2, 1)), b_hid, np.ascontiguousarray(ws[-1].T),
+                         bs[-1].copy())
         self._M = self.model.transition.M.detach().numpy().copy()  # (K, A, n, n)
         self._versions = versions
 
     def _remember(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Window `seen`: append the newest transition; the inputs and targets of all so far, (t, K, n), (t, n)."""
+        """Window `seen`: room for the newest transition (its target written here, its inputs by the kernel); the
+        inputs and targets of all so far, (t, K, n), (t, n)."""
         if self._t == len(self._u):  # grow by doubling: appending stays O(1) a transition
             cap = max(16, 2 * len(self._u))
             u, targets = np.empty((cap, *self._u.shape[1:]), self.dtype), np.empty((cap, target.size), self.dtype)
             u[: self._t], targets[: self._t] = self._u[: self._t], self._targets[: self._t]
             self._u, self._targets = u, targets
-        self._u[self._t], self._targets[self._t] = self._u_now[0], target
+        self._targets[self._t] = target
         self._t += 1
         return self._u[: self._t], self._targets[: self._t]
 
@@ -227,15 +233,14 @@ class OneAgentS2Inference:
         self._layout()
         s = np.asarray(s_t, dtype=self.dtype).reshape(-1)
         target = np.asarray(s_next, dtype=self.dtype).reshape(1, -1)
-        n, actions = self.model.obs_dim, self.model.n_actions
-        if s.size != n or target.size != n or not 0 <= int(a_t) < actions:  # the kernel does not check bounds
+        n, actions, a = self.model.obs_dim, self.model.n_actions, int(a_t)
+        if s.size != n or target.size != n or not 0 <= a < actions:  # the kernel does not check bounds
             raise ApclabError(f"OnlineInference.observe: needs observations of {n} values and an action in "
-                              f"0..{actions - 1}, got {s.size} and {target.size} values, action {int(a_t)}")
-        self._kernels.lower_inputs(s, self._M, int(a_t), self._u_now[0])
+                              f"0..{actions - 1}, got {s.size} and {target.size} values, action {a}")
         u, targets = self._remember(target[0]) if c.window == "seen" else (self._u_now, target)
         self._k = self._kernels.inference_steps(
-            self.s2, self._m, self._v, self._k, *self._weights, u, targets, c.lam, c.eta, c.adam_beta1,
-            c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts)
+            self.s2, self._m, self._v, self._k, *self._weights, self._M, s, a, u, targets, c.lam, c.eta,
+            c.adam_beta1, c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts)
         return self.s2
 
 

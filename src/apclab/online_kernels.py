@@ -2,11 +2,15 @@
 
 For one agent the arrays of eq. 1-2 are vectors of a few hundred values: a torch op's dispatch (about 20 us
 here) and even a numpy call's (about 1 us) cost more than its arithmetic, so `OneAgentS2Inference` runs the
-whole step (the hypernet's forward, the error's gradient in the mixture weights, its way back to s2, Adam) as
-one compiled call. Every product is written as a sum of rows (`_rows_times`: y += sum_i x[i] row_i, four rows a
-pass, multiply-adds fused), which vectorizes over the output; a row whose coefficient is 0 (a ReLU unit that is
-off, a one-hot observation's zeros) is skipped, which leaves every finite result as it was. Sums run in another
-order than torch's, so s2 agrees with `S2Inference` to rounding, not bitwise.
+whole step (the basis inputs, the hypernet's forward, the error's gradient in the mixture weights, its way back
+to s2, Adam) as one compiled call. The hypernet's weights are held once, as W^T (a row per input unit): the
+forward pass sums the rows of the inputs that are on (`_rows_times`: y += sum_i x[i] row_i, four rows a pass,
+multiply-adds fused; a ReLU unit that is off is skipped), and the gradient goes back through the same rows as
+dot products, one per input unit that is on (`_masked_dots`; the others' gradient is 0 through their ReLU). One
+layout rather than W^T for the forward and W for the gradient halves the bytes a step reads (0.85 MB for the
+paper's hypernet, which then fits a core's L2 beside the env). Skipping zeros leaves every finite result as it
+was; sums run in another order than torch's (the dot products reassociated, so that they vectorize), so s2
+agrees with `S2Inference` to rounding, not bitwise.
 """
 
 from __future__ import annotations
@@ -43,8 +47,26 @@ def _rows_times(y: np.ndarray, x: np.ndarray, rows: np.ndarray, nonzero: np.ndar
         i += 1
 
 
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a . b, summed in the arrays' own precision (started from the first product, so that fp32 stays fp32),
+    reassociated so that it vectorizes."""
+    acc = a[0] * b[0]
+    for j in range(1, a.shape[0]):
+        acc += a[j] * b[j]
+    return acc
+
+
 @numba.njit(cache=True, nogil=True)
-def lower_inputs(s: np.ndarray, M: np.ndarray, a: int, u: np.ndarray) -> None:
+def _masked_dots(out: np.ndarray, rows: np.ndarray, g: np.ndarray, on: np.ndarray) -> None:
+    """out[i] = rows[i] . g where on[i] > 0, else 0: a layer's gradient back through W^T's rows, with its input
+    units' ReLU applied (`on` holds their activations)."""
+    for i in range(out.shape[0]):
+        out[i] = _dot(rows[i], g) if on[i] > 0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _lower_inputs(s: np.ndarray, M: np.ndarray, a: int, u: np.ndarray) -> None:
     """u[k] = s^T M[k, a] (eq. 9's s2-independent part): s (n,), M (K, A, n, n) -> u (K, n), written in place."""
     u[:] = 0
     for k in range(M.shape[0]):
@@ -53,26 +75,26 @@ def lower_inputs(s: np.ndarray, M: np.ndarray, a: int, u: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndarray, w_in: np.ndarray,
-                    b_in: np.ndarray, w_hid_t: np.ndarray, w_hid: np.ndarray, b_hid: np.ndarray,
-                    w_out_t: np.ndarray, w_out: np.ndarray, b_out: np.ndarray, u: np.ndarray, target: np.ndarray,
+def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndarray, b_in: np.ndarray,
+                    w_hid_t: np.ndarray, b_hid: np.ndarray, w_out_t: np.ndarray, b_out: np.ndarray,
+                    M: np.ndarray, s: np.ndarray, a: int, u: np.ndarray, target: np.ndarray,
                     lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
                     acts: np.ndarray) -> int:
-    """`steps` Adam steps on s2 down eq. 1 for one agent, in place on s2 (d,), m (d,), v (d,); returns the new
-    Adam step count (k is the count before).
+    """The newest transition's basis inputs, then `steps` Adam steps on s2 down eq. 1 for one agent, in place
+    on s2 (d,), m (d,), v (d,); returns the new Adam step count (k is the count before).
 
-    The hypernet's layers come as W^T (for the forward pass, rows are inputs) and W (for the gradient, rows are
-    outputs): w_in (H, d), w_hid (L-1, H, H), w_out (K, H), and their biases. u (t, K, n) and target (t, n) are
-    the transitions whose mean error is descended (t = 1: the newest, window `current`). acts (L, H) holds the
-    hidden activations."""
-    d, layers, n_basis = s2.shape[0], acts.shape[0], w_out.shape[0]
+    The hypernet's layers come as W^T (rows are input units): w_in_t (d, H), w_hid_t (L-1, H, H), w_out_t
+    (H, K), and their biases. First u[-1] = s^T M[:, a] (eq. 9's s2-independent part; s (n,), M (K, A, n, n));
+    then u (t, K, n) and target (t, n) are the transitions whose mean error is descended (t = 1: the newest,
+    window `current`). acts (L, H) holds the hidden activations."""
+    _lower_inputs(s, M, a, u[u.shape[0] - 1])
+    d, layers, n_basis = s2.shape[0], acts.shape[0], w_out_t.shape[1]
     t_len, n = u.shape[0], u.shape[2]
     w = np.empty(n_basis, s2.dtype)
     g_w = np.empty(n_basis, s2.dtype)
     pre = np.empty(n, s2.dtype)
     g = np.empty(acts.shape[1], s2.dtype)
     g_next = np.empty(acts.shape[1], s2.dtype)
-    g_s2 = np.empty(d, s2.dtype)
     nonzero = np.empty(max(d, n_basis, acts.shape[1]), np.int64)
     scale = 2.0 / t_len
     for _ in range(steps):
@@ -101,27 +123,17 @@ def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t
                 for j in range(n):
                     acc += u[t, kk, j] * pre[j]
                 g_w[kk] += acc
-        # back through the hypernet to s2
-        g[:] = 0
-        _rows_times(g, g_w, w_out, nonzero)
+        # back through the hypernet to s2, each layer's gradient through its inputs' ReLU
+        _masked_dots(g, w_out_t, g_w, acts[layers - 1])
         for layer in range(layers - 1, 0, -1):
-            for j in range(g.shape[0]):
-                if acts[layer, j] <= 0:
-                    g[j] = 0.0
-            g_next[:] = 0
-            _rows_times(g_next, g, w_hid[layer - 1], nonzero)
+            _masked_dots(g_next, w_hid_t[layer - 1], g, acts[layer - 1])
             g, g_next = g_next, g
-        for j in range(g.shape[0]):
-            if acts[0, j] <= 0:
-                g[j] = 0.0
-        g_s2[:] = 0
-        _rows_times(g_s2, g, w_in, nonzero)
         # Adam (torch.optim.Adam's update), with the prior's gradient 2 lam s2
         k += 1
         bias1 = 1.0 - beta1**k
         root2 = (1.0 - beta2**k) ** 0.5
         for i in range(d):
-            gi = g_s2[i] * scale + 2.0 * lam * s2[i]
+            gi = _dot(w_in_t[i], g) * scale + 2.0 * lam * s2[i]
             m[i] = beta1 * m[i] + (1.0 - beta1) * gi
             v[i] = beta2 * v[i] + (1.0 - beta2) * gi * gi
             s2[i] -= (eta / bias1) * m[i] / (np.sqrt(v[i]) / root2 + eps)

@@ -67,24 +67,24 @@ class S2Observation(gym.Wrapper):
     def s2(self) -> np.ndarray:
         return self.online.s2.astype(np.float32)
 
-    def _with_s2(self, obs: np.ndarray) -> Any:
+    def _with_s2(self, obs: np.ndarray, s2: np.ndarray) -> Any:
         if self.flatten:
-            return np.concatenate([np.asarray(obs, dtype=np.float32), self.s2])
-        return {"obs": obs, "s2": self.s2}
+            return np.concatenate((obs, s2), dtype=np.float32)
+        return {"obs": obs, "s2": s2.astype(np.float32)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self.online.reset()
         self._last = np.asarray(obs)
-        return self._with_s2(obs), info
+        return self._with_s2(obs, self.online.s2), info
 
     def step(self, action: int) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         if self._last is None:
             raise gym.error.ResetNeeded("S2Observation: call reset before step")
-        self.online.observe(self._last, int(action), obs)
+        s2 = self.online.observe(self._last, int(action), obs)
         self._last = np.asarray(obs)
-        return self._with_s2(obs), reward, terminated, truncated, info
+        return self._with_s2(obs, s2), reward, terminated, truncated, info
 
 
 def _check_spaces(who: str, space: gym.Space, actions: gym.Space, model: APC) -> None:
