@@ -178,6 +178,49 @@ def test_online_for_many_agents_equals_each_alone_when_they_restart_at_different
     assert not np.allclose(got[1], got[3])
 
 
+def test_compiled_agents_are_each_agent_alone_bit_for_bit_and_the_torch_batch_to_rounding(monkeypatch):
+    """Up to COMPILED_AGENTS agents of the basis variant run in one compiled call (`AgentsS2Inference`): each
+    agent's s2 is bitwise what the one-agent kernel gives it alone, restarted at the same steps (a bool mask and
+    indices alike), and the torch batch's to rounding."""
+    import apclab.inference as inference
+
+    cfg, ds, model = _setup("basis", steps=2, episodes=5, tau=10)
+    restarts = {1: {4}, 3: {2, 7}}
+    many = OnlineInference(model, cfg.inference, agents=5)
+    assert isinstance(many._state, inference.AgentsS2Inference)
+    monkeypatch.setattr(inference, "COMPILED_AGENTS", 0)
+    batch = OnlineInference(model, cfg.inference, agents=5)
+    assert isinstance(batch._state, S2Inference)
+    alone = [OnlineInference(model, cfg.inference) for _ in range(5)]
+    for t in range(ds.tau):
+        rows = [i for i in range(5) if t in restarts.get(i, ())]
+        many.reset(np.isin(np.arange(5), rows) if t == 7 else rows)
+        batch.reset(rows)
+        for i in rows:
+            alone[i].reset()
+        got = many.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1])
+        want = np.stack([alone[i].observe(ds.obs[i, t], ds.actions[i, t], ds.obs[i, t + 1]) for i in range(5)])
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_allclose(got, batch.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1]),
+                                   atol=1e-5, rtol=0)
+    assert not np.allclose(got[1], got[3])
+
+
+def test_compiled_agents_refuse_what_their_kernel_would_read_out_of_bounds():
+    from apclab.errors import ApclabError
+
+    cfg, ds, model = _setup("basis", episodes=3)
+    many = OnlineInference(model, cfg.inference, agents=3)
+    obs, nxt = ds.obs[:, 0], ds.obs[:, 1]
+    for bad in (np.array([0, 4, 1]), np.array([0, -1, 1]), np.array([0, 1]), np.array([0.0, 1.0, 2.0])):
+        with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs observations of \d+ values and an "
+                                              r"action in 0..3 per agent"):
+            many.observe(obs, bad, nxt)
+    with pytest.raises(ApclabError, match="per agent, got 24 and"):
+        many.observe(obs[:, :-1], np.array([0, 1, 2]), nxt)
+    assert np.array_equal(many.s2, np.zeros_like(many.s2))  # nothing ran
+
+
 def test_restarting_some_agents_needs_the_current_window():
     from apclab.errors import ApclabError
 

@@ -153,24 +153,20 @@ class S2Inference:
 
 
 _VERSION = torch.Tensor._version.__get__  # a tensor's in-place version count
+COMPILED_AGENTS = 48
+"""Most agents `OnlineInference` runs on the compiled kernel (window `current`), one after the other; more go
+to one torch batch, which is faster from about that many on (docs/performance.md)."""
 
 
-class OneAgentS2Inference:
-    """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
+class _CompiledWeights:
+    """What the compiled inference steps read: the model's weights laid out for `online_kernels`, made again
+    whenever a parameter has changed (torch's version counters), so that a model trained between transitions is
+    read as it is now."""
 
-    The same steps (eq. 1-2: the hypernet's forward, `BasisTransition.error_grad`, `Hypernet.input_grad`,
-    Adam) for the one transition at a time of an online agent, where the arrays are vectors of a few hundred
-    values and torch's dispatch (about 20 us an op here) is most of the time: `online_kernels.inference_steps`
-    runs a whole step in one numba call (docs/performance.md has the times). It reads the model's weights from
-    copies laid out for it, made again whenever a parameter has changed (torch's version counter), so a model
-    trained between transitions is read as it is now. Same s2 as `S2Inference` to rounding
-    (tests/test_inference.py).
-    """
-
-    def __init__(self, model: APC, cfg: InferenceConfig):
+    def __init__(self, model: APC, cfg: InferenceConfig, who: str):
         if not one_agent_path_fits(model, cfg):
-            raise ApclabError("OneAgentS2Inference: needs the basis variant on the CPU in fp32 or fp64, products "
-                              "in fp32 and inference.gradient = 'analytic'")
+            raise ApclabError(f"{who}: needs the basis variant on the CPU in fp32 or fp64, products in fp32 and "
+                              "inference.gradient = 'analytic'")
         from apclab import online_kernels  # numba compiles (or loads its cache) on first use
 
         self._kernels = online_kernels
@@ -180,20 +176,6 @@ class OneAgentS2Inference:
         self._watched = [p.detach() for p in model.parameters()]
         self._versions: tuple[int, ...] | None = None
         self._acts = np.empty((model.cfg.hyper_layers, model.cfg.hyper_hidden), dtype=self.dtype)
-        n_basis, obs_dim = model.transition.n_basis, model.obs_dim
-        self._u_now = np.empty((1, n_basis, obs_dim), dtype=self.dtype)
-        self._u = np.empty((0, n_basis, obs_dim), dtype=self.dtype)  # window "seen": inputs, targets so far
-        self._targets = np.empty((0, obs_dim), dtype=self.dtype)
-        self.restart()
-
-    def restart(self) -> None:
-        """A new episode: s2 back to the prior 0, Adam's state and the seen transitions to none (the weights'
-        layout is kept)."""
-        self.s2 = np.zeros(self.model.cfg.d, dtype=self.dtype)
-        self._m = np.zeros_like(self.s2)  # Adam first moment
-        self._v = np.zeros_like(self.s2)  # Adam second moment
-        self._k = 0
-        self._t = 0
 
     def _layout(self) -> None:
         """The weights as the kernel reads them, again if any parameter changed since the last time."""
@@ -210,9 +192,50 @@ class OneAgentS2Inference:
         # changes only here
         self._weights = (np.ascontiguousarray(ws[0].T), bs[0].copy(),
                          np.ascontiguousarray(w_hid.transpose(0, 2, 1)), b_hid, np.ascontiguousarray(ws[-1].T),
-                         bs[-1].copy())
-        self._M = self.model.transition.M.detach().numpy().copy()  # (K, A, n, n)
+                         bs[-1].copy(), self.model.transition.M.detach().numpy().copy())  # M: (K, A, n, n)
         self._versions = versions
+
+    def _checked(self, s_t: np.ndarray, a_t: int | np.ndarray, s_next: np.ndarray, rows: int):
+        """The transitions as the kernel reads them, (rows, n), (rows,), (rows, n), checked: it does not check
+        bounds."""
+        s = np.asarray(s_t, dtype=self.dtype).reshape(rows, -1)
+        target = np.asarray(s_next, dtype=self.dtype).reshape(rows, -1)
+        a = np.asarray(a_t).reshape(-1)
+        n, actions = self.model.obs_dim, self.model.n_actions
+        if (s.shape[1] != n or target.shape[1] != n or a.size != rows or a.dtype.kind not in "iu"
+                or not bool(((a >= 0) & (a < actions)).all())):
+            raise ApclabError(f"OnlineInference.observe: needs observations of {n} values and an action in "
+                              f"0..{actions - 1} per agent, got {s.shape[1]} and {target.shape[1]} values, "
+                              f"actions {a.tolist()}")
+        return s, a.astype(np.int64), target
+
+
+class OneAgentS2Inference(_CompiledWeights):
+    """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
+
+    The same steps (eq. 1-2: the hypernet's forward, `BasisTransition.error_grad`, `Hypernet.input_grad`,
+    Adam) for the one transition at a time of an online agent, where the arrays are vectors of a few hundred
+    values and torch's dispatch (about 20 us an op here) is most of the time: `online_kernels.inference_steps`
+    runs a whole step in one numba call (docs/performance.md has the times). Same s2 as `S2Inference` to
+    rounding (tests/test_inference.py).
+    """
+
+    def __init__(self, model: APC, cfg: InferenceConfig):
+        super().__init__(model, cfg, "OneAgentS2Inference")
+        n_basis, obs_dim = model.transition.n_basis, model.obs_dim
+        self._u_now = np.empty((1, n_basis, obs_dim), dtype=self.dtype)
+        self._u = np.empty((0, n_basis, obs_dim), dtype=self.dtype)  # window "seen": inputs, targets so far
+        self._targets = np.empty((0, obs_dim), dtype=self.dtype)
+        self.restart()
+
+    def restart(self) -> None:
+        """A new episode: s2 back to the prior 0, Adam's state and the seen transitions to none (the weights'
+        layout is kept)."""
+        self.s2 = np.zeros(self.model.cfg.d, dtype=self.dtype)
+        self._m = np.zeros_like(self.s2)  # Adam first moment
+        self._v = np.zeros_like(self.s2)  # Adam second moment
+        self._k = 0
+        self._t = 0
 
     def _remember(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Window `seen`: room for the newest transition (its target written here, its inputs by the kernel); the
@@ -239,8 +262,44 @@ class OneAgentS2Inference:
                               f"0..{actions - 1}, got {s.size} and {target.size} values, action {a}")
         u, targets = self._remember(target[0]) if c.window == "seen" else (self._u_now, target)
         self._k = self._kernels.inference_steps(
-            self.s2, self._m, self._v, self._k, *self._weights, self._M, s, a, u, targets, c.lam, c.eta,
+            self.s2, self._m, self._v, self._k, *self._weights, s, a, u, targets, c.lam, c.eta,
             c.adam_beta1, c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts)
+        return self.s2
+
+
+class AgentsS2Inference(_CompiledWeights):
+    """`OneAgentS2Inference` for N agents at once (window `current`): one compiled call takes every agent's
+    newest transition, one agent after the other, each with its own Adam state and step count, so an agent's s2
+    is the one it would have alone, whenever it started (bit for bit against `OneAgentS2Inference`; to
+    rounding against `S2Inference`, tests/test_inference.py). For the few agents of a vector env, where a torch
+    batch of N rows still pays its per-op dispatch; `OnlineInference` takes it up to `COMPILED_AGENTS` agents."""
+
+    def __init__(self, model: APC, cfg: InferenceConfig, agents: int):
+        super().__init__(model, cfg, "AgentsS2Inference")
+        if cfg.window != "current" or cfg.final_steps:
+            raise ApclabError("AgentsS2Inference: needs inference.window = 'current' and no final_steps")
+        d = model.cfg.d
+        self.s2 = np.zeros((agents, d), dtype=self.dtype)
+        self._m, self._v = np.zeros_like(self.s2), np.zeros_like(self.s2)  # Adam's moments
+        self._k = np.zeros(agents, dtype=np.int64)  # each agent's Adam step count
+        self._u = np.empty((1, model.transition.n_basis, model.obs_dim), dtype=self.dtype)
+
+    def restart(self, rows: np.ndarray | torch.Tensor | None = None) -> None:
+        """New episodes in `rows` (indices or a bool mask; all agents if None): their s2 back to the prior 0 and
+        their Adam state to none, the others going on."""
+        rows = slice(None) if rows is None else np.asarray(rows)
+        for x in (self.s2, self._m, self._v, self._k):
+            x[rows] = 0
+
+    def observe(self, s_t: np.ndarray, a_t: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        """One transition per agent: s_t (N, n), a_t (N,), s_next (N, n) -> s2 (N, d) (updated in place by the
+        next call: copy it to keep it)."""
+        c = self.cfg
+        self._layout()
+        s, a, target = self._checked(s_t, a_t, s_next, len(self.s2))
+        self._kernels.agents_inference_steps(
+            self.s2, self._m, self._v, self._k, *self._weights, s, a, target, c.lam, c.eta, c.adam_beta1,
+            c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts, self._u)
         return self.s2
 
 
@@ -279,9 +338,10 @@ class OnlineInference:
     >>> s2 = many.observe(obs, actions, next_obs)    # (8, n), (8,), (8, n) -> numpy (8, d)
     >>> many.reset([3])                               # agent 3 starts a new episode; the others go on
 
-    One agent of the basis variant runs on `OneAgentS2Inference` (one compiled call a step); everything else
-    on `S2Inference`, with the same s2 to rounding. With N agents every agent's s2 is the one it would have
-    alone (to rounding), whenever each started.
+    One agent of the basis variant runs on `OneAgentS2Inference` (one compiled call a step), and so do up to
+    `COMPILED_AGENTS` agents with window `current` (`AgentsS2Inference`, one call for all); everything else on
+    `S2Inference`, with the same s2 to rounding. With N agents every agent's s2 is the one it would have alone
+    (to rounding), whenever each started.
     Restarting some agents while the others go on needs `window = "current"` (S2Inference.restart).
     """
 
@@ -289,31 +349,35 @@ class OnlineInference:
         if agents is not None and agents < 1:
             raise ApclabError(f"OnlineInference: agents must be >= 1, got {agents}")
         self.model, self.cfg, self.agents = model, cfg, agents
-        self._state: S2Inference | OneAgentS2Inference | None = None
+        self._state: S2Inference | OneAgentS2Inference | AgentsS2Inference | None = None
         self.reset()
 
     def reset(self, agents: np.ndarray | list[int] | None = None) -> None:
         """Forget the episode: s2 back to the prior 0 (e.g. on entering a new room); with `agents` (indices, or a
         bool mask over the N agents) only theirs."""
+        compiled = one_agent_path_fits(self.model, self.cfg)
         if agents is None:
-            if isinstance(self._state, OneAgentS2Inference):
+            if isinstance(self._state, (OneAgentS2Inference, AgentsS2Inference)):
                 self._state.restart()
-            elif self.agents is None and one_agent_path_fits(self.model, self.cfg):
+            elif self.agents is None and compiled:
                 self._state = OneAgentS2Inference(self.model, self.cfg)
+            elif (compiled and self.agents is not None and self.agents <= COMPILED_AGENTS
+                  and self.cfg.window == "current" and not self.cfg.final_steps):
+                self._state = AgentsS2Inference(self.model, self.cfg, self.agents)
             else:
                 self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)
             return
         if self.agents is None:
             raise ApclabError("OnlineInference.reset(agents): this inference is for one agent; make it with "
                               "agents=N to restart some of N")
-        rows = torch.as_tensor(np.asarray(agents))
-        if rows.numel():
-            self._state.restart(rows)
+        rows = np.asarray(agents)
+        if rows.size:
+            self._state.restart(rows if isinstance(self._state, AgentsS2Inference) else torch.as_tensor(rows))
 
     @property
     def s2(self) -> np.ndarray:
         """The current s2: (d,) for one agent, (N, d) for N."""
-        if isinstance(self._state, OneAgentS2Inference):
+        if isinstance(self._state, (OneAgentS2Inference, AgentsS2Inference)):
             return self._state.s2.copy()
         s2 = self._state.s2.numpy().copy()
         return s2[0] if self.agents is None else s2
@@ -322,7 +386,7 @@ class OnlineInference:
         """One transition `(s_t, a_t, s_next)` per agent (observations as arrays, or anything `np.asarray`
         takes; for N agents their rows): `steps_per_transition` inference steps on its prediction error.
         Returns the updated s2, (d,) or (N, d)."""
-        if isinstance(self._state, OneAgentS2Inference):
+        if isinstance(self._state, (OneAgentS2Inference, AgentsS2Inference)):
             return self._state.observe(s_t, a_t, s_next).copy()
         n = self.agents or 1
         dtype = self._state.s2.dtype

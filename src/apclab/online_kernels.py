@@ -88,6 +88,31 @@ def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t
     then u (t, K, n) and target (t, n) are the transitions whose mean error is descended (t = 1: the newest,
     window `current`). acts (L, H) holds the hidden activations."""
     _lower_inputs(s, M, a, u[u.shape[0] - 1])
+    return _steps(s2, m, v, k, w_in_t, b_in, w_hid_t, b_hid, w_out_t, b_out, u, target, lam, eta, beta1, beta2,
+                  eps, steps, acts)
+
+
+@numba.njit(cache=True, nogil=True)
+def agents_inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: np.ndarray, w_in_t: np.ndarray,
+                           b_in: np.ndarray, w_hid_t: np.ndarray, b_hid: np.ndarray, w_out_t: np.ndarray,
+                           b_out: np.ndarray, M: np.ndarray, s: np.ndarray, a: np.ndarray, target: np.ndarray,
+                           lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
+                           acts: np.ndarray, u: np.ndarray) -> None:
+    """`inference_steps` for N agents on their newest transitions (window `current`), one after the other in
+    one call: s2, m, v (N, d) and the step counts k (N,) in place; s (N, n), a (N,), target (N, n); u (1, K, n)
+    and acts (L, H) are scratch. Each agent's s2 is the one it would have alone, bit for bit."""
+    for i in range(s2.shape[0]):
+        _lower_inputs(s[i], M, a[i], u[0])
+        k[i] = _steps(s2[i], m[i], v[i], k[i], w_in_t, b_in, w_hid_t, b_hid, w_out_t, b_out, u, target[i:i + 1],
+                      lam, eta, beta1, beta2, eps, steps, acts)
+
+
+@numba.njit(cache=True, nogil=True)
+def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndarray, b_in: np.ndarray,
+           w_hid_t: np.ndarray, b_hid: np.ndarray, w_out_t: np.ndarray, b_out: np.ndarray, u: np.ndarray,
+           target: np.ndarray, lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
+           acts: np.ndarray) -> int:
+    """The Adam steps of `inference_steps`, on inputs u (t, K, n) already made."""
     d, layers, n_basis = s2.shape[0], acts.shape[0], w_out_t.shape[1]
     t_len, n = u.shape[0], u.shape[2]
     w = np.empty(n_basis, s2.dtype)
