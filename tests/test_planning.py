@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from apclab.agents.actor_critic import A2CAgent, A2CConfig
-from apclab.agents.hierarchy import _legs
+from apclab.agents.hierarchy import _legs, consistent_walls
 from apclab.agents.learn import true_subgoals
 from apclab.agents.search import (
     astar_search,
@@ -311,6 +311,43 @@ def test_optimistic_walker_tries_walls_the_table_made_up():
         a = plain.run_to_cell(layout, slot, pos.copy(), true[None], target, budget)
         b = hopeful.run_to_cell(layout, slot, pos.copy(), true[None], target, budget)
         assert a[2][0] == b[2][0] == int(distances_to(true, int(target[0]))[start])
+
+
+def test_consistent_walls_open_made_up_walls_into_cells_known_to_be_free_and_keep_the_real_ones():
+    """A table that makes up walls (moves into free cells that stay put) is repaired where the cell is known to
+    be free (stood on, or entered by the table from a free cell); true walls stay, and so do made-up walls into
+    a cell the table never enters, or that were witnessed; the true table is left as it is."""
+    room = next(iter(random_rooms(7, 1, seed=2).values()))
+    layout = Layout.from_rooms([room])
+    true = world_table(layout)
+    n = true.shape[0]
+    free = room.free.reshape(-1)
+    visited = np.zeros((1, n), dtype=bool)
+    visited[0, np.flatnonzero(free)[0]] = True  # one cell stood on: the rest is found through the table
+    none_known = np.zeros((1, n, 4), dtype=bool)
+    assert np.array_equal(consistent_walls(true[None], none_known, visited, room.shape)[0], true)
+    moves = np.argwhere((true != np.arange(n)[:, None]) & free[:, None])  # (cell, action) that move
+    entries = np.bincount(true[moves[:, 0], moves[:, 1]], minlength=n)
+    made_up, hit = [], set()
+    for c, a in moves[np.random.default_rng(0).permutation(len(moves))]:  # one entry of each of 12 cells
+        if entries[true[c, a]] >= 2 and true[c, a] not in hit and len(made_up) < 12:
+            made_up.append((c, a))
+            hit.add(int(true[c, a]))
+    made_up = np.array(made_up)
+    broken = true.copy()
+    broken[made_up[:, 0], made_up[:, 1]] = made_up[:, 0]  # walls made up where the room is open
+    fixed = consistent_walls(broken[None], none_known, visited, room.shape)[0]
+    assert np.array_equal(fixed, true)  # each made-up wall's cell is entered from another side
+    known = none_known.copy()
+    known[0, made_up[0, 0], made_up[0, 1]] = True  # witnessed as a bump (the walk said so): kept
+    assert fixed[made_up[0, 0], made_up[0, 1]] != consistent_walls(broken[None], known, visited,
+                                                                    room.shape)[0, made_up[0, 0], made_up[0, 1]]
+    sealed = true.copy()
+    cell = int(true[made_up[1, 0], made_up[1, 1]])  # a free cell the table never lets anyone enter
+    into = (true == cell) & (np.arange(n)[:, None] != cell)
+    sealed[into] = np.nonzero(into)[0]
+    again = consistent_walls(sealed[None], none_known, visited, room.shape)[0]
+    assert np.array_equal(again[into], np.nonzero(into)[0])
 
 
 def test_planner_last_leg_tries_walls_the_table_made_up():

@@ -260,6 +260,36 @@ def _wall_guesses(table: np.ndarray, known: np.ndarray, shape: tuple[int, int]) 
     return np.where(stays & ~known & inside[None], neighbour[None], -1)
 
 
+def consistent_walls(tables: np.ndarray, known: np.ndarray, visited: np.ndarray,
+                     shape: tuple[int, int]) -> np.ndarray:
+    """Learned room tables (P, n, 4) with their walls made consistent: in a gridworld a wall is a cell, which
+    blocks every move into it, so a move from a free cell towards a free neighbour does not stay put. A place's
+    free cells are those the agent stood on (`visited` (P, n)) and, from them, every cell its table says a move
+    enters (to a fixed point); each move the table says bumps into one of them, and that was not witnessed
+    (`known` (P, n, 4) False), becomes the move into it. The learned tables' errors are almost all walls made
+    up where the room is open (docs/experiments/planning-scale.md); this removes those the table contradicts
+    by entering the cell from another side. Returns a new array."""
+    h, w = shape
+    n = h * w
+    r, c = np.divmod(np.arange(n), w)
+    nr, nc = r[:, None] + MOVES[None, :, 0], c[:, None] + MOVES[None, :, 1]  # (n, 4)
+    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
+    neighbour = np.where(inside, nr * w + nc, 0)
+    free = visited.copy()
+    while True:  # the cells a move from a free cell enters are free
+        p, cell = np.nonzero(free)
+        grown = free.copy()
+        grown[p[:, None], tables[p, cell]] = True
+        if (grown == free).all():
+            break
+        free = grown
+    stays = tables == np.arange(n)[None, :, None]
+    fix = stays & free[:, neighbour] & inside[None] & free[:, :, None] & ~known
+    out = tables.copy()
+    out[fix] = np.broadcast_to(neighbour, tables.shape)[fix]
+    return out
+
+
 @dataclass
 class Exploration:
     """Higher-level steps recorded while exploring, and what the agent remembers of each place."""
@@ -473,6 +503,7 @@ class Planner:
     f2: AbstractTransition
     memory: Exploration
     walk_exits: bool = False  # execute exits on the place's remembered table (closed loop), not by the policy
+    consistent_walls: bool = False  # walls are cells: a move into a cell known to be free succeeds (`_free_cells`)
     _ids: dict = field(init=False)
     _tables: np.ndarray = field(init=False)
     _known: np.ndarray = field(init=False)  # (P, n, 4) the entries of `_tables` the exploration witnessed
@@ -484,6 +515,7 @@ class Planner:
         # happen otherwise, as it happened
         self._tables = model_table(self.lower.model, self.memory.place_s2, self.lower.shape)
         self._known = np.zeros(self._tables.shape, dtype=bool)
+        self.repair_reads = 0  # table entries read to make the walls consistent (a one-off cost)
         self._witnessed(np.arange(len(self._tables)))
 
     def _witnessed(self, places: np.ndarray) -> None:
@@ -491,6 +523,20 @@ class Planner:
         seen = seen[np.isin(seen[:, 0], places)]
         self._tables[seen[:, 0], seen[:, 1], seen[:, 2]] = seen[:, 3]
         self._known[seen[:, 0], seen[:, 1], seen[:, 2]] = True
+        if self.consistent_walls:
+            self._free_cells(places, seen)
+
+    def _free_cells(self, places: np.ndarray, seen: np.ndarray) -> None:
+        """With `consistent_walls`: the tables of `places` (sorted ids) made consistent with the cells the
+        exploration stood on there (`seen`, its rows for those places): `consistent_walls`."""
+        n = self._tables.shape[1]
+        visited = np.zeros((len(places), n), dtype=bool)
+        row = np.searchsorted(places, seen[:, 0])
+        visited[row, seen[:, 1]] = True
+        visited[row, seen[:, 3]] = True
+        self._tables[places] = consistent_walls(self._tables[places], self._known[places], visited,
+                                                self.lower.shape)
+        self.repair_reads += self._tables[places].size
 
     def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:

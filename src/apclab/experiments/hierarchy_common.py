@@ -103,9 +103,10 @@ def explore_world(ctx: Context, lower: Lower, layout: Layout, seed: int, steps: 
     return explore(lower, layout, slot, pos, place, n, np.random.default_rng([seed, 3]))
 
 
-def learn_planner(lower: Lower, memory: Exploration, seed: int, walk_exits: bool = False) -> Planner:
+def learn_planner(lower: Lower, memory: Exploration, seed: int, walk_exits: bool = False,
+                  consistent_walls: bool = False) -> Planner:
     f2 = fit_f2(memory.records, len(memory.places), lower.model.cfg.d, seed=seed)
-    return Planner(lower, f2, memory, walk_exits)
+    return Planner(lower, f2, memory, walk_exits, consistent_walls)
 
 
 def f2_scores(planner: Planner, held_out: Exploration, zero_s2: bool = False,

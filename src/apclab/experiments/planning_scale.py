@@ -56,6 +56,9 @@ class Params(HierarchyParams):
     optimistic_walk: bool = True  # where a remembered table gives no way, the walker tries the walls it never
     # saw (chosen on the validation world, exp.seed=1 at side 9: with learner seed 1 paths 2.53 -> 1.20 x
     # optimal at 9 rooms, 1.21 -> 1.20 at 100; with seed 0 no walk got stuck, and nothing changed)
+    consistent_walls: bool = True  # walls are cells: the remembered tables' made-up walls into cells known to be
+    # free are removed (agents.hierarchy.consistent_walls; chosen on the validation world, exp.seed=1, 10x10
+    # rooms of side 9: paths over optimal 1.011 -> 1.008 with learner seed 0, 1.051 -> 1.013 with seed 1)
     explore_per_room: int = 20  # most higher-level steps of each world's exploration, per room (it stops
     # by itself once every exit of every place it found has been tried)
 
@@ -96,7 +99,7 @@ def run(ctx: Context) -> dict:
             layout = Layout.from_world(world)
             (ctx.out / f"world-{side}-{ws}x{ws}.world").write_text(world.to_text())
             memory = explore_world(ctx, lower, layout, p.seed, steps=p.explore_per_room * layout.n_slots)
-            planner = learn_planner(lower, memory, p.seed, p.walk_exits)
+            planner = learn_planner(lower, memory, p.seed, p.walk_exits, p.consistent_walls)
             table, coords = world_table(layout), world_coords(layout)
             dist = room_distances(layout)
             qs = []
@@ -123,8 +126,10 @@ def run(ctx: Context) -> dict:
                    "places_found": len(memory.places),
                    "explore_primitive_steps": memory.primitive_steps,
                    "policy_model_evaluations": policy["policy_model_evaluations"],
-                   "policy_success_rate": policy["policy_success_rate"]}
-            row["one_off_cost"] = row["policy_model_evaluations"] + row["explore_primitive_steps"]
+                   "policy_success_rate": policy["policy_success_rate"],
+                   "repair_model_evaluations": planner.repair_reads}
+            row["one_off_cost"] = (row["policy_model_evaluations"] + row["explore_primitive_steps"]
+                                   + row["repair_model_evaluations"])
             row["graph_over_apc"] = row["graph_cost"] / row["apc_cost"]
             row["astar_over_apc"] = row["astar_cost"] / row["apc_cost"]
             row["astar_over_apc_astar"] = row["astar_cost"] / row["apc_astar_cost"]
