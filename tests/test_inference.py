@@ -212,11 +212,12 @@ def test_compiled_agents_refuse_what_their_kernel_would_read_out_of_bounds():
     cfg, ds, model = _setup("basis", episodes=3)
     many = OnlineInference(model, cfg.inference, agents=3)
     obs, nxt = ds.obs[:, 0], ds.obs[:, 1]
-    for bad in (np.array([0, 4, 1]), np.array([0, -1, 1]), np.array([0, 1]), np.array([0.0, 1.0, 2.0])):
-        with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs observations of \d+ values and an "
-                                              r"action in 0..3 per agent"):
+    for bad in (np.array([0, 4, 1]), np.array([0, -1, 1]), np.array([0, 1])):
+        with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs an action in 0..3 for each of 3 "
+                                              r"agents, got \["):
             many.observe(obs, bad, nxt)
-    with pytest.raises(ApclabError, match="per agent, got 24 and"):
+    with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs 3 agents' observations of 25 values, got "
+                                          r"arrays of shapes \(3, 24\) and \(3, 25\)$"):
         many.observe(obs[:, :-1], np.array([0, 1, 2]), nxt)
     assert np.array_equal(many.s2, np.zeros_like(many.s2))  # nothing ran
 

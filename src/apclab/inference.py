@@ -198,16 +198,17 @@ class _CompiledWeights:
     def _checked(self, s_t: np.ndarray, a_t: int | np.ndarray, s_next: np.ndarray, rows: int):
         """The transitions as the kernel reads them, (rows, n), (rows,), (rows, n), checked: it does not check
         bounds."""
-        s = np.asarray(s_t, dtype=self.dtype).reshape(rows, -1)
-        target = np.asarray(s_next, dtype=self.dtype).reshape(rows, -1)
-        a = np.asarray(a_t).reshape(-1)
         n, actions = self.model.obs_dim, self.model.n_actions
-        if (s.shape[1] != n or target.shape[1] != n or a.size != rows or a.dtype.kind not in "iu"
-                or not bool(((a >= 0) & (a < actions)).all())):
-            raise ApclabError(f"OnlineInference.observe: needs observations of {n} values and an action in "
-                              f"0..{actions - 1} per agent, got {s.shape[1]} and {target.shape[1]} values, "
-                              f"actions {a.tolist()}")
-        return s, a.astype(np.int64), target
+        s, target = np.asarray(s_t, dtype=self.dtype), np.asarray(s_next, dtype=self.dtype)
+        if s.size != rows * n or target.size != rows * n:
+            raise ApclabError(f"OnlineInference.observe: needs {rows} agents' observations of {n} values, got "
+                              f"arrays of shapes {s.shape} and {target.shape}")
+        s, target = s.reshape(rows, n), target.reshape(rows, n)
+        a = np.asarray(a_t, dtype=np.int64).reshape(-1)  # as the torch batch takes them
+        if a.size != rows or not bool(((a >= 0) & (a < actions)).all()):
+            raise ApclabError(f"OnlineInference.observe: needs an action in 0..{actions - 1} for each of {rows} "
+                              f"agents, got {a.tolist()}")
+        return s, a, target
 
 
 class OneAgentS2Inference(_CompiledWeights):
