@@ -208,6 +208,7 @@ def _plot(ctx: Context, rows: list[dict]) -> None:
     bx.set_yscale("log")
     bx.set_xticks(sides)
     bx.set_xticklabels([str(s) for s in sides])
+    bx.xaxis.set_minor_formatter(plt.NullFormatter())  # the sides alone, not log-scale minor labels
     bx.set_xlabel("room side (cells)")
     bx.set_ylabel("graph search cost / APC cost")
     bx.set_title("APC's saving against room side", fontsize=10)
