@@ -195,22 +195,6 @@ class _CompiledWeights:
                          bs[-1].copy(), self.model.transition.M.detach().numpy().copy())  # M: (K, A, n, n)
         self._versions = versions
 
-    def _checked(self, s_t: np.ndarray, a_t: int | np.ndarray, s_next: np.ndarray, rows: int):
-        """The transitions as the kernel reads them, (rows, n), (rows,), (rows, n), checked: it does not check
-        bounds."""
-        n, actions = self.model.obs_dim, self.model.n_actions
-        s, target = np.asarray(s_t, dtype=self.dtype), np.asarray(s_next, dtype=self.dtype)
-        if s.size != rows * n or target.size != rows * n:
-            raise ApclabError(f"OnlineInference.observe: needs {rows} agents' observations of {n} values, got "
-                              f"arrays of shapes {s.shape} and {target.shape}")
-        s, target = s.reshape(rows, n), target.reshape(rows, n)
-        a = np.asarray(a_t, dtype=np.int64).reshape(-1)  # as the torch batch takes them
-        if a.size != rows or not bool(((a >= 0) & (a < actions)).all()):
-            raise ApclabError(f"OnlineInference.observe: needs an action in 0..{actions - 1} for each of {rows} "
-                              f"agents, got {a.tolist()}")
-        return s, a, target
-
-
 class OneAgentS2Inference(_CompiledWeights):
     """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
 
@@ -291,6 +275,21 @@ class AgentsS2Inference(_CompiledWeights):
         rows = slice(None) if rows is None else np.asarray(rows)
         for x in (self.s2, self._m, self._v, self._k):
             x[rows] = 0
+
+    def _checked(self, s_t: np.ndarray, a_t: int | np.ndarray, s_next: np.ndarray, rows: int):
+        """The transitions as the kernel reads them, (rows, n), (rows,), (rows, n), checked: it does not check
+        bounds."""
+        n, actions = self.model.obs_dim, self.model.n_actions
+        s, target = np.asarray(s_t, dtype=self.dtype), np.asarray(s_next, dtype=self.dtype)
+        if s.size != rows * n or target.size != rows * n:
+            raise ApclabError(f"OnlineInference.observe: needs {rows} agents' observations of {n} values, got "
+                              f"arrays of shapes {s.shape} and {target.shape}")
+        s, target = s.reshape(rows, n), target.reshape(rows, n)
+        a = np.asarray(a_t, dtype=np.int64).reshape(-1)  # as the torch batch takes them
+        if a.size != rows or not bool(((a >= 0) & (a < actions)).all()):
+            raise ApclabError(f"OnlineInference.observe: needs an action in 0..{actions - 1} for each of {rows} "
+                              f"agents, got {a.tolist()}")
+        return s, a, target
 
     def observe(self, s_t: np.ndarray, a_t: np.ndarray, s_next: np.ndarray) -> np.ndarray:
         """One transition per agent: s_t (N, n), a_t (N,), s_next (N, n) -> s2 (N, d) (updated in place by the
