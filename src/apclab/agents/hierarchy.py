@@ -250,14 +250,19 @@ class Lower:
 def _wall_guesses(table: np.ndarray, known: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """(B, n, 4) the neighbouring cell of each (cell, action) the table says stays put (a bump into a wall) and
     that was never witnessed (`known` False), where that neighbour lies inside the room; -1 elsewhere."""
-    h, w = shape
-    n = h * w
-    r, c = np.divmod(np.arange(n), w)
-    nr, nc = r[:, None] + MOVES[None, :, 0], c[:, None] + MOVES[None, :, 1]  # (n, 4)
-    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
-    neighbour = np.where(inside, nr * w + nc, -1)
-    stays = table == np.arange(n)[None, :, None]
+    neighbour, inside = _neighbours(shape)
+    stays = table == np.arange(len(inside))[None, :, None]
     return np.where(stays & ~known & inside[None], neighbour[None], -1)
+
+
+def _neighbours(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 4) the cell each move leads to from each cell of a room of `shape`, walls aside (-1 off the room),
+    and (n, 4) whether that cell lies inside the room."""
+    h, w = shape
+    r, c = np.divmod(np.arange(h * w), w)
+    nr, nc = r[:, None] + MOVES[None, :, 0], c[:, None] + MOVES[None, :, 1]
+    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
+    return np.where(inside, nr * w + nc, -1), inside
 
 
 def consistent_walls(tables: np.ndarray, known: np.ndarray, visited: np.ndarray,
@@ -269,12 +274,9 @@ def consistent_walls(tables: np.ndarray, known: np.ndarray, visited: np.ndarray,
     (`known` (P, n, 4) False), becomes the move into it. The learned tables' errors are almost all walls made
     up where the room is open (docs/experiments/planning-scale.md); this removes those the table contradicts
     by entering the cell from another side. Returns a new array."""
-    h, w = shape
-    n = h * w
-    r, c = np.divmod(np.arange(n), w)
-    nr, nc = r[:, None] + MOVES[None, :, 0], c[:, None] + MOVES[None, :, 1]  # (n, 4)
-    inside = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
-    neighbour = np.where(inside, nr * w + nc, 0)
+    neighbour, inside = _neighbours(shape)
+    neighbour = np.maximum(neighbour, 0)  # off the room: any index, masked by `inside`
+    n = len(inside)
     free = visited.copy()
     while True:  # the cells a move from a free cell enters are free
         p, cell = np.nonzero(free)
@@ -527,8 +529,8 @@ class Planner:
             self._free_cells(places, seen)
 
     def _free_cells(self, places: np.ndarray, seen: np.ndarray) -> None:
-        """With `consistent_walls`: the tables of `places` (sorted ids) made consistent with the cells the
-        exploration stood on there (`seen`, its rows for those places): `consistent_walls`."""
+        """The tables of `places` (sorted ids) made consistent (`consistent_walls`) with the cells the
+        exploration stood on there (`seen`: its rows for those places)."""
         n = self._tables.shape[1]
         visited = np.zeros((len(places), n), dtype=bool)
         row = np.searchsorted(places, seen[:, 0])
@@ -536,7 +538,7 @@ class Planner:
         visited[row, seen[:, 3]] = True
         self._tables[places] = consistent_walls(self._tables[places], self._known[places], visited,
                                                 self.lower.shape)
-        self.repair_reads += self._tables[places].size
+        self.repair_reads += len(places) * self._tables[0].size
 
     def refresh(self, layout: Layout, slot: np.ndarray, pos: np.ndarray, place: tuple[int, int],
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
