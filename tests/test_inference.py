@@ -178,39 +178,66 @@ def test_online_for_many_agents_equals_each_alone_when_they_restart_at_different
     assert not np.allclose(got[1], got[3])
 
 
-def test_compiled_agents_are_each_agent_alone_bit_for_bit_and_the_torch_batch_to_rounding(monkeypatch):
-    """Up to COMPILED_AGENTS agents of the basis variant run in one compiled call (`AgentsS2Inference`): each
-    agent's s2 is bitwise what the one-agent kernel gives it alone, restarted at the same steps (a bool mask and
-    indices alike), and the torch batch's to rounding."""
+@pytest.mark.parametrize("gemm", [False, True])
+def test_compiled_agents_are_each_agent_alone_and_the_torch_batch_to_rounding(monkeypatch, gemm):
+    """N agents of the basis variant run on `AgentsS2Inference`: below GEMM_AGENTS one agent after the other,
+    each agent's s2 bitwise what the one-agent kernel gives it alone, restarted at the same steps (a bool mask
+    and indices alike); from GEMM_AGENTS on one product of all agents' rows a layer, the same s2 to rounding.
+    Both are the torch batch's to rounding."""
     import apclab.inference as inference
 
+    monkeypatch.setattr(inference, "GEMM_AGENTS", 2 if gemm else 10**6)
     cfg, ds, model = _setup("basis", steps=2, episodes=5, tau=10)
     restarts = {1: {4}, 3: {2, 7}}
     many = OnlineInference(model, cfg.inference, agents=5)
-    assert isinstance(many._state, inference.AgentsS2Inference)
-    monkeypatch.setattr(inference, "COMPILED_AGENTS", 0)
-    batch = OnlineInference(model, cfg.inference, agents=5)
-    assert isinstance(batch._state, S2Inference)
+    assert isinstance(many._state, inference.AgentsS2Inference) and many._state.gemm == gemm
+    batch = S2Inference(model, cfg.inference, 5)
     alone = [OnlineInference(model, cfg.inference) for _ in range(5)]
     for t in range(ds.tau):
         rows = [i for i in range(5) if t in restarts.get(i, ())]
         many.reset(np.isin(np.arange(5), rows) if t == 7 else rows)
-        batch.reset(rows)
+        if rows:
+            batch.restart(torch.as_tensor(rows))
         for i in rows:
             alone[i].reset()
         got = many.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1])
         want = np.stack([alone[i].observe(ds.obs[i, t], ds.actions[i, t], ds.obs[i, t + 1]) for i in range(5)])
-        np.testing.assert_array_equal(got, want)
-        np.testing.assert_allclose(got, batch.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1]),
-                                   atol=1e-5, rtol=0)
+        if gemm:
+            np.testing.assert_allclose(got, want, atol=2e-6, rtol=0)
+        else:
+            np.testing.assert_array_equal(got, want)
+        obs = torch.as_tensor(ds.obs[:, t : t + 2], dtype=torch.float32)
+        np.testing.assert_allclose(got, batch.observe_batch(obs[:, 0], torch.as_tensor(ds.actions[:, t]),
+                                                            obs[:, 1]).numpy(), atol=1e-5, rtol=0)
     assert not np.allclose(got[1], got[3])
 
 
-def test_compiled_agents_refuse_what_their_kernel_would_read_out_of_bounds():
+def test_agents_in_one_product_read_weights_changed_between_transitions(monkeypatch):
+    """The agents' products read the model as it is now, like the one-agent kernel (torch version counters)."""
+    import apclab.inference as inference
+
+    monkeypatch.setattr(inference, "GEMM_AGENTS", 2)
+    cfg, ds, model = _setup("basis", episodes=4)
+    many, batch = OnlineInference(model, cfg.inference, agents=4), S2Inference(model, cfg.inference, 4)
+    for t in range(ds.tau):
+        obs = torch.as_tensor(ds.obs[:, t : t + 2], dtype=torch.float32)
+        want = batch.observe_batch(obs[:, 0], torch.as_tensor(ds.actions[:, t]), obs[:, 1]).numpy()
+        np.testing.assert_allclose(many.observe(ds.obs[:, t], ds.actions[:, t], ds.obs[:, t + 1]), want,
+                                   atol=2e-6, rtol=0)
+        with torch.no_grad():
+            model.hypernet.linears[t % 3].weight.mul_(-1.5)
+            model.transition.M.add_(0.01)
+
+
+@pytest.mark.parametrize("gemm", [False, True])
+def test_compiled_agents_refuse_what_their_kernel_would_read_out_of_bounds(monkeypatch, gemm):
+    import apclab.inference as inference
     from apclab.errors import ApclabError
 
+    monkeypatch.setattr(inference, "GEMM_AGENTS", 2 if gemm else 10**6)
     cfg, ds, model = _setup("basis", episodes=3)
     many = OnlineInference(model, cfg.inference, agents=3)
+    assert many._state.gemm == gemm
     obs, nxt = ds.obs[:, 0], ds.obs[:, 1]
     for bad in (np.array([0, 4, 1]), np.array([0, -1, 1]), np.array([0, 1])):
         with pytest.raises(ApclabError, match=r"^OnlineInference.observe: needs an action in 0..3 for each of 3 "

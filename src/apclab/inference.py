@@ -153,9 +153,9 @@ class S2Inference:
 
 
 _VERSION = torch.Tensor._version.__get__  # a tensor's in-place version count
-COMPILED_AGENTS = 48
-"""Most agents `OnlineInference` runs on the compiled kernel (window `current`), one after the other; more go
-to one torch batch, which is faster from about that many on (docs/performance.md)."""
+GEMM_AGENTS = 4
+"""From this many agents on, `AgentsS2Inference` runs each hypernet layer as one product of all agents' rows
+rather than agent after agent (faster from about there on, docs/performance.md)."""
 
 
 class _CompiledWeights:
@@ -177,23 +177,25 @@ class _CompiledWeights:
         self._versions: tuple[int, ...] | None = None
         self._acts = np.empty((model.cfg.hyper_layers, model.cfg.hyper_hidden), dtype=self.dtype)
 
-    def _layout(self) -> None:
-        """The weights as the kernel reads them, again if any parameter changed since the last time."""
+    def _layout(self) -> bool:
+        """The weights as the kernel reads them, again if any parameter changed since the last time (then True)."""
         versions = tuple(map(_VERSION, self._watched))
         if versions == self._versions:
-            return
+            return False
         layers = self.model.hypernet.linears
         ws = [layer.weight.detach().numpy() for layer in layers]
         bs = [layer.bias.detach().numpy() for layer in layers]
         hidden, n_hid = self.model.cfg.hyper_hidden, len(layers) - 2
         w_hid = np.stack(ws[1:-1]) if n_hid else np.empty((0, hidden, hidden), self.dtype)
         b_hid = np.stack(bs[1:-1]) if n_hid else np.empty((0, hidden), self.dtype)
-        # copies (W^T, a row per input unit, for the forward pass and the gradient alike): what the kernel reads
-        # changes only here
+        # copies (W^T, a row per input unit, for the forward pass and the gradient alike; M (K, A, n, n) as
+        # (A, n, n, K), K values to a cell): what the kernel reads changes only here
+        m_t = self.model.transition.M.detach().numpy().transpose(1, 2, 3, 0)
         self._weights = (np.ascontiguousarray(ws[0].T), bs[0].copy(),
                          np.ascontiguousarray(w_hid.transpose(0, 2, 1)), b_hid, np.ascontiguousarray(ws[-1].T),
-                         bs[-1].copy(), self.model.transition.M.detach().numpy().copy())  # M: (K, A, n, n)
+                         bs[-1].copy(), np.ascontiguousarray(m_t))
         self._versions = versions
+        return True
 
 class OneAgentS2Inference(_CompiledWeights):
     """`S2Inference` for one episode of the basis variant with the analytic gradient, as one compiled call.
@@ -208,8 +210,8 @@ class OneAgentS2Inference(_CompiledWeights):
     def __init__(self, model: APC, cfg: InferenceConfig):
         super().__init__(model, cfg, "OneAgentS2Inference")
         n_basis, obs_dim = model.transition.n_basis, model.obs_dim
-        self._u_now = np.empty((1, n_basis, obs_dim), dtype=self.dtype)
-        self._u = np.empty((0, n_basis, obs_dim), dtype=self.dtype)  # window "seen": inputs, targets so far
+        self._u_now = np.empty((1, obs_dim, n_basis), dtype=self.dtype)
+        self._u = np.empty((0, obs_dim, n_basis), dtype=self.dtype)  # window "seen": inputs, targets so far
         self._targets = np.empty((0, obs_dim), dtype=self.dtype)
         self.restart()
 
@@ -224,7 +226,7 @@ class OneAgentS2Inference(_CompiledWeights):
 
     def _remember(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Window `seen`: room for the newest transition (its target written here, its inputs by the kernel); the
-        inputs and targets of all so far, (t, K, n), (t, n)."""
+        inputs and targets of all so far, (t, n, K), (t, n)."""
         if self._t == len(self._u):  # grow by doubling: appending stays O(1) a transition
             cap = max(16, 2 * len(self._u))
             u, targets = np.empty((cap, *self._u.shape[1:]), self.dtype), np.empty((cap, target.size), self.dtype)
@@ -253,21 +255,36 @@ class OneAgentS2Inference(_CompiledWeights):
 
 
 class AgentsS2Inference(_CompiledWeights):
-    """`OneAgentS2Inference` for N agents at once (window `current`): one compiled call takes every agent's
-    newest transition, one agent after the other, each with its own Adam state and step count, so an agent's s2
-    is the one it would have alone, whenever it started (bit for bit against `OneAgentS2Inference`; to
-    rounding against `S2Inference`, tests/test_inference.py). For the few agents of a vector env, where a torch
-    batch of N rows still pays its per-op dispatch; `OnlineInference` takes it up to `COMPILED_AGENTS` agents."""
+    """`OneAgentS2Inference` for N agents at once (window `current`), each agent with its own Adam state and step
+    count, so that its s2 is the one it would have alone, whenever it started.
+
+    Below `GEMM_AGENTS` agents one compiled call takes every agent's newest transition, one agent after the
+    other (bit for bit `OneAgentS2Inference`'s s2). From `GEMM_AGENTS` on, each hypernet layer is one product of
+    all N agents' rows (`torch.mm` into buffers held here: N rows share each weight read, on torch's threads),
+    and the compiled kernels do what lies between (biases and ReLUs, the basis inputs and error gradients, Adam):
+    the same s2 to rounding. Against `S2Inference` both agree to rounding (tests/test_inference.py)."""
 
     def __init__(self, model: APC, cfg: InferenceConfig, agents: int):
         super().__init__(model, cfg, "AgentsS2Inference")
         if cfg.window != "current" or cfg.final_steps:
             raise ApclabError("AgentsS2Inference: needs inference.window = 'current' and no final_steps")
-        d = model.cfg.d
+        d, n_basis, obs_dim = model.cfg.d, model.transition.n_basis, model.obs_dim
         self.s2 = np.zeros((agents, d), dtype=self.dtype)
         self._m, self._v = np.zeros_like(self.s2), np.zeros_like(self.s2)  # Adam's moments
         self._k = np.zeros(agents, dtype=np.int64)  # each agent's Adam step count
-        self._u = np.empty((1, model.transition.n_basis, model.obs_dim), dtype=self.dtype)
+        self.gemm = agents >= GEMM_AGENTS
+        if not self.gemm:
+            self._u = np.empty((1, obs_dim, n_basis), dtype=self.dtype)
+            return
+        widths = [d] + [model.cfg.hyper_hidden] * model.cfg.hyper_layers + [n_basis]
+        # each layer's output, and the gradient at each layer's input (index 0: s2's), N rows each, with torch
+        # views of the same memory for the products
+        self._z = [np.empty((agents, w), self.dtype) for w in widths[1:]]
+        self._g = [np.empty((agents, w), self.dtype) for w in widths[:-1]]
+        self._g_w = np.empty((agents, n_basis), self.dtype)
+        self._u = np.empty((agents, obs_dim, n_basis), self.dtype)
+        self._tz, self._tg = [torch.from_numpy(z) for z in self._z], [torch.from_numpy(g) for g in self._g]
+        self._ts2, self._tg_w = torch.from_numpy(self.s2), torch.from_numpy(self._g_w)
 
     def restart(self, rows: np.ndarray | torch.Tensor | None = None) -> None:
         """New episodes in `rows` (indices or a bool mask; all agents if None): their s2 back to the prior 0 and
@@ -295,11 +312,33 @@ class AgentsS2Inference(_CompiledWeights):
         """One transition per agent: s_t (N, n), a_t (N,), s_next (N, n) -> s2 (N, d) (updated in place by the
         next call: copy it to keep it)."""
         c = self.cfg
-        self._layout()
+        if self._layout() and self.gemm:  # each layer's W^T (in, out), W (out, in) for the gradient, bias
+            w_in_t, b_in, w_hid_t, b_hid, w_out_t, b_out, _ = self._weights
+            pairs = [(w_in_t, b_in), *zip(w_hid_t, b_hid, strict=True), (w_out_t, b_out)]
+            self._layers = [(torch.from_numpy(w), torch.from_numpy(w.T.copy()), b) for w, b in pairs]
         s, a, target = self._checked(s_t, a_t, s_next, len(self.s2))
-        self._kernels.agents_inference_steps(
-            self.s2, self._m, self._v, self._k, *self._weights, s, a, target, c.lam, c.eta, c.adam_beta1,
-            c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts, self._u)
+        if not self.gemm:
+            self._kernels.agents_inference_steps(
+                self.s2, self._m, self._v, self._k, *self._weights, s, a, target, c.lam, c.eta, c.adam_beta1,
+                c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts, self._u)
+            return self.s2
+        kern, last = self._kernels, len(self._layers) - 1
+        kern.agents_lower_inputs(s, self._weights[-1], a, self._u)
+        for _ in range(c.steps_per_transition):
+            x = self._ts2
+            for i, (w_t, _, b) in enumerate(self._layers):  # forward: z_i = ReLU(z_{i-1} W_i^T + b_i), w the last
+                torch.mm(x, w_t, out=self._tz[i])
+                kern.add_bias(self._z[i], b, i < last)
+                x = self._tz[i]
+            kern.agents_error_grads(self._z[last], self._u, target, self._g_w)
+            g = self._tg_w
+            for i in range(last, -1, -1):  # back to s2, through each layer's inputs' ReLU
+                torch.mm(g, self._layers[i][1], out=self._tg[i])
+                if i:
+                    kern.through_relu(self._g[i], self._z[i - 1])
+                g = self._tg[i]
+            kern.agents_adam(self.s2, self._m, self._v, self._k, self._g[0], 2.0, c.lam, c.eta, c.adam_beta1,
+                             c.adam_beta2, c.adam_eps)
         return self.s2
 
 
@@ -339,7 +378,7 @@ class OnlineInference:
     >>> many.reset([3])                               # agent 3 starts a new episode; the others go on
 
     One agent of the basis variant runs on `OneAgentS2Inference` (one compiled call a step), and so do up to
-    `COMPILED_AGENTS` agents with window `current` (`AgentsS2Inference`, one call for all); everything else on
+    N agents with window `current` (`AgentsS2Inference`: compiled calls for all at once); everything else on
     `S2Inference`, with the same s2 to rounding. With N agents every agent's s2 is the one it would have alone
     (to rounding), whenever each started.
     Restarting some agents while the others go on needs `window = "current"` (S2Inference.restart).
@@ -361,8 +400,8 @@ class OnlineInference:
                 self._state.restart()
             elif self.agents is None and compiled:
                 self._state = OneAgentS2Inference(self.model, self.cfg)
-            elif (compiled and self.agents is not None and self.agents <= COMPILED_AGENTS
-                  and self.cfg.window == "current" and not self.cfg.final_steps):
+            elif (compiled and self.agents is not None and self.cfg.window == "current"
+                  and not self.cfg.final_steps):
                 self._state = AgentsS2Inference(self.model, self.cfg, self.agents)
             else:
                 self._state = S2Inference(self.model, self.cfg, self.agents or 1, next(self.model.parameters()).device)

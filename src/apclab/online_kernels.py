@@ -65,13 +65,17 @@ def _masked_dots(out: np.ndarray, rows: np.ndarray, g: np.ndarray, on: np.ndarra
         out[i] = _dot(rows[i], g) if on[i] > 0 else 0.0
 
 
-@numba.njit(cache=True, nogil=True)
-def _lower_inputs(s: np.ndarray, M: np.ndarray, a: int, u: np.ndarray) -> None:
-    """u[k] = s^T M[k, a] (eq. 9's s2-independent part): s (n,), M (K, A, n, n) -> u (K, n), written in place."""
-    u[:] = 0
-    for k in range(M.shape[0]):
-        for i in range(s.shape[0]):
-            _axpy(u[k], s[i], M[k, a, i])
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _lower_inputs(s: np.ndarray, Mt: np.ndarray, a: int, u: np.ndarray) -> None:
+    """u = s^T M[:, a] (eq. 9's s2-independent part) with M laid out as Mt (A, n, n, K): u[j, k] = sum_i s[i]
+    M_k[a][i, j], u (n, K) written in place; a row of Mt per input cell, added where s is not 0."""
+    flat, rows = u.reshape(-1), Mt[a]
+    flat[:] = 0
+    for i in range(s.shape[0]):
+        if s[i] != 0:
+            row = rows[i].reshape(-1)
+            for j in range(flat.shape[0]):
+                flat[j] += s[i] * row[j]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -84,9 +88,9 @@ def inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t
     on s2 (d,), m (d,), v (d,); returns the new Adam step count (k is the count before).
 
     The hypernet's layers come as W^T (rows are input units): w_in_t (d, H), w_hid_t (L-1, H, H), w_out_t
-    (H, K), and their biases. First u[-1] = s^T M[:, a] (eq. 9's s2-independent part; s (n,), M (K, A, n, n));
-    then u (t, K, n) and target (t, n) are the transitions whose mean error is descended (t = 1: the newest,
-    window `current`). acts (L, H) holds the hidden activations."""
+    (H, K), and their biases, and M as Mt (A, n, n, K). First u[-1] = s^T M[:, a] (eq. 9's s2-independent
+    part, `_lower_inputs`; s (n,)); then u (t, n, K) and target (t, n) are the transitions whose mean error is
+    descended (t = 1: the newest, window `current`). acts (L, H) holds the hidden activations."""
     _lower_inputs(s, M, a, u[u.shape[0] - 1])
     return _steps(s2, m, v, k, w_in_t, b_in, w_hid_t, b_hid, w_out_t, b_out, u, target, lam, eta, beta1, beta2,
                   eps, steps, acts)
@@ -99,7 +103,7 @@ def agents_inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: np.n
                            lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
                            acts: np.ndarray, u: np.ndarray) -> None:
     """`inference_steps` for N agents on their newest transitions (window `current`), one after the other in
-    one call: s2, m, v (N, d) and the step counts k (N,) in place; s (N, n), a (N,), target (N, n); u (1, K, n)
+    one call: s2, m, v (N, d) and the step counts k (N,) in place; s (N, n), a (N,), target (N, n); u (1, n, K)
     and acts (L, H) are scratch. Each agent's s2 is the one it would have alone, bit for bit."""
     for i in range(s2.shape[0]):
         _lower_inputs(s[i], M, a[i], u[0])
@@ -108,18 +112,59 @@ def agents_inference_steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: np.n
 
 
 @numba.njit(cache=True, nogil=True)
+def agents_lower_inputs(s: np.ndarray, Mt: np.ndarray, a: np.ndarray, u: np.ndarray) -> None:
+    """`_lower_inputs` for each of N agents: s (N, n), a (N,), Mt (A, n, n, K) -> u (N, n, K)."""
+    for i in range(s.shape[0]):
+        _lower_inputs(s[i], Mt, a[i], u[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def add_bias(z: np.ndarray, b: np.ndarray, relu: bool) -> None:
+    """z (N, H) += b in place, then the ReLU where `relu`: a layer's output after its product."""
+    for i in range(z.shape[0]):
+        row = z[i]
+        for j in range(row.shape[0]):
+            x = row[j] + b[j]
+            row[j] = x if not relu or x > 0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def through_relu(g: np.ndarray, acts: np.ndarray) -> None:
+    """g (N, H) set to 0 where acts (N, H) is not > 0: a gradient back through the ReLU that made acts."""
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            if not acts[i, j] > 0:
+                g[i, j] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def agents_error_grads(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
+    """`_error_grad` for each of N agents' newest transition: w (N, K), u (N, n, K), target (N, n) -> g_w (N, K)."""
+    for i in range(w.shape[0]):
+        _error_grad(w[i], u[i:i + 1], target[i:i + 1], g_w[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def agents_adam(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: np.ndarray, g_s2: np.ndarray, scale: float,
+                lam: float, eta: float, beta1: float, beta2: float, eps: float) -> None:
+    """`_adam` for each of N agents, each with its own step count: s2, m, v (N, d) and k (N,) in place."""
+    for i in range(s2.shape[0]):
+        k[i] = _adam(s2[i], m[i], v[i], k[i], g_s2[i], scale, lam, eta, beta1, beta2, eps)
+
+
+@numba.njit(cache=True, nogil=True)
 def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndarray, b_in: np.ndarray,
            w_hid_t: np.ndarray, b_hid: np.ndarray, w_out_t: np.ndarray, b_out: np.ndarray, u: np.ndarray,
            target: np.ndarray, lam: float, eta: float, beta1: float, beta2: float, eps: float, steps: int,
            acts: np.ndarray) -> int:
-    """The Adam steps of `inference_steps`, on inputs u (t, K, n) already made."""
+    """The Adam steps of `inference_steps`, on inputs u (t, n, K) already made."""
     d, layers, n_basis = s2.shape[0], acts.shape[0], w_out_t.shape[1]
-    t_len, n = u.shape[0], u.shape[2]
+    t_len = u.shape[0]
     w = np.empty(n_basis, s2.dtype)
     g_w = np.empty(n_basis, s2.dtype)
-    pre = np.empty(n, s2.dtype)
     g = np.empty(acts.shape[1], s2.dtype)
     g_next = np.empty(acts.shape[1], s2.dtype)
+    g_s2 = np.empty(d, s2.dtype)
     nonzero = np.empty(max(d, n_basis, acts.shape[1]), np.int64)
     scale = 2.0 / t_len
     for _ in range(steps):
@@ -135,31 +180,44 @@ def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndar
             np.maximum(y, 0, y)
         w[:] = b_out
         _rows_times(w, acts[layers - 1], w_out_t, nonzero)
-        # the error's gradient in w: mean over t of 2 (ReLU(w u_t) - target_t) ReLU'(w u_t) u_t^T (eq. 9-10)
-        g_w[:] = 0
-        for t in range(t_len):
-            pre[:] = 0
-            for kk in range(n_basis):
-                _axpy(pre, w[kk], u[t, kk])
-            for j in range(n):
-                pre[j] = pre[j] - target[t, j] if pre[j] > 0 else 0.0
-            for kk in range(n_basis):
-                acc = 0.0
-                for j in range(n):
-                    acc += u[t, kk, j] * pre[j]
-                g_w[kk] += acc
+        _error_grad(w, u, target, g_w)
         # back through the hypernet to s2, each layer's gradient through its inputs' ReLU
         _masked_dots(g, w_out_t, g_w, acts[layers - 1])
         for layer in range(layers - 1, 0, -1):
             _masked_dots(g_next, w_hid_t[layer - 1], g, acts[layer - 1])
             g, g_next = g_next, g
-        # Adam (torch.optim.Adam's update), with the prior's gradient 2 lam s2
-        k += 1
-        bias1 = 1.0 - beta1**k
-        root2 = (1.0 - beta2**k) ** 0.5
         for i in range(d):
-            gi = _dot(w_in_t[i], g) * scale + 2.0 * lam * s2[i]
-            m[i] = beta1 * m[i] + (1.0 - beta1) * gi
-            v[i] = beta2 * v[i] + (1.0 - beta2) * gi * gi
-            s2[i] -= (eta / bias1) * m[i] / (np.sqrt(v[i]) / root2 + eps)
+            g_s2[i] = _dot(w_in_t[i], g)
+        k = _adam(s2, m, v, k, g_s2, scale, lam, eta, beta1, beta2, eps)
+    return k
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
+    """The error's gradient in the mixture weights w (K,), up to eq. 1's factor 2/t: the sum over t of
+    (ReLU(w u_t) - target_t) ReLU'(w u_t) u_t (eq. 9-10); u (t, n, K) (a row of K values per cell, so that the
+    sums over K vectorize), target (t, n). Its sums reassociated."""
+    g_w[:] = 0
+    for t in range(u.shape[0]):
+        for j in range(u.shape[1]):
+            e = _dot(w, u[t, j])
+            if e > 0:
+                e -= target[t, j]
+                for kk in range(g_w.shape[0]):
+                    g_w[kk] += e * u[t, j, kk]
+
+
+@numba.njit(cache=True, nogil=True)
+def _adam(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, g_s2: np.ndarray, scale: float, lam: float,
+          eta: float, beta1: float, beta2: float, eps: float) -> int:
+    """torch.optim.Adam's update of s2 (d,) in place, on the gradient scale * g_s2 + 2 lam s2 (the prior's);
+    returns the step count after it."""
+    k += 1
+    bias1 = 1.0 - beta1**k
+    root2 = (1.0 - beta2**k) ** 0.5
+    for i in range(s2.shape[0]):
+        gi = g_s2[i] * scale + 2.0 * lam * s2[i]
+        m[i] = beta1 * m[i] + (1.0 - beta1) * gi
+        v[i] = beta2 * v[i] + (1.0 - beta2) * gi * gi
+        s2[i] -= (eta / bias1) * m[i] / (np.sqrt(v[i]) / root2 + eps)
     return k
