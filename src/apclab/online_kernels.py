@@ -57,12 +57,31 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
     return acc
 
 
-@numba.njit(cache=True, nogil=True)
-def _masked_dots(out: np.ndarray, rows: np.ndarray, g: np.ndarray, on: np.ndarray) -> None:
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _masked_dots(out: np.ndarray, rows: np.ndarray, g: np.ndarray, on: np.ndarray, nonzero: np.ndarray) -> None:
     """out[i] = rows[i] . g where on[i] > 0, else 0: a layer's gradient back through W^T's rows, with its input
-    units' ReLU applied (`on` holds their activations)."""
+    units' ReLU applied (`on` holds their activations). Four rows a pass, so that g is loaded a quarter as
+    often; each dot summed as `_dot` sums it."""
+    count = 0
     for i in range(out.shape[0]):
-        out[i] = _dot(rows[i], g) if on[i] > 0 else 0.0
+        out[i] = 0.0
+        nonzero[count] = i
+        count += on[i] > 0
+    i = 0
+    while i + 4 <= count:
+        i0, i1, i2, i3 = nonzero[i], nonzero[i + 1], nonzero[i + 2], nonzero[i + 3]
+        r0, r1, r2, r3 = rows[i0], rows[i1], rows[i2], rows[i3]
+        a0, a1, a2, a3 = r0[0] * g[0], r1[0] * g[0], r2[0] * g[0], r3[0] * g[0]
+        for j in range(1, g.shape[0]):
+            a0 += r0[j] * g[j]
+            a1 += r1[j] * g[j]
+            a2 += r2[j] * g[j]
+            a3 += r3[j] * g[j]
+        out[i0], out[i1], out[i2], out[i3] = a0, a1, a2, a3
+        i += 4
+    while i < count:
+        out[nonzero[i]] = _dot(rows[nonzero[i]], g)
+        i += 1
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"contract"})
@@ -182,9 +201,9 @@ def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndar
         _rows_times(w, acts[layers - 1], w_out_t, nonzero)
         _error_grad(w, u, target, g_w)
         # back through the hypernet to s2, each layer's gradient through its inputs' ReLU
-        _masked_dots(g, w_out_t, g_w, acts[layers - 1])
+        _masked_dots(g, w_out_t, g_w, acts[layers - 1], nonzero)
         for layer in range(layers - 1, 0, -1):
-            _masked_dots(g_next, w_hid_t[layer - 1], g, acts[layer - 1])
+            _masked_dots(g_next, w_hid_t[layer - 1], g, acts[layer - 1], nonzero)
             g, g_next = g_next, g
         for i in range(d):
             g_s2[i] = _dot(w_in_t[i], g)
