@@ -9,9 +9,10 @@
 3. Online inference latency: one `observe()` for one agent, one thread.
 4. Scaling: episodes/s and peak memory as tau, d and the number of (generated) rooms grow, each in a process
    of its own.
-5. Online inference for N agents at once (`observe_batch_us`, online_agents.py), the planners' model evaluations
-   per second (planning_rate.py, debug hierarchy) and the image model's training frames/s (vision_rate.py,
-   `--vision-presets`, default small; the paper preset's step takes a minute or more on 2 CPU cores).
+5. Online inference for N agents at once (`observe_batch_us` on one thread, `observe_batch_us_all_threads` on
+   all, online_agents.py), the planners' model evaluations per second (planning_rate.py, debug hierarchy) and
+   the image model's training frames/s (vision_rate.py, `--vision-presets`, default small; the paper preset's
+   step takes a minute or more on 2 CPU cores).
 Writes benchmarks/results.json and prints a table. docs/performance.md has the numbers and the machine.
 """
 
@@ -301,6 +302,7 @@ def main() -> None:
     marks.append(("scaling", time.perf_counter()))
     # 5. Many agents, planning, the image model.
     agents = agent_latencies(model, cfg.inference, [1, 16, 64, 256])
+    agents_all = agent_latencies(model, cfg.inference, [16, 64, 256], threads=os.cpu_count() or 1)
     marks.append(("agents", time.perf_counter()))
     planning = planning_rates("debug")
     marks.append(("planning", time.perf_counter()))
@@ -327,6 +329,8 @@ def main() -> None:
         "scaling": scale,
         "observe_batch_us": {str(k): v["per_call_us"] for k, v in agents.items()},
         "observe_batch_per_agent_us": {str(k): v["per_agent_us"] for k, v in agents.items()},
+        "observe_batch_us_all_threads": {str(k): v["per_call_us"] for k, v in agents_all.items()},
+        "observe_batch_threads": {"observe_batch_us": 1, "observe_batch_us_all_threads": os.cpu_count() or 1},
         "planner_evaluations_per_s": planning["apc_evaluations_per_s"],
         "graph_search_evaluations_per_s": planning["graph_evaluations_per_s"], "planning": planning,
         "vision_frames_per_s": vision[0]["frames_per_s"], "vision_gflops": vision[0]["gflops"], "vision": vision,
@@ -351,8 +355,10 @@ def main() -> None:
     print(f"online observe(): median {results['observe_median_us']:.0f} us, p99 {results['observe_p99_us']:.0f} us "
           f"(reference paths: {results['observe_reference_paths_median_us']:.0f}, "
           f"{results['observe_reference_paths_p99_us']:.0f})")
-    print("online observe() of N agents (per call / per agent, us): " + ", ".join(
+    print("online observe() of N agents (per call / per agent, us), one thread: " + ", ".join(
         f"N={k}: {v['per_call_us']:.0f} / {v['per_agent_us']:.1f}" for k, v in agents.items()))
+    print(f"  on {os.cpu_count()} threads: " + ", ".join(
+        f"N={k}: {v['per_call_us']:.0f} / {v['per_agent_us']:.1f}" for k, v in agents_all.items()))
     print(f"planning ({planning['world_rooms']} rooms, {planning['queries']} queries): APC "
           f"{planning['apc_evaluations_per_s']:.0f} evaluations/s "
           f"({planning['apc_evaluations_per_query']:.1f} a query), "

@@ -1,11 +1,11 @@
 """Online inference of s2 for N agents at once (`OnlineInference(agents=N)`), and the SB3 vector wrapper.
 
     python benchmarks/online_agents.py [--preset small] [--agents 1,16,64,256] [--kernels auto|torch]
-                                       [--steps-per-transition 1]
+                                       [--steps-per-transition 1] [--threads 1]
 
-Times one `observe` of N agents (one transition each, one torch thread; median of `--steps` calls after a
-warm-up), per call and per agent, on a freshly initialised model of the preset (weights do not change the
-time). Prints one JSON object; docs/performance.md quotes it with the machine."""
+Times one `observe` of N agents (one transition each, on `--threads` torch threads, default one; median of
+`--steps` calls after a warm-up), per call and per agent, on a freshly initialised model of the preset (weights
+do not change the time). Prints one JSON object; docs/performance.md quotes it with the machine."""
 
 from __future__ import annotations
 
@@ -24,11 +24,13 @@ from apclab.inference import OnlineInference
 from apclab.models.apc import APC
 
 
-def agent_latencies(model: APC, inf, agents_list: list[int], steps: int = 200) -> dict[int, dict[str, float]]:
+def agent_latencies(model: APC, inf, agents_list: list[int], steps: int = 200,
+                    threads: int = 1) -> dict[int, dict[str, float]]:
     """Median time of one `observe` of N agents (one transition each, random one-hot observations of the model's
-    size, some agents restarted every 15 calls as in a vector env), per call and per agent, one torch thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    size, some agents restarted every 15 calls as in a vector env), per call and per agent, on `threads` torch
+    threads (the agents' products use them from `GEMM_AGENTS` agents on)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
     n, rows = model.obs_dim, {}
     for agents in agents_list:
         online = OnlineInference(model, inf, agents=agents)
@@ -45,7 +47,7 @@ def agent_latencies(model: APC, inf, agents_list: list[int], steps: int = 200) -
                 times.append(time.perf_counter() - t0)
         med = statistics.median(times)
         rows[agents] = {"per_call_us": med * 1e6, "per_agent_us": med * 1e6 / agents}
-    torch.set_num_threads(threads)
+    torch.set_num_threads(before)
     return rows
 
 
@@ -56,6 +58,7 @@ def main() -> None:
     ap.add_argument("--kernels", default="auto", choices=["auto", "torch"],
                     help="the model's matmul: auto (oneDNN for 2+ rows) or torch (MKL)")
     ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for the agents' products (default 1)")
     ap.add_argument("--steps-per-transition", type=int, default=1, help="Adam steps per transition (default 1, "
                     "as context-rl's online inference)")
     args = ap.parse_args()
@@ -65,8 +68,9 @@ def main() -> None:
     cfg = replace(cfg, model=replace(cfg.model, matmul=args.kernels),
                   inference=replace(cfg.inference, window="current", steps_per_transition=args.steps_per_transition))
     model = APC(cfg.model, 25, 4).eval()
-    rows = agent_latencies(model, cfg.inference, [int(x) for x in args.agents.split(",")], args.steps)
-    print(json.dumps({"preset": args.preset, "kernels": args.kernels, "window": "current",
+    rows = agent_latencies(model, cfg.inference, [int(x) for x in args.agents.split(",")], args.steps,
+                           args.threads)
+    print(json.dumps({"preset": args.preset, "kernels": args.kernels, "window": "current", "threads": args.threads,
                       "steps_per_transition": cfg.inference.steps_per_transition, "agents": rows,
                       "cpu": platform.processor() or platform.machine(), "torch": torch.__version__}))
 
