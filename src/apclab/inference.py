@@ -50,6 +50,9 @@ class S2Inference:
         self._u: list[torch.Tensor] = []  # s2-independent inputs of the transitions seen (window "seen")
         self._targets: list[torch.Tensor] = []
         self.analytic = cfg.gradient == "analytic" and not model.recurrent
+        # one-hot s_t as the rows of M they pick, read in place (BasisTransition.error_grad_rows)
+        self._rows = (self.analytic and cfg.window == "current" and self.s2.device.type == "cpu"
+                      and dtype in (torch.float32, torch.float64))
 
     def restart(self, rows: torch.Tensor) -> None:
         """New episodes in `rows` (indices or a (B,) bool mask): their s2 back to the prior 0 and their Adam state
@@ -117,11 +120,18 @@ class S2Inference:
                 w0, hidden = hyper.forward_saving(self.s2[:1])
                 eye = torch.eye(transition.n_basis, dtype=self.s2.dtype, device=self.s2.device)
                 jacobian = hyper.input_grad([h.expand(len(eye), -1) for h in hidden], eye)  # (K, d): dw/ds2 at 0
-                g_w = transition.error_grad(w0.expand(len(self.s2), -1), u, target)
+                g_w = self._error_grad(w0.expand(len(self.s2), -1), u, target)
                 return linear(g_w, jacobian.t(), matmul=hyper.matmul, min_rows=1)  # g_w @ jacobian
             w, hidden = hyper.forward_saving(self.s2)
-            g = hyper.input_grad(hidden, transition.error_grad(w, u, target))
+            g = hyper.input_grad(hidden, self._error_grad(w, u, target))
             return g.add_(self.s2, alpha=2 * self.cfg.lam)
+
+    def _error_grad(self, w: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """`BasisTransition.error_grad`, or `error_grad_rows` where u holds the rows of M (int64) that one-hot
+        s_t pick."""
+        if u.dtype == torch.int64:
+            return self.model.transition.error_grad_rows(w, u, target)
+        return self.model.transition.error_grad(w, u, target)
 
     def _descend(self, u: torch.Tensor, target: torch.Tensor, seen: bool) -> None:
         """One Adam step on s2 down the errors of `u`, `target` + lam ||s2||^2 (eq. 1-2)."""
@@ -137,13 +147,18 @@ class S2Inference:
 
     def observe_batch(self, s_t: torch.Tensor, a_t: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """One transition per episode: s_t (B, n), a_t (B,), s_next (B, n) -> updated s2 (B, d)."""
+        keep = self.cfg.window == "seen" or bool(self.cfg.final_steps)  # the inputs, for later steps
         with torch.no_grad():
-            u_t = self.model.lower_inputs(s_t[:, None], a_t[:, None])[:, 0]
-        if self.cfg.window == "seen" or self.cfg.final_steps:
+            rows = self.model.transition.one_hot_rows(s_t, a_t) if self._rows else None
+            u_t = self.model.lower_inputs(s_t[:, None], a_t[:, None])[:, 0] if rows is None or keep else None
+        if keep:
             self._u.append(u_t)
             self._targets.append(s_next)
         seen = self.cfg.window == "seen"
-        u, target = (torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)) if seen else (u_t, s_next)
+        if seen:
+            u, target = torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)
+        else:  # the newest transition: its rows of M where s_t is one-hot (the same steps with final_steps)
+            u, target = (u_t if rows is None else rows), s_next
         for _ in range(self.cfg.steps_per_transition):
             self._descend(u, target, seen)
         if self.model.recurrent and self.cfg.window == "current":

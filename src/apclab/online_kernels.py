@@ -164,6 +164,20 @@ def agents_error_grads(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np
 
 
 @numba.njit(cache=True, nogil=True)
+def gathered_error_grads(w: np.ndarray, rows: np.ndarray, cells: np.ndarray, target: np.ndarray, scale: float,
+                         g_w: np.ndarray) -> None:
+    """`agents_error_grads` for one-hot s_t, times `scale`: episode i's inputs s_t^T M[:, a_t] are row rows[i]
+    of M laid out as cells (A n, n, K) (the row of s_t's cell under a_t), read in place rather than gathered.
+    w (B, K), rows (B,), target (B, n) -> g_w (B, K). Each episode alone, so its result does not depend on the
+    batch."""
+    for i in range(w.shape[0]):
+        r = rows[i]
+        _error_grad(w[i], cells[r:r + 1], target[i:i + 1], g_w[i])
+        for kk in range(g_w.shape[1]):
+            g_w[i, kk] *= scale
+
+
+@numba.njit(cache=True, nogil=True)
 def agents_adam(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: np.ndarray, g_s2: np.ndarray, scale: float,
                 lam: float, eta: float, beta1: float, beta2: float, eps: float) -> None:
     """`_adam` for each of N agents, each with its own step count: s2, m, v (N, d) and k (N,) in place."""

@@ -38,6 +38,7 @@ class BasisTransition(nn.Module):
         self.M = nn.Parameter(noise)
         self.matmul = matmul  # kernels of the frozen-model products (kernels.py)
         self._regrouped: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A, n, K*n), while M is unchanged
+        self._by_cells: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A*n, n, K), the same way
 
     def _by_action(self) -> torch.Tensor:
         """M regrouped as (A, n, K*n), one product per action; without autograd the copy is kept until M changes
@@ -49,6 +50,29 @@ class BasisTransition(nn.Module):
         if self._regrouped is None or self._regrouped[0] != key:
             self._regrouped = (key, self.M.detach().permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n))
         return self._regrouped[1]
+
+    def one_hot_rows(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor | None:
+        """Where every row of s (R, n) is one-hot and every action a (R,) in 0..A-1: the row a n + i of M laid
+        out as (A n, n, K) that each s^T M[:, a] is (i the cell that is on), (R,) int64; otherwise None."""
+        if not (_one_hot(s) and bool(((a >= 0) & (a < self.n_actions)).all())):
+            return None
+        return a * self.obs_dim + s.argmax(-1)
+
+    def error_grad_rows(self, w: torch.Tensor, rows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """`error_grad` for one-hot s_t given as `one_hot_rows` (window `current`, CPU, no autograd): the rows
+        are read from M in place by one compiled call, nothing gathered; each episode alone, so that its
+        gradient does not depend on the batch. w (B, K), rows (B,), target (B, n) -> (B, K)."""
+        from apclab import online_kernels  # numba compiles (or loads its cache) on first use
+
+        key = (self.M._version, self.M.data_ptr())
+        if self._by_cells is None or self._by_cells[0] != key:
+            cells = self.M.detach().permute(1, 2, 3, 0).reshape(self.n_actions * self.obs_dim, self.obs_dim, -1)
+            self._by_cells = (key, cells.contiguous())
+        w = w.contiguous()
+        g_w = torch.empty_like(w)
+        online_kernels.gathered_error_grads(w.numpy(), rows.numpy(), self._by_cells[1].numpy(),
+                                            target.contiguous().numpy(), 2.0, g_w.numpy())
+        return g_w
 
     def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """u[b, t, k] = s_t^T M_k[a_t]: (B, T, n), (B, T) -> (B, T, K, n)."""
