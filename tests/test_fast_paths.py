@@ -137,14 +137,10 @@ def test_analytic_gradient_equals_autograd_at_paper_size(window):
 
 
 @onednn
-@pytest.mark.parametrize("name,rows_per_pass", [("paper", 384), ("small", 384), ("paper", 16)])
-def test_an_episodes_s2_does_not_depend_on_its_batch(monkeypatch, name, rows_per_pass):
+@pytest.mark.parametrize("name", ["paper", "small"])
+def test_an_episodes_s2_does_not_depend_on_its_batch(name):
     """Every product of inference rounds a row the same whatever the rows around it (oneDNN's, elementwise
-    sums), so any sub-batch of 2 or more episodes gives bitwise the s2 of the whole batch, also where the
-    gradient's passes split the batch into chunks (`ROWS_PER_PASS`)."""
-    import apclab.inference as inference
-
-    monkeypatch.setattr(inference, "ROWS_PER_PASS", rows_per_pass)
+    sums), so any sub-batch of 2 or more episodes gives bitwise the s2 of the whole batch."""
     ds, obs, act = _data(episodes=64)
     cfg, model = _model(name, ds.obs_dim)
     whole = infer(model, obs, act, cfg.inference, trajectory=True)

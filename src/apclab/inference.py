@@ -25,10 +25,6 @@ from apclab.kernels import linear
 from apclab.models.apc import APC
 from apclab.models.transition import BasisTransition
 
-ROWS_PER_PASS = 384
-"""Episodes whose gradient one pass takes (hypernet forward, error term, back to s2): the activations of this
-many rows stay in cache between the products, 20-25% faster than one pass over 1024 (docs/performance.md)."""
-
 
 class S2Inference:
     """Running inference of s2 for a batch of episodes, one transition at a time.
@@ -126,11 +122,8 @@ class S2Inference:
                 jacobian = hyper.input_grad([h.expand(len(eye), -1) for h in hidden], eye)  # (K, d): dw/ds2 at 0
                 g_w = self._error_grad(w0.expand(len(self.s2), -1), u, target)
                 return linear(g_w, jacobian.t(), matmul=hyper.matmul, min_rows=1)  # g_w @ jacobian
-            g = torch.empty_like(self.s2)
-            for i in range(0, len(g), ROWS_PER_PASS):  # a few passes over chunks of episodes, not one per episode
-                rows = slice(i, i + ROWS_PER_PASS)
-                w, hidden = hyper.forward_saving(self.s2[rows])
-                g[rows] = hyper.input_grad(hidden, self._error_grad(w, u[rows], target[rows]))
+            w, hidden = hyper.forward_saving(self.s2)
+            g = hyper.input_grad(hidden, self._error_grad(w, u, target))
             return g.add_(self.s2, alpha=2 * self.cfg.lam)
 
     def _error_grad(self, w: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
