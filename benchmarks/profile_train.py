@@ -64,7 +64,9 @@ def main() -> None:
     timed(hyper, "forward_saving", "hypernet forward (inference)")
     timed(hyper, "input_grad", "hypernet input gradient")
     timed(transition, "lower_inputs", "s_t^T M_k[a_t]")
+    timed(transition, "one_hot_rows", "s_t^T M_k[a_t]")  # one-hot s_t: the rows of M they pick, nothing gathered
     timed(transition, "error_grad", "error term and its gradient in w")
+    timed(transition, "error_grad_rows", "error term and its gradient in w")  # those rows read in place
     timed(S2Inference, "_adam", "Adam on s2")
     walls, learn_walls = [], []
     for _ in range(args.updates):  # train_step's two halves, timed apart

@@ -180,3 +180,30 @@ def test_one_hot_inputs_are_gathered_to_the_products_values_bitwise(matmul):
         out = transition.lower_inputs(obs[:, :-1], bad)
         assert torch.equal(out[3, 2], torch.zeros_like(out[3, 2])) and torch.equal(out[4:], gathered[4:])
     assert torch.equal(transition.lower_inputs(obs[:, :-1], act).detach(), gathered)  # with autograd: products
+
+
+def test_one_hot_rows_are_read_in_place_to_the_gathered_inputs_gradient():
+    """Batched inference reads a one-hot s_t as the row of M it picks (`one_hot_rows`, `error_grad_rows`):
+    the error term's gradient is the one on the gathered inputs to rounding; anything not one-hot, or an action
+    outside 0..A-1, falls back to the inputs (None)."""
+    ds, obs, act = _data(episodes=64, tau=6)
+    torch.manual_seed(0)
+    transition = BasisTransition(ds.obs_dim, 4, 8)
+    s, a, target = obs[:, 0], act[:, 0], obs[:, 1]
+    w = torch.randn(64, 8)
+    with torch.no_grad():
+        rows = transition.one_hot_rows(s, a)
+        assert torch.equal(rows, a * ds.obs_dim + s.argmax(-1))
+        u = transition.lower_inputs(s[:, None], a[:, None])[:, 0]
+        torch.testing.assert_close(transition.error_grad_rows(w, rows, target), transition.error_grad(w, u, target),
+                                   atol=1e-5, rtol=1e-5)
+        for change in ("half", "two", "none", "nan"):
+            bad = s.clone()
+            bad[5] = {"half": 0.5 * s[5], "two": s[5] + s[6], "none": 0 * s[5], "nan": s[5] + float("nan")}[change]
+            if change == "two" and torch.equal(s[5], s[6]):
+                continue
+            assert transition.one_hot_rows(bad, a) is None, change
+        for action in (-1, 4):
+            wrong = a.clone()
+            wrong[7] = action
+            assert transition.one_hot_rows(s, wrong) is None

@@ -164,6 +164,27 @@ def agents_error_grads(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np
 
 
 @numba.njit(cache=True, nogil=True)
+def one_hot_rows(s: np.ndarray, a: np.ndarray, n_actions: int, rows: np.ndarray) -> bool:
+    """Whether every row of s (R, n) is one-hot (one value 1, the others 0) and every action a (R,) in
+    0..n_actions-1; if so rows (R,) holds a n + the cell that is on. One pass, stopping at the first that is not."""
+    n = s.shape[1]
+    for i in range(s.shape[0]):
+        if not 0 <= a[i] < n_actions:
+            return False
+        on = -1
+        for j in range(n):
+            x = s[i, j]
+            if x == 1 and on < 0:
+                on = j
+            elif x != 0:
+                return False
+        if on < 0:
+            return False
+        rows[i] = a[i] * n + on
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
 def gathered_error_grads(w: np.ndarray, rows: np.ndarray, cells: np.ndarray, target: np.ndarray, scale: float,
                          g_w: np.ndarray) -> None:
     """`agents_error_grads` for one-hot s_t, times `scale`: episode i's inputs s_t^T M[:, a_t] are row rows[i]

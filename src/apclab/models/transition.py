@@ -54,9 +54,13 @@ class BasisTransition(nn.Module):
     def one_hot_rows(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor | None:
         """Where every row of s (R, n) is one-hot and every action a (R,) in 0..A-1: the row a n + i of M laid
         out as (A n, n, K) that each s^T M[:, a] is (i the cell that is on), (R,) int64; otherwise None."""
-        if not (_one_hot(s) and bool(((a >= 0) & (a < self.n_actions)).all())):
-            return None
-        return a * self.obs_dim + s.argmax(-1)
+        from apclab import online_kernels
+
+        rows = torch.empty(len(s), dtype=torch.int64)
+        a = a.to(torch.int64)
+        fits = online_kernels.one_hot_rows(s.contiguous().numpy(), a.contiguous().numpy(), self.n_actions,
+                                           rows.numpy())
+        return rows if fits else None
 
     def error_grad_rows(self, w: torch.Tensor, rows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """`error_grad` for one-hot s_t given as `one_hot_rows` (window `current`, CPU, no autograd): the rows
