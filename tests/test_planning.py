@@ -278,6 +278,29 @@ def test_table_walk_corrects_what_the_model_got_wrong():
     assert wrong_steps > 0  # the wrong table did cost detours: the corrections were exercised
 
 
+def test_a_walk_through_a_door_onto_the_targets_index_is_a_crossing_not_arrival():
+    """A wrong table leads the walker up through the north door while it heads for the south door cell, and
+    it lands on the next room's south door cell: the same index as its target, in another room. That is a
+    crossing (the walk ends there, `crossed` up, not done), and an exit by the table does not then take its exit
+    move from there, which would step back through the door and leave the agent believing it went the other
+    way (the exploration's dead reckoning then placed rooms outside the world)."""
+    layout = Layout.from_world(load_world(None, ROOMS))  # 3 x 3 rooms of 3 x 3 cells
+    slot = [tuple(int(x) for x in c) for c in layout.slot_cell].index((1, 0))  # doors north and south
+    north = [tuple(int(x) for x in c) for c in layout.slot_cell].index((0, 0))
+    room = ROOMS[layout.room_names[int(layout.slot_room[slot])]]
+    table = world_table(Layout.from_rooms([room]))[None].copy()
+    up, down, north_door, south_door = 0, 1, 1, 7
+    table[0, north_door, up] = south_door  # the model's mistake: up from the north door leads to the south door
+    lower = _lower_of(room)
+    start = np.array([[0, 1]])
+    s, p, steps, done, crossed = lower.run_to_cell(layout, np.array([slot]), start.copy(), table,
+                                                   np.array([south_door]), max_steps=10)
+    assert (int(s[0]), tuple(p[0]), int(crossed[0]), bool(done[0]), int(steps[0])) == (north, (2, 1), up, False, 1)
+    s, p, steps, done, crossed = lower.run_exit(layout, np.array([slot]), start.copy(), np.array([down]), None,
+                                                max_steps=10, table=table, policy=False)
+    assert (int(s[0]), tuple(p[0]), int(crossed[0]), bool(done[0])) == (north, (2, 1), up, False)
+
+
 def test_optimistic_walker_tries_walls_the_table_made_up():
     """A learned table that closes openings that are there (up and down out of the start's row bump, in the
     model) gives the plain walker no way to a target in another row: it presses its first move, into a true

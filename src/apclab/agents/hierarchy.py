@@ -118,7 +118,8 @@ class Lower:
             exit_move = live & is_exit & (cell == self.doors[np.minimum(a2, 3)]) & (act == a2)
             slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
                                                      stop, trace)
-            done |= exit_move | (live & ~is_exit & (cell == target))
+            # a step through a door ends the option: a goal cell's index in the next room is not the goal
+            done |= exit_move | (live & ~is_exit & (cell == target) & (crossed < 0))
             # The policy is a deterministic function of the cell (a2 and s2 fixed): back on a cell it has stood
             # on (a bump into a wall, or a loop), it would go round for ever. It stops there.
             halted |= live & ~done & (crossed < 0) & visited[np.arange(b), cell]
@@ -232,7 +233,7 @@ class Lower:
             before = cell
             slot, pos, cell, crossed = self._advance(layout, slot, pos, cell, act, live, crossed, halted, steps,
                                                      stop, trace)
-            done |= live & (cell == target)
+            done |= live & (cell == target) & (crossed < 0)  # not the target's index in the room a door led to
             seen_now = live & (crossed < 0)
             again = seen_now & (table[rows, before, act] != cell)  # a surprise: the table was wrong there
             table[rows[again], before[again], act[again]] = cell[again]
