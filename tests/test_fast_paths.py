@@ -207,3 +207,18 @@ def test_one_hot_rows_are_read_in_place_to_the_gathered_inputs_gradient():
             wrong = a.clone()
             wrong[7] = action
             assert transition.one_hot_rows(s, wrong) is None
+
+
+@pytest.mark.parametrize("window,final_steps", [("seen", 0), ("current", 4)])
+def test_rows_and_gathered_inputs_mix_within_an_episode(monkeypatch, window, final_steps):
+    """Windows that keep the transitions seen keep one-hot ones as rows of M; a step that is not one-hot turns
+    what was kept into gathered inputs, and the s2 path is the one without rows at all, to rounding."""
+    ds, obs, act = _data(episodes=16, tau=8)
+    cfg, model = _model("debug", ds.obs_dim)
+    inf = replace(cfg.inference, window=window, final_steps=final_steps)
+    almost = obs.clone()
+    almost[:, 5, 0] += 1e-30  # step 5's s_t is not one-hot
+    with_rows = infer(model, almost, act, inf, trajectory=True)
+    assert torch.equal(with_rows[:, :6], infer(model, obs, act, inf, trajectory=True)[:, :6])
+    monkeypatch.setattr(BasisTransition, "one_hot_rows", lambda self, s, a: None)
+    torch.testing.assert_close(with_rows, infer(model, almost, act, inf, trajectory=True), atol=1e-5, rtol=0)

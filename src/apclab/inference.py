@@ -51,8 +51,7 @@ class S2Inference:
         self._targets: list[torch.Tensor] = []
         self.analytic = cfg.gradient == "analytic" and not model.recurrent
         # one-hot s_t as the rows of M they pick, read in place (BasisTransition.error_grad_rows)
-        self._rows = (self.analytic and cfg.window == "current" and self.s2.device.type == "cpu"
-                      and dtype in (torch.float32, torch.float64))
+        self._rows = self.analytic and self.s2.device.type == "cpu" and dtype in (torch.float32, torch.float64)
 
     def restart(self, rows: torch.Tensor) -> None:
         """New episodes in `rows` (indices or a (B,) bool mask): their s2 back to the prior 0 and their Adam state
@@ -147,18 +146,19 @@ class S2Inference:
 
     def observe_batch(self, s_t: torch.Tensor, a_t: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """One transition per episode: s_t (B, n), a_t (B,), s_next (B, n) -> updated s2 (B, d)."""
-        keep = self.cfg.window == "seen" or bool(self.cfg.final_steps)  # the inputs, for later steps
+        transition = self.model.transition
         with torch.no_grad():
-            rows = self.model.transition.one_hot_rows(s_t, a_t) if self._rows else None
-            u_t = self.model.lower_inputs(s_t[:, None], a_t[:, None])[:, 0] if rows is None or keep else None
-        if keep:
-            self._u.append(u_t)
-            self._targets.append(s_next)
+            rows = transition.one_hot_rows(s_t, a_t) if self._rows else None
+            # where s_t is one-hot, the rows of M it picks stand for its inputs (read in place)
+            u_t = self.model.lower_inputs(s_t[:, None], a_t[:, None])[:, 0] if rows is None else rows
+            if self.cfg.window == "seen" or self.cfg.final_steps:  # kept for later steps, all of one kind
+                if self._u and (self._u[0].dtype == torch.int64) != (u_t.dtype == torch.int64):
+                    self._u = [transition.inputs_of_rows(x) if x.dtype == torch.int64 else x for x in self._u]
+                    u_t = transition.inputs_of_rows(u_t) if u_t.dtype == torch.int64 else u_t
+                self._u.append(u_t)
+                self._targets.append(s_next)
         seen = self.cfg.window == "seen"
-        if seen:
-            u, target = torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)
-        else:  # the newest transition: its rows of M where s_t is one-hot (the same steps with final_steps)
-            u, target = (u_t if rows is None else rows), s_next
+        u, target = (torch.stack(self._u, dim=1), torch.stack(self._targets, dim=1)) if seen else (u_t, s_next)
         for _ in range(self.cfg.steps_per_transition):
             self._descend(u, target, seen)
         if self.model.recurrent and self.cfg.window == "current":

@@ -187,13 +187,14 @@ def one_hot_rows(s: np.ndarray, a: np.ndarray, n_actions: int, rows: np.ndarray)
 @numba.njit(cache=True, nogil=True)
 def gathered_error_grads(w: np.ndarray, rows: np.ndarray, cells: np.ndarray, target: np.ndarray, scale: float,
                          g_w: np.ndarray) -> None:
-    """`agents_error_grads` for one-hot s_t, times `scale`: episode i's inputs s_t^T M[:, a_t] are row rows[i]
-    of M laid out as cells (A n, n, K) (the row of s_t's cell under a_t), read in place rather than gathered.
-    w (B, K), rows (B,), target (B, n) -> g_w (B, K). Each episode alone, so its result does not depend on the
-    batch."""
+    """`_error_grad` for one-hot s_t, times `scale`: the inputs s_t^T M[:, a_t] of episode i's transition t are
+    row rows[i, t] of M laid out as cells (A n, n, K) (the row of s_t's cell under a_t), read in place rather
+    than gathered. w (B, K), rows (B, t), target (B, t, n) -> g_w (B, K), summed over the t transitions. Each
+    episode alone, so its result does not depend on the batch."""
     for i in range(w.shape[0]):
-        r = rows[i]
-        _error_grad(w[i], cells[r:r + 1], target[i:i + 1], g_w[i])
+        g_w[i] = 0
+        for t in range(rows.shape[1]):
+            _add_error_grad(w[i], cells[rows[i, t]], target[i, t], g_w[i])
         for kk in range(g_w.shape[1]):
             g_w[i, kk] *= scale
 
@@ -253,12 +254,18 @@ def _error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarra
     sums over K vectorize), target (t, n). Its sums reassociated."""
     g_w[:] = 0
     for t in range(u.shape[0]):
-        for j in range(u.shape[1]):
-            e = _dot(w, u[t, j])
-            if e > 0:
-                e -= target[t, j]
-                for kk in range(g_w.shape[0]):
-                    g_w[kk] += e * u[t, j, kk]
+        _add_error_grad(w, u[t], target[t], g_w)
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _add_error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
+    """g_w += one transition's term of `_error_grad`: u (n, K), target (n,)."""
+    for j in range(u.shape[0]):
+        e = _dot(w, u[j])
+        if e > 0:
+            e -= target[j]
+            for kk in range(g_w.shape[0]):
+                g_w[kk] += e * u[j, kk]
 
 
 @numba.njit(cache=True, nogil=True)

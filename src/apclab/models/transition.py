@@ -63,20 +63,29 @@ class BasisTransition(nn.Module):
         return rows if fits else None
 
     def error_grad_rows(self, w: torch.Tensor, rows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """`error_grad` for one-hot s_t given as `one_hot_rows` (window `current`, CPU, no autograd): the rows
-        are read from M in place by one compiled call, nothing gathered; each episode alone, so that its
-        gradient does not depend on the batch. w (B, K), rows (B,), target (B, n) -> (B, K)."""
+        """`error_grad` for one-hot s_t given as `one_hot_rows` (CPU, no autograd): the rows are read from M in
+        place by one compiled call, nothing gathered; each episode alone, so that its gradient does not depend
+        on the batch. w (B, K), rows (B,) and target (B, n), or rows (B, t) and target (B, t, n) for the mean
+        over t transitions (window `seen`) -> (B, K)."""
         from apclab import online_kernels  # numba compiles (or loads its cache) on first use
 
         key = (self.M._version, self.M.data_ptr())
         if self._by_cells is None or self._by_cells[0] != key:
             cells = self.M.detach().permute(1, 2, 3, 0).reshape(self.n_actions * self.obs_dim, self.obs_dim, -1)
             self._by_cells = (key, cells.contiguous())
+        if rows.dim() == 1:
+            rows, target = rows[:, None], target[:, None]
         w = w.contiguous()
         g_w = torch.empty_like(w)
-        online_kernels.gathered_error_grads(w.numpy(), rows.numpy(), self._by_cells[1].numpy(),
-                                            target.contiguous().numpy(), 2.0, g_w.numpy())
+        online_kernels.gathered_error_grads(w.numpy(), rows.contiguous().numpy(), self._by_cells[1].numpy(),
+                                            target.contiguous().numpy(), 2.0 / rows.shape[1], g_w.numpy())
         return g_w
+
+    def inputs_of_rows(self, rows: torch.Tensor) -> torch.Tensor:
+        """The inputs s^T M[:, a] that `one_hot_rows` stand for, gathered: rows (...) -> (..., K, n)."""
+        n, k = self.obs_dim, self.n_basis
+        flat = self._by_action().reshape(self.n_actions * n, k * n).index_select(0, rows.reshape(-1))
+        return flat.view(*rows.shape, k, n)
 
     def lower_inputs(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """u[b, t, k] = s_t^T M_k[a_t]: (B, T, n), (B, T) -> (B, T, K, n)."""
