@@ -1,4 +1,6 @@
-"""One online inference step of the basis variant for one agent, compiled with numba.
+"""The basis variant's inference steps compiled with numba: one online agent's whole step, the pieces between
+the products of N agents' rows (`AgentsS2Inference`), and batched training's error term on one-hot inputs read
+as rows of M in place (`BasisTransition.error_grad_rows`).
 
 For one agent the arrays of eq. 1-2 are vectors of a few hundred values: a torch op's dispatch (about 20 us
 here) and even a numpy call's (about 1 us) cost more than its arithmetic, so `OneAgentS2Inference` runs the
