@@ -199,9 +199,8 @@ def test_one_hot_rows_are_read_in_place_to_the_gathered_inputs_gradient():
                                    atol=1e-5, rtol=1e-5)
         for change in ("half", "two", "none", "nan"):
             bad = s.clone()
-            bad[5] = {"half": 0.5 * s[5], "two": s[5] + s[6], "none": 0 * s[5], "nan": s[5] + float("nan")}[change]
-            if change == "two" and torch.equal(s[5], s[6]):
-                continue
+            bad[5] = {"half": 0.5 * s[5], "two": s[5] + s[5].roll(1), "none": 0 * s[5],
+                      "nan": s[5] + float("nan")}[change]
             assert transition.one_hot_rows(bad, a) is None, change
         for action in (-1, 4):
             wrong = a.clone()

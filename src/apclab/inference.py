@@ -203,12 +203,13 @@ class _CompiledWeights:
         hidden, n_hid = self.model.cfg.hyper_hidden, len(layers) - 2
         w_hid = np.stack(ws[1:-1]) if n_hid else np.empty((0, hidden, hidden), self.dtype)
         b_hid = np.stack(bs[1:-1]) if n_hid else np.empty((0, hidden), self.dtype)
-        # copies (W^T, a row per input unit, for the forward pass and the gradient alike; M (K, A, n, n) as
-        # (A, n, n, K), K values to a cell): what the kernel reads changes only here
-        m_t = self.model.transition.M.detach().numpy().transpose(1, 2, 3, 0)
+        # copies (W^T, a row per input unit, for the forward pass and the gradient alike; M as (A, n, n, K), K
+        # values to a cell, `BasisTransition.by_cells`): what the kernel reads changes only here
+        transition = self.model.transition
+        m_t = transition.by_cells().numpy().reshape(transition.n_actions, transition.obs_dim, transition.obs_dim, -1)
         self._weights = (np.ascontiguousarray(ws[0].T), bs[0].copy(),
                          np.ascontiguousarray(w_hid.transpose(0, 2, 1)), b_hid, np.ascontiguousarray(ws[-1].T),
-                         bs[-1].copy(), np.ascontiguousarray(m_t))
+                         bs[-1].copy(), m_t)
         self._versions = versions
         return True
 

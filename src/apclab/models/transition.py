@@ -37,19 +37,29 @@ class BasisTransition(nn.Module):
             noise = torch.eye(obs_dim) + 0.01 * noise
         self.M = nn.Parameter(noise)
         self.matmul = matmul  # kernels of the frozen-model products (kernels.py)
-        self._regrouped: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A, n, K*n), while M is unchanged
-        self._by_cells: tuple[tuple[int, int], torch.Tensor] | None = None  # M as (A*n, n, K), the same way
+        self._kept: dict[str, tuple[tuple[int, int], torch.Tensor]] = {}  # layouts of M, while M is unchanged
+
+    def _kept_layout(self, name: str, make) -> torch.Tensor:
+        """`make(M)` (a copy of M laid out anew), kept until M changes (its version counter or storage), so that
+        inference on a frozen model does not copy M on every call."""
+        key = (self.M._version, self.M.data_ptr())
+        if name not in self._kept or self._kept[name][0] != key:
+            self._kept[name] = (key, make(self.M.detach()))
+        return self._kept[name][1]
 
     def _by_action(self) -> torch.Tensor:
-        """M regrouped as (A, n, K*n), one product per action; without autograd the copy is kept until M changes
-        (its version counter or storage), so inference on a frozen model does not copy M on every call."""
+        """M regrouped as (A, n, K*n), one product per action (kept, without autograd: `_kept_layout`)."""
         k, n = self.n_basis, self.obs_dim
         if torch.is_grad_enabled() and self.M.requires_grad:
             return self.M.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n)
-        key = (self.M._version, self.M.data_ptr())
-        if self._regrouped is None or self._regrouped[0] != key:
-            self._regrouped = (key, self.M.detach().permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n))
-        return self._regrouped[1]
+        return self._kept_layout("by_action", lambda m: m.permute(1, 2, 0, 3).reshape(self.n_actions, n, k * n))
+
+    def by_cells(self) -> torch.Tensor:
+        """M laid out as (A n, n, K), contiguous: row a n + i holds s^T M[:, a] for s one-hot at cell i, K values
+        to a cell, as the compiled kernels read it (kept: `_kept_layout`)."""
+        n = self.obs_dim
+        return self._kept_layout("by_cells", lambda m: m.permute(1, 2, 3, 0).reshape(self.n_actions * n, n, -1)
+                                 .contiguous())
 
     def one_hot_rows(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor | None:
         """Where every row of s (R, n) is one-hot and every action a (R,) in 0..A-1: the row a n + i of M laid
@@ -69,15 +79,11 @@ class BasisTransition(nn.Module):
         over t transitions (window `seen`) -> (B, K)."""
         from apclab import online_kernels  # numba compiles (or loads its cache) on first use
 
-        key = (self.M._version, self.M.data_ptr())
-        if self._by_cells is None or self._by_cells[0] != key:
-            cells = self.M.detach().permute(1, 2, 3, 0).reshape(self.n_actions * self.obs_dim, self.obs_dim, -1)
-            self._by_cells = (key, cells.contiguous())
         if rows.dim() == 1:
             rows, target = rows[:, None], target[:, None]
         w = w.contiguous()
         g_w = torch.empty_like(w)
-        online_kernels.gathered_error_grads(w.numpy(), rows.contiguous().numpy(), self._by_cells[1].numpy(),
+        online_kernels.gathered_error_grads(w.numpy(), rows.contiguous().numpy(), self.by_cells().numpy(),
                                             target.contiguous().numpy(), 2.0 / rows.shape[1], g_w.numpy())
         return g_w
 
@@ -99,8 +105,7 @@ class BasisTransition(nn.Module):
         if not grad and _one_hot(flat_s) and bool(((flat_a >= 0) & (flat_a < self.n_actions)).all()):
             # a one-hot s_t picks one row of M[:, a_t]: gathered, the same values as the products (1 x and 0 x
             # are exact), without their passes over the (B T, n) x (n, K n) operands
-            rows = flat_a * n + flat_s.argmax(-1)
-            return by_action.view(self.n_actions * n, k * n).index_select(0, rows).view(b, t, k, n)
+            return self.inputs_of_rows((flat_a * n + flat_s.argmax(-1)).view(b, t))
         out = s.new_zeros(b * t, k, n) if grad else s.new_empty(b * t, k, n)
         covered = 0
         for act in range(self.n_actions):  # A is small (4 moves): one matmul per action
