@@ -15,7 +15,7 @@ from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
 from apclab.vision.evaluation import dims_for, infer_s2_by_errors, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
-from apclab.vision.model import VisionAPC, frames_to_input, low_res
+from apclab.vision.model import BatchNorm2d, VisionAPC, channels_last, frames_to_input, low_res
 from apclab.vision.training import load_batch, losses, train_vision
 
 DEBUG = preset("debug")
@@ -58,6 +58,47 @@ def test_shapes_through_the_model():
     assert s2.shape == (2, DEBUG.model.d)
     pred = m.predict(s2, s[:, :-1], a)
     assert pred.shape == (2, 4, DEBUG.vision.state_dim) and (pred >= 0).all()  # eq. 7's ReLU
+
+
+@pytest.mark.parametrize("shape", [(16, 8, 32, 32), (3, 5, 7, 3), (2, 6, 1, 1)])
+def test_channels_last_batchnorm_is_torchs_batchnorm(shape):
+    """BatchNorm2d on a channels-last batch (rows of C values, 16 rows side by side where they divide, or
+    fewer) gives nn.BatchNorm2d's output, input and parameter gradients and running statistics, in training
+    and in eval mode, and keeps the batch channels-last."""
+    torch.manual_seed(0)
+    ref, ours = torch.nn.BatchNorm2d(shape[1]), BatchNorm2d(shape[1])
+    with torch.no_grad():
+        ref.weight.uniform_(0.5, 1.5)
+        ref.bias.uniform_(-1, 1)
+    ours.load_state_dict(ref.state_dict())
+    x = torch.randn(*shape) * 3 + 1
+    g = torch.randn(*shape)
+    for training in (True, False, True):
+        ref.train(training)
+        ours.train(training)
+        x_ref, x_ours = x.clone().requires_grad_(True), channels_last(x.clone()).requires_grad_(True)
+        y_ref, y_ours = ref(x_ref), ours(x_ours)
+        assert y_ours.is_contiguous(memory_format=torch.channels_last)
+        y_ref.backward(g)
+        y_ours.backward(g)
+        torch.testing.assert_close(y_ours, y_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(x_ours.grad, x_ref.grad, rtol=1e-5, atol=1e-5)
+        for p, q in ((ours.weight, ref.weight), (ours.bias, ref.bias)):
+            torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-4)
+            p.grad = q.grad = None
+        torch.testing.assert_close(ours.running_mean, ref.running_mean)
+        torch.testing.assert_close(ours.running_var, ref.running_var)
+        assert int(ours.num_batches_tracked) == int(ref.num_batches_tracked)
+
+
+def test_the_image_models_convolutions_run_channels_last():
+    model = VisionAPC(DEBUG, 16, 3)
+    seen = []
+    for conv in (m for m in model.modules() if isinstance(m, torch.nn.Conv2d | torch.nn.ConvTranspose2d)):
+        conv.register_forward_hook(lambda m, i, o: seen.append(o.is_contiguous(memory_format=torch.channels_last)))
+    x = torch.rand(2, 3, 4, 16, 16)
+    model.predict_frames(model.infer_s2(x), x, torch.zeros(2, 2, dtype=torch.int64))
+    assert seen and all(seen)
 
 
 def test_frames_to_input_scales_rgb_and_depth():

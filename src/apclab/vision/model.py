@@ -40,6 +40,82 @@ from apclab.config import Config
 from apclab.models.hypernet import Hypernet
 
 CHANNELS = 4  # RGB + depth
+CHANNELS_LAST = torch.channels_last
+
+
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    """x (N, C, H, W) stored channels-last (NHWC): oneDNN's convolutions run 1.3-1.7x faster on the CPU at this
+    model's widths than on NCHW (docs/performance.md). Same values; sums in another order."""
+    return x.contiguous(memory_format=CHANNELS_LAST)
+
+
+def _fold(m: int) -> int:
+    """How many rows of (m, C) to lay side by side, so that per-channel arithmetic runs along rows of 16 C
+    values rather than C (broadcasting over a short last dimension does not vectorize): the largest of 16,
+    8, 4, 2, 1 that divides m."""
+    r = 16
+    while m % r:
+        r //= 2
+    return r
+
+
+class _BatchNormRows(torch.autograd.Function):
+    """BatchNorm's training step on a channels-last batch seen as rows (M, C), M = N H W: per-column mean and
+    biased variance, normalized, scaled and shifted; r = `_fold(M)` rows side by side. torch's own kernels
+    take 3-4x longer on channels-last inputs of few channels (8 at the `small` preset) than on NCHW."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, eps: float):  # type: ignore[override]
+        m, c = x.shape
+        r = _fold(m)
+        x = x.view(m // r, c * r)
+        mean = x.sum(0).view(r, c).sum(0).div_(m)
+        xc = x - mean.repeat(r)
+        var = (xc * xc).sum(0).view(r, c).sum(0).div_(m)
+        invstd = (var + eps).rsqrt_()
+        xhat = xc.mul_(invstd.repeat(r))
+        ctx.save_for_backward(xhat, invstd, weight)
+        ctx.mark_non_differentiable(mean, var)
+        return torch.addcmul(bias.repeat(r), xhat, weight.repeat(r)).view(m, c), mean, var
+
+    @staticmethod
+    def backward(ctx, g, _g_mean, _g_var):  # type: ignore[override]
+        xhat, invstd, weight = ctx.saved_tensors
+        c = weight.shape[0]
+        r, m = xhat.shape[1] // c, xhat.numel() // c
+        g = g.reshape(xhat.shape)
+        g_bias = g.sum(0).view(r, c).sum(0)
+        g_weight = (g * xhat).sum(0).view(r, c).sum(0)
+        # dx = w invstd (g - mean(g) - xhat mean(g xhat))
+        g_x = (g - (g_bias / m).repeat(r)).sub_(xhat * (g_weight / m).repeat(r)).mul_((weight * invstd).repeat(r))
+        return g_x.view(m, c), g_weight, g_bias, None
+
+
+class BatchNorm2d(nn.BatchNorm2d):
+    """nn.BatchNorm2d (the same parameters, buffers and state dict) that keeps a channels-last input
+    channels-last: normalized as rows (M, C) by `_BatchNormRows` in training, one affine pass in eval mode.
+    Anything else (NCHW inputs, other devices, bf16 under autocast, momentum None, no running statistics) goes
+    to nn.BatchNorm2d."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (x.device.type != "cpu" or x.dtype != self.weight.dtype or x.dim() != 4 or x.is_contiguous()
+                or not x.is_contiguous(memory_format=CHANNELS_LAST) or not self.track_running_stats
+                or self.momentum is None or not self.affine):
+            return super().forward(x)
+        n, c, h, w = x.shape
+        rows = x.permute(0, 2, 3, 1).reshape(-1, c)  # a view: channels-last is NHWC in memory
+        if self.training:
+            y, mean, var = _BatchNormRows.apply(rows, self.weight, self.bias, self.eps)
+            with torch.no_grad():
+                m = rows.shape[0]
+                self.num_batches_tracked.add_(1)
+                self.running_mean.lerp_(mean, self.momentum)
+                self.running_var.lerp_(var * (m / max(m - 1, 1)), self.momentum)
+        else:
+            scale = self.weight * (self.running_var + self.eps).rsqrt()
+            r = _fold(rows.shape[0])
+            y = torch.addcmul((self.bias - self.running_mean * scale).repeat(r), rows.view(-1, c * r), scale.repeat(r))
+        return y.view(n, h, w, c).permute(0, 3, 1, 2)
 
 
 class ResBlock(nn.Module):
@@ -48,11 +124,11 @@ class ResBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, stride: int = 1):
         super().__init__()
         self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(c_out)
+        self.bn1 = BatchNorm2d(c_out)
         self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(c_out)
+        self.bn2 = BatchNorm2d(c_out)
         self.shortcut = nn.Identity() if stride == 1 and c_in == c_out else nn.Sequential(
-            nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+            nn.Conv2d(c_in, c_out, 1, stride, bias=False), BatchNorm2d(c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x))))) + self.shortcut(x))
@@ -69,14 +145,16 @@ class FrameEncoder(nn.Module):
     def __init__(self, size: int, width: int, blocks: int, state_dim: int, channels: int = CHANNELS):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(channels, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
+        self.stem = nn.Sequential(nn.Conv2d(channels, w, 3, 2, 1, bias=False), BatchNorm2d(w), nn.ReLU())
         self.stages = nn.Sequential(_stage(w, w, blocks, 1), _stage(w, 2 * w, blocks, 2),
                                     _stage(2 * w, 4 * w, blocks, 2), _stage(4 * w, 8 * w, blocks, 2))
         self.side = size // 16
         self.head = nn.Linear(8 * w * self.side**2, state_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.head(self.stages(self.stem(x)).flatten(1)))
+        conv, bn, relu = self.stem
+        # a one-channel input (depth alone) is NCHW and NHWC at once, and so is its convolution's output
+        return F.relu(self.head(self.stages(relu(bn(channels_last(conv(channels_last(x)))))).flatten(1)))
 
 
 class UpBlock(nn.Module):
@@ -87,7 +165,7 @@ class UpBlock(nn.Module):
         self.blocks = _stage(c_in, c_out, blocks, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.blocks(F.interpolate(x, scale_factor=2, mode="nearest"))
+        return self.blocks(channels_last(F.interpolate(x, scale_factor=2, mode="nearest")))
 
 
 class FrameDecoder(nn.Module):
@@ -106,7 +184,7 @@ class FrameDecoder(nn.Module):
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """s (N, n), or [s_hat, e_T] (N, n + E) when the decoder reads the top-down embedding."""
-        x = F.relu(self.head(s)).view(s.shape[0], -1, self.side, self.side)
+        x = channels_last(F.relu(self.head(s)).view(s.shape[0], -1, self.side, self.side))
         return torch.sigmoid(self.out(self.stages(x)))
 
 
@@ -137,9 +215,9 @@ class ContextEncoder(nn.Module):
     def features(self, low: torch.Tensor) -> torch.Tensor:
         """Each frame's feature maps pooled over its positions: (B, T, C, L, L) -> (B, T, 4c)."""
         b, t = low.shape[:2]
-        maps = self.frame(low.flatten(0, 1))  # (B*T, 4c, 3, 3) for 24x24 frames
+        maps = self.frame(channels_last(low.flatten(0, 1)))  # (B*T, 4c, 3, 3) for 24x24 frames
         pooled = maps.amax((-2, -1)) if self.pool == "max" else maps.mean((-2, -1))
-        return pooled.view(b, t, -1)
+        return pooled.reshape(b, t, -1)
 
     def forward(self, low: torch.Tensor) -> torch.Tensor:
         f = self.features(low)
