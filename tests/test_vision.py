@@ -13,9 +13,10 @@ import torch
 
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
+from apclab.vision.batchnorm import BatchNorm2d, channels_last
 from apclab.vision.evaluation import dims_for, infer_s2_by_errors, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
-from apclab.vision.model import BatchNorm2d, VisionAPC, channels_last, frames_to_input, low_res
+from apclab.vision.model import VisionAPC, frames_to_input, low_res
 from apclab.vision.training import load_batch, losses, train_vision
 
 DEBUG = preset("debug")

@@ -38,84 +38,9 @@ from torch.nn import functional as F
 
 from apclab.config import Config
 from apclab.models.hypernet import Hypernet
+from apclab.vision.batchnorm import BatchNorm2d, channels_last
 
 CHANNELS = 4  # RGB + depth
-CHANNELS_LAST = torch.channels_last
-
-
-def channels_last(x: torch.Tensor) -> torch.Tensor:
-    """x (N, C, H, W) stored channels-last (NHWC): oneDNN's convolutions run 1.3-1.7x faster on the CPU at this
-    model's widths than on NCHW (docs/performance.md). Same values; sums in another order."""
-    return x.contiguous(memory_format=CHANNELS_LAST)
-
-
-def _fold(m: int) -> int:
-    """How many rows of (m, C) to lay side by side, so that per-channel arithmetic runs along rows of 16 C
-    values rather than C (broadcasting over a short last dimension does not vectorize): the largest of 16,
-    8, 4, 2, 1 that divides m."""
-    r = 16
-    while m % r:
-        r //= 2
-    return r
-
-
-class _BatchNormRows(torch.autograd.Function):
-    """BatchNorm's training step on a channels-last batch seen as rows (M, C), M = N H W: per-column mean and
-    biased variance, normalized, scaled and shifted; r = `_fold(M)` rows side by side. torch's own kernels
-    take 3-4x longer on channels-last inputs of few channels (8 at the `small` preset) than on NCHW."""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, eps: float):  # type: ignore[override]
-        m, c = x.shape
-        r = _fold(m)
-        x = x.view(m // r, c * r)
-        mean = x.sum(0).view(r, c).sum(0).div_(m)
-        xc = x - mean.repeat(r)
-        var = (xc * xc).sum(0).view(r, c).sum(0).div_(m)
-        invstd = (var + eps).rsqrt_()
-        xhat = xc.mul_(invstd.repeat(r))
-        ctx.save_for_backward(xhat, invstd, weight)
-        ctx.mark_non_differentiable(mean, var)
-        return torch.addcmul(bias.repeat(r), xhat, weight.repeat(r)).view(m, c), mean, var
-
-    @staticmethod
-    def backward(ctx, g, _g_mean, _g_var):  # type: ignore[override]
-        xhat, invstd, weight = ctx.saved_tensors
-        c = weight.shape[0]
-        r, m = xhat.shape[1] // c, xhat.numel() // c
-        g = g.reshape(xhat.shape)
-        g_bias = g.sum(0).view(r, c).sum(0)
-        g_weight = (g * xhat).sum(0).view(r, c).sum(0)
-        # dx = w invstd (g - mean(g) - xhat mean(g xhat))
-        g_x = (g - (g_bias / m).repeat(r)).sub_(xhat * (g_weight / m).repeat(r)).mul_((weight * invstd).repeat(r))
-        return g_x.view(m, c), g_weight, g_bias, None
-
-
-class BatchNorm2d(nn.BatchNorm2d):
-    """nn.BatchNorm2d (the same parameters, buffers and state dict) that keeps a channels-last input
-    channels-last: normalized as rows (M, C) by `_BatchNormRows` in training, one affine pass in eval mode.
-    Anything else (NCHW inputs, other devices, bf16 under autocast, momentum None, no running statistics) goes
-    to nn.BatchNorm2d."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (x.device.type != "cpu" or x.dtype != self.weight.dtype or x.dim() != 4 or x.is_contiguous()
-                or not x.is_contiguous(memory_format=CHANNELS_LAST) or not self.track_running_stats
-                or self.momentum is None or not self.affine):
-            return super().forward(x)
-        n, c, h, w = x.shape
-        rows = x.permute(0, 2, 3, 1).reshape(-1, c)  # a view: channels-last is NHWC in memory
-        if self.training:
-            y, mean, var = _BatchNormRows.apply(rows, self.weight, self.bias, self.eps)
-            with torch.no_grad():
-                m = rows.shape[0]
-                self.num_batches_tracked.add_(1)
-                self.running_mean.lerp_(mean, self.momentum)
-                self.running_var.lerp_(var * (m / max(m - 1, 1)), self.momentum)
-        else:
-            scale = self.weight * (self.running_var + self.eps).rsqrt()
-            r = _fold(rows.shape[0])
-            y = torch.addcmul((self.bias - self.running_mean * scale).repeat(r), rows.view(-1, c * r), scale.repeat(r))
-        return y.view(n, h, w, c).permute(0, 3, 1, 2)
 
 
 class ResBlock(nn.Module):
