@@ -212,6 +212,33 @@ def test_compiled_agents_are_each_agent_alone_and_the_torch_batch_to_rounding(mo
     assert not np.allclose(got[1], got[3])
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_agents_products_read_one_hot_rows_as_the_inputs_built_and_other_observations_as_inputs(monkeypatch,
+                                                                                                 noise):
+    """In the agents' products, one-hot observations read their rows of M in place: bit for bit the s2 of the
+    basis inputs built (the check switched off); observations that are not one-hot (noise) take the built
+    inputs. Both are the torch batch's s2 to rounding."""
+    import apclab.inference as inference
+    from apclab import online_kernels
+
+    monkeypatch.setattr(inference, "GEMM_AGENTS", 2)
+    cfg, ds, model = _setup("basis", steps=2, episodes=6, tau=8)
+    obs = ds.obs + noise * np.random.default_rng(0).random(ds.obs.shape, dtype=np.float32)
+    built = OnlineInference(model, cfg.inference, agents=6)
+    rows = OnlineInference(model, cfg.inference, agents=6)
+    batch = S2Inference(model, cfg.inference, 6)
+    for t in range(ds.tau):
+        got = rows.observe(obs[:, t], ds.actions[:, t], obs[:, t + 1]).copy()
+        with monkeypatch.context() as m:
+            m.setattr(online_kernels, "one_hot_rows", lambda *args: False)
+            want = built.observe(obs[:, t], ds.actions[:, t], obs[:, t + 1])
+        np.testing.assert_array_equal(got, want)
+        step = torch.as_tensor(obs[:, t : t + 2])
+        np.testing.assert_allclose(got, batch.observe_batch(step[:, 0], torch.as_tensor(ds.actions[:, t]),
+                                                            step[:, 1]).numpy(), atol=1e-5, rtol=0)
+    assert np.abs(got).max() > 0.01
+
+
 def test_agents_in_one_product_read_weights_changed_between_transitions(monkeypatch):
     """The agents' products read the model as it is now, like the one-agent kernel (torch version counters)."""
     import apclab.inference as inference

@@ -277,8 +277,9 @@ class AgentsS2Inference(_CompiledWeights):
     Below `GEMM_AGENTS` agents one compiled call takes every agent's newest transition, one agent after the
     other (bit for bit `OneAgentS2Inference`'s s2). From `GEMM_AGENTS` on, each hypernet layer is one product of
     all N agents' rows (`torch.mm` into buffers held here: N rows share each weight read, on torch's threads),
-    and the compiled kernels do what lies between (biases and ReLUs, the basis inputs and error gradients, Adam):
-    the same s2 to rounding. Against `S2Inference` both agree to rounding (tests/test_inference.py)."""
+    and the compiled kernels do what lies between (biases and ReLUs, the basis inputs and error gradients, Adam;
+    one-hot observations read their rows of M in place, `online_kernels.gathered_error_grads`, bit for bit the
+    inputs built): the same s2 to rounding. Against `S2Inference` both agree to rounding (tests/test_inference.py)."""
 
     def __init__(self, model: APC, cfg: InferenceConfig, agents: int):
         super().__init__(model, cfg, "AgentsS2Inference")
@@ -299,6 +300,7 @@ class AgentsS2Inference(_CompiledWeights):
         self._g = [np.empty((agents, w), self.dtype) for w in widths[:-1]]
         self._g_w = np.empty((agents, n_basis), self.dtype)
         self._u = np.empty((agents, obs_dim, n_basis), self.dtype)
+        self._rows = np.empty((agents, 1), np.int64)  # one-hot s_t: the row of M each picks
         self._tz, self._tg = [torch.from_numpy(z) for z in self._z], [torch.from_numpy(g) for g in self._g]
         self._ts2, self._tg_w = torch.from_numpy(self.s2), torch.from_numpy(self._g_w)
 
@@ -339,14 +341,21 @@ class AgentsS2Inference(_CompiledWeights):
                 c.adam_beta2, c.adam_eps, c.steps_per_transition, self._acts, self._u)
             return self.s2
         kern, last = self._kernels, len(self._layers) - 1
-        kern.agents_lower_inputs(s, self._weights[-1], a, self._u)
+        cells = self._weights[-1].reshape(-1, *self._u.shape[1:])  # M as (A n, n, K)
+        # one-hot s_t (the gridworld's): each agent's inputs are the row of M its cell picks, read in place
+        one_hot = kern.one_hot_rows(s, a, self.model.n_actions, self._rows[:, 0])
+        if not one_hot:
+            kern.agents_lower_inputs(s, self._weights[-1], a, self._u)
         for _ in range(c.steps_per_transition):
             x = self._ts2
             for i, (w_t, _, b) in enumerate(self._layers):  # forward: z_i = ReLU(z_{i-1} W_i^T + b_i), w the last
                 torch.mm(x, w_t, out=self._tz[i])
                 kern.add_bias(self._z[i], b, i < last)
                 x = self._tz[i]
-            kern.agents_error_grads(self._z[last], self._u, target, self._g_w)
+            if one_hot:
+                kern.gathered_error_grads(self._z[last], self._rows, cells, target[:, None], 1.0, self._g_w)
+            else:
+                kern.agents_error_grads(self._z[last], self._u, target, self._g_w)
             g = self._tg_w
             for i in range(last, -1, -1):  # back to s2, through each layer's inputs' ReLU
                 torch.mm(g, self._layers[i][1], out=self._tg[i])
