@@ -111,7 +111,7 @@ def _wide(rows: torch.Tensor) -> tuple[np.ndarray, int]:
     """The (M, C) rows as an (M / r, r C) float32 array, and r."""
     m, c = rows.shape
     r = _fold(m)
-    return rows.contiguous().numpy().reshape(m // r, c * r), r
+    return rows.detach().contiguous().numpy().reshape(m // r, c * r), r
 
 
 def _tiled(v: np.ndarray, r: int) -> np.ndarray:
@@ -146,7 +146,7 @@ class _BatchNormRows(torch.autograd.Function):
         mean, invstd = ctx.stats
         m, c = x.shape
         wide, r = _wide(x)
-        g_wide = g.contiguous().numpy().reshape(wide.shape)
+        g_wide = g.detach().contiguous().numpy().reshape(wide.shape)
         s, sx = _in_parts(_grad_sums, (g_wide, wide), (np.tile(mean, r),), sums=2)
         g_bias = s.reshape(r, c).sum(0)
         g_weight = sx.reshape(r, c).sum(0) * invstd  # sum g xhat
