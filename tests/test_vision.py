@@ -92,6 +92,31 @@ def test_channels_last_batchnorm_is_torchs_batchnorm(shape):
         assert int(ours.num_batches_tracked) == int(ref.num_batches_tracked)
 
 
+def _batchnorm_in_row_blocks() -> None:
+    from apclab.vision import batchnorm
+
+    torch.set_num_threads(2)  # two row blocks, one of them on the pool's thread
+    x = np.random.default_rng(0).random((4 * batchnorm.MIN_SPLIT_ROWS, 128), dtype=np.float32)
+    s, _ = batchnorm._in_parts(batchnorm._column_sums, (x,), (np.zeros(128),), sums=2)
+    np.testing.assert_allclose(s, x.sum(0, dtype=np.float64), rtol=1e-9)
+
+
+def test_batchnorm_row_blocks_run_in_a_forked_child():
+    """The row blocks' thread pool is made again in a forked child (whose copy of the pool has no threads): a
+    pass there finishes rather than waiting on a thread that is not there. (torch's own threads cannot run in
+    a forked child at all, so the pass is called on numpy arrays.)"""
+    import multiprocessing
+
+    _batchnorm_in_row_blocks()  # the parent's pool exists
+    child = multiprocessing.get_context("fork").Process(target=_batchnorm_in_row_blocks)
+    child.start()
+    child.join(timeout=60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0
+
+
 def test_the_image_models_convolutions_run_channels_last():
     model = VisionAPC(DEBUG, 16, 3)
     seen = []

@@ -12,6 +12,7 @@ torch's to rounding (tests/test_vision.py).
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -80,7 +81,15 @@ def _two_affine(g: np.ndarray, x: np.ndarray, out: np.ndarray, a: np.ndarray, b:
             oi[j] = a[j] * gi[j] + b[j] * xi[j] + c[j]
 
 
-_POOL: ThreadPoolExecutor | None = None
+_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (its threads, the pool); none in a forked child
+
+
+def _forget_pool() -> None:
+    global _POOL
+    _POOL = None  # a forked child has the pool's object but not its threads
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 MIN_SPLIT_ROWS = 1024  # wide rows (16 C values each) below which a pass runs on one thread
 
 
@@ -96,9 +105,9 @@ def _in_parts(fn, rows: tuple[np.ndarray, ...], cols: tuple[np.ndarray, ...] = (
              for lo, hi, out in zip(bounds[:-1], bounds[1:], outs, strict=True)]
     if parts > 1:
         global _POOL
-        if _POOL is None or _POOL._max_workers < parts - 1:
-            _POOL = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="apclab-batchnorm")
-        futures = [_POOL.submit(c) for c in calls[1:]]
+        if _POOL is None or _POOL[0] < parts - 1:
+            _POOL = (parts - 1, ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="apclab-batchnorm"))
+        futures = [_POOL[1].submit(c) for c in calls[1:]]
         calls[0]()
         for f in futures:
             f.result()
