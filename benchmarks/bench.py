@@ -86,8 +86,7 @@ def flops_batched(model: APC, tau: int, inf: InferenceConfig) -> int:
     step H forward + its input gradient (2 f_h) and the error term and its gradient in w (4 K n per transition
     in the window); the first step maps through H's
     Jacobian at s2 = 0 instead (2 K d; the Jacobian itself is K rows per batch). Learning: forward + backward
-    (3x a forward) of H and of `BasisTransition.predict` in the order it takes (one-hot s_t pick their row of
-    the mixture: no arithmetic)."""
+    (3x a forward) of H and of `BasisTransition.predict` in the order it takes."""
     n, k, d = model.obs_dim, model.cfg.n_basis, model.cfg.d
     f_h = model.hypernet.flops()
     total, first = 0, True
@@ -96,7 +95,7 @@ def flops_batched(model: APC, tau: int, inf: InferenceConfig) -> int:
         for _ in range(inf.steps_per_transition):
             total += 4 * k * n * window + (2 * k * d if first else 2 * f_h)
             first = False
-    return total + 3 * (f_h + model.transition.flops_predict(tau, one_hot=True))
+    return total + 3 * (f_h + model.transition.flops_predict(tau))
 
 
 def matmul_peaks(size: int = 2048, reps: int = 10) -> dict[str, float]:

@@ -92,8 +92,7 @@ def main() -> None:
         "s_t^T M_k[a_t]": 0,  # one-hot observations: a row of M gathered, no products
         "error term and its gradient in w": b * steps * 4 * k * n,
         "Adam on s2": b * steps * 10 * d,
-        "learning step (loss, backward, Adam on the weights)":
-            b * 3 * (f_h + transition.flops_predict(tau, one_hot=True)),
+        "learning step (loss, backward, Adam on the weights)": b * 3 * (f_h + transition.flops_predict(tau)),
     }
     peaks = matmul_peaks()
     peak = max(peaks["mkl_fp32"], peaks.get("onednn_fp32", 0.0))

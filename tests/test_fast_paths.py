@@ -89,13 +89,11 @@ def test_error_grad_equals_autograd(seen):
 
 
 @pytest.mark.parametrize("matmul", ["auto", "torch"])
-@pytest.mark.parametrize("noise", [0.1, 0.0])  # 0: one-hot s_t, whose rows of the mixture are picked
-def test_mixing_the_basis_first_equals_contracting_s_first(matmul, noise):
+def test_mixing_the_basis_first_equals_contracting_s_first(matmul):
     torch.manual_seed(1)
     tr = BasisTransition(25, 4, 32, matmul)
     assert tr.mix_first(15) and not tr.mix_first(1)  # the cheaper order for these shapes
-    s = torch.nn.functional.one_hot(torch.randint(0, 25, (40, 15)), 25).float() + noise * torch.rand(40, 15, 25)
-    assert (tr.one_hot_rows(s.reshape(-1, 25), torch.zeros(600, dtype=torch.int64)) is None) == (noise > 0)
+    s = torch.nn.functional.one_hot(torch.randint(0, 25, (40, 15)), 25).float() + 0.1 * torch.rand(40, 15, 25)
     a = torch.randint(0, 4, (40, 15))
     w = torch.randn(40, 32, requires_grad=True)
     g = torch.randn(40, 15, 25)

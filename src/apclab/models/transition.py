@@ -134,9 +134,7 @@ class BasisTransition(nn.Module):
         Two contraction orders give the same sum: contract each s_t with every basis matrix, then mix by w
         (`lower_inputs`, 2 n K n per transition), or mix the K basis matrices into each episode's own
         sum_k w_k M_k[a] once (2 K A n n per episode), then apply it (2 A n n per transition, with s_t placed in
-        a_t's slot of an A n vector). The cheaper one is taken: mixing first once T is more than about A. Mixed
-        first, one-hot s_t on the CPU (the gridworld's) pick their row of the mixture instead of multiplying it
-        (`one_hot_rows`: the same values; the gradient is a scatter of rows, not a batched product).
+        a_t's slot of an A n vector). The cheaper one is taken: mixing first once T is more than about A.
         """
         b, t, n = s.shape
         if not self.mix_first(t):
@@ -144,12 +142,6 @@ class BasisTransition(nn.Module):
         k, na = self.n_basis, self.n_actions
         # (B, A*n, n): row a*n+i is sum_k w_k M_k[a, i]
         mix = matmul_autograd(w, self.M.reshape(k, na * n * n).t(), self.matmul).view(b, na * n, n)
-        rows = None
-        if s.device.type == "cpu" and s.dtype in (torch.float32, torch.float64) and not s.requires_grad:
-            rows = self.one_hot_rows(s.reshape(b * t, n), a.reshape(b * t))
-        if rows is not None:  # one-hot s_t: s_t^T mix[a_t] is the row it picks (same values; the gradient a scatter)
-            rows += torch.arange(b, dtype=torch.int64).repeat_interleave(t) * (na * n)
-            return torch.relu(mix.reshape(b * na * n, n).index_select(0, rows).view(b, t, n))
         x = (nn.functional.one_hot(a, na).to(s.dtype)[..., None] * s[..., None, :]).reshape(b, t, na * n)
         return torch.relu(torch.bmm(x, mix))  # (B, T, n)
 
@@ -157,14 +149,13 @@ class BasisTransition(nn.Module):
         """Whether `predict` mixes the basis matrices first for episodes of t transitions (fewer FLOPs)."""
         return self.flops_predict(t, True) < self.flops_predict(t, False)
 
-    def flops_predict(self, t: int, mix_first: bool | None = None, one_hot: bool = False) -> int:
-        """FLOPs of `predict`'s forward for one episode of t transitions, in the given order (default: taken);
-        `one_hot`: one-hot s_t on the CPU, whose rows of the mixture are picked, not multiplied."""
+    def flops_predict(self, t: int, mix_first: bool | None = None) -> int:
+        """FLOPs of `predict`'s forward for one episode of t transitions, in the given order (default: taken)."""
         n, k, na = self.obs_dim, self.n_basis, self.n_actions
         if mix_first is None:
             mix_first = self.mix_first(t)
         if mix_first:
-            return 2 * k * na * n * n + (0 if one_hot else 2 * t * na * n * n)
+            return 2 * k * na * n * n + 2 * t * na * n * n
         return t * (2 * n * k * n + 2 * k * n)
 
     def error_grad(self, w: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
