@@ -81,7 +81,8 @@ def updates_for(cfg: Config, n_episodes: int) -> int:
 def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple[VisionAPC, torch.optim.Optimizer]:
     torch.manual_seed(cfg.train.seed)
     model = VisionAPC(cfg, size, n_actions).to(device)
-    return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    # fused: one kernel for all of the model's ~100 parameters instead of a dozen ops each (docs/performance.md)
+    return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr, fused=device.type in ("cpu", "cuda"))
 
 
 class Minibatches(torch.utils.data.Dataset):
