@@ -24,7 +24,8 @@ Residual blocks are ResNet-18's basic block (two 3x3 convolutions with BatchNorm
 written in plain torch. BatchNorm rather than a per-frame normalisation, which would remove a frame's overall
 colour and brightness, what tells rooms apart. In eval mode BatchNorm uses its running statistics, so a frame's
 code does not depend on the other frames of its batch. `width` is the first stage's channels (ResNet-18: 64)
-and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small.
+and `blocks` the blocks per stage (ResNet-18: 2), so a CPU preset can be small. Every convolution runs on a
+channels-last batch (`channels_last`), where oneDNN is faster, with the BatchNorm of vision/batchnorm.py.
 
 Besides the amortized encoder, s2 can be inferred as in the gridworld, by gradient steps on the prediction
 errors with the model frozen (eq. 1-2): `infer_s2_by_errors` in vision/evaluation.py.
