@@ -61,11 +61,11 @@ def test_shapes_through_the_model():
     assert pred.shape == (2, 4, DEBUG.vision.state_dim) and (pred >= 0).all()  # eq. 7's ReLU
 
 
-@pytest.mark.parametrize("shape", [(16, 8, 32, 32), (3, 5, 7, 3), (2, 6, 1, 1)])
+@pytest.mark.parametrize("shape", [(16, 8, 32, 32), (3, 5, 7, 3), (2, 6, 2, 3), (2, 6, 1, 1)])
 def test_channels_last_batchnorm_is_torchs_batchnorm(shape):
-    """BatchNorm2d on a channels-last batch (rows of C values, 16 rows side by side where they divide, or
-    fewer) gives nn.BatchNorm2d's output, input and parameter gradients and running statistics, in training
-    and in eval mode, and keeps the batch channels-last."""
+    """BatchNorm2d on a channels-last batch (rows of C values, 16, 4 or 1 side by side as they divide M; a 1 x 1
+    batch, NCHW as well, goes to nn.BatchNorm2d) gives nn.BatchNorm2d's output, input and parameter gradients
+    and running statistics, in training and in eval mode, and keeps the batch channels-last."""
     torch.manual_seed(0)
     ref, ours = torch.nn.BatchNorm2d(shape[1]), BatchNorm2d(shape[1])
     with torch.no_grad():
@@ -97,7 +97,7 @@ def _batchnorm_in_row_blocks() -> None:
 
     torch.set_num_threads(2)  # two row blocks, one of them on the pool's thread
     x = np.random.default_rng(0).random((4 * batchnorm.MIN_SPLIT_ROWS, 128), dtype=np.float32)
-    s, _ = batchnorm._in_parts(batchnorm._column_sums, (x,), (np.zeros(128),), sums=2)
+    s, _ = batchnorm._in_parts(batchnorm._column_sums, (x,), sums=2)
     np.testing.assert_allclose(s, x.sum(0, dtype=np.float64), rtol=1e-9)
 
 

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 CHANNELS_LAST = torch.channels_last
+MIN_SPLIT_ROWS = 1024  # wide rows (16 C values each) below which a pass runs on one thread
 
 
 def channels_last(x: torch.Tensor) -> torch.Tensor:
@@ -37,9 +38,8 @@ def _fold(m: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def _column_sums(x: np.ndarray, a: np.ndarray, s: np.ndarray, ss: np.ndarray) -> None:
-    """s[j] = sum_i x[i, j] and ss[j] = sum_i x[i, j] (x[i, j] - a[j]) over the rows of x (R, W), in float64;
-    a = 0 gives the sums of squares, a = the column means the sums of (x - mean) x."""
+def _column_sums(x: np.ndarray, s: np.ndarray, ss: np.ndarray) -> None:
+    """s[j] = sum_i x[i, j] and ss[j] = sum_i x[i, j]^2 over the rows of x (R, W), in float64."""
     s[:] = 0
     ss[:] = 0
     for i in range(x.shape[0]):
@@ -47,7 +47,7 @@ def _column_sums(x: np.ndarray, a: np.ndarray, s: np.ndarray, ss: np.ndarray) ->
         for j in range(row.shape[0]):
             v = np.float64(row[j])
             s[j] += v
-            ss[j] += v * (v - a[j])
+            ss[j] += v * v
 
 
 @numba.njit(cache=True, nogil=True)
@@ -90,7 +90,6 @@ def _forget_pool() -> None:
 
 
 os.register_at_fork(after_in_child=_forget_pool)
-MIN_SPLIT_ROWS = 1024  # wide rows (16 C values each) below which a pass runs on one thread
 
 
 def _in_parts(fn, rows: tuple[np.ndarray, ...], cols: tuple[np.ndarray, ...] = (), sums: int = 0) -> list:
@@ -135,7 +134,7 @@ class _BatchNormRows(torch.autograd.Function):
     def forward(ctx, x, weight, bias, eps: float):  # type: ignore[override]
         m, c = x.shape
         wide, r = _wide(x)
-        s, ss = _in_parts(_column_sums, (wide,), (np.zeros(wide.shape[1]),), sums=2)
+        s, ss = _in_parts(_column_sums, (wide,), sums=2)
         mean = s.reshape(r, c).sum(0) / m
         var = np.maximum(ss.reshape(r, c).sum(0) / m - mean * mean, 0.0)
         invstd = 1.0 / np.sqrt(var + eps)
