@@ -14,10 +14,10 @@ import torch
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
 from apclab.vision.batchnorm import BatchNorm2d, channels_last
-from apclab.vision.evaluation import dims_for, infer_s2_by_errors, ssim
+from apclab.vision.evaluation import _Windowed, dims_for, infer_s2_by_errors, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
 from apclab.vision.model import VisionAPC, frames_to_input, low_res
-from apclab.vision.training import load_batch, losses, train_vision
+from apclab.vision.training import frame_sse, load_batch, losses, train_vision
 
 DEBUG = preset("debug")
 
@@ -214,6 +214,25 @@ def test_ssim_and_the_dimensions_s2_uses():
     p, q = (torch.full((1, 4, 16, 16), v, dtype=torch.float64) for v in (0.2, 0.6))  # flat: luminance term only
     c1 = 0.01**2
     assert float(ssim(p, q)) == pytest.approx((2 * 0.2 * 0.6 + c1) / (0.2**2 + 0.6**2 + c1), rel=1e-5)
+    # the separable window's products against the 11 x 11 Gaussian window as one 2-D convolution
+    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
+    k2 = (g[:, None] * g[None, :] / g.sum() ** 2).expand(3, 1, 11, 11)
+    a, b = (torch.rand(2, 3, 24, 24, dtype=torch.float64) for _ in range(2))
+    mu_a, mu_b = (torch.nn.functional.conv2d(z, k2, groups=3) for z in (a, b))
+    var_a, var_b, cov = (torch.nn.functional.conv2d(z, k2, groups=3) - m
+                         for z, m in ((a * a, mu_a**2), (b * b, mu_b**2), (a * b, mu_a * mu_b)))
+    c2 = 0.03**2
+    direct = ((2 * mu_a * mu_b + c1) * (2 * cov + c2) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2)))
+    direct = direct.mean((1, 2, 3))
+    pad = torch.zeros(2, 1, 24, 24, dtype=torch.float64)  # the depth channel, which SSIM does not read
+    torch.testing.assert_close(ssim(torch.cat([a, pad], 1), torch.cat([b, pad], 1)), direct)
+    # each frame's windowed moments computed once for every pair it enters: the SSIM of each pair alone
+    x = torch.rand(3, 6, 4, 32, 32, dtype=torch.float64)
+    pred = torch.rand(3, 4, 4, 32, 32, dtype=torch.float64)
+    windowed = _Windowed(x)
+    torch.testing.assert_close(windowed.of(pred, slice(2, None)), ssim(pred, x[:, 2:]))
+    torch.testing.assert_close(windowed.between(slice(0, 4), slice(2, None)), ssim(x[:, :4], x[:, 2:]))
+    assert float(windowed.between(slice(0, 4), slice(0, 4)).min()) == pytest.approx(1.0)
     rng = np.random.default_rng(0)
     plane = rng.normal(size=(200, 2)) @ rng.normal(size=(2, 32))  # 32-d points on a plane
     assert dims_for(plane) == 2 and dims_for(rng.normal(size=(200, 32))) > 20 and dims_for(np.ones((5, 3))) == 0
@@ -434,3 +453,20 @@ def test_config_keys_the_image_model_never_reads_are_refused(tmp_path, capsys):
         assert err == (f"apclab: error: --set: {key.split('=')[0]} does not apply to the image model (frames "
                        f"dataset), which never reads it; leave it out\n")
     assert not (tmp_path / "run").exists()
+
+
+def test_frame_sse_is_autograds_square_bit_for_bit():
+    torch.manual_seed(0)
+    logits = torch.randn(6, 4, 16, 16).contiguous(memory_format=torch.channels_last)  # as the decoder's output
+    true = torch.rand(2, 4, 4, 16, 16)[:, 1:].clone().requires_grad_(True)
+    results = []
+    for sse in (frame_sse, lambda p, t: ((p - t) ** 2).sum((-3, -2, -1))):
+        z = logits.clone().requires_grad_(True)
+        t = true.detach().clone().requires_grad_(True)
+        value = sse(torch.sigmoid(z).view(2, 3, 4, 16, 16), t)
+        (value * torch.arange(1.0, 4.0)).sum().backward()  # a different weight on each frame
+        results.append((value.detach(), z.grad, t.grad))
+    for ours, autograds in zip(*results, strict=True):
+        assert torch.equal(ours, autograds)
+    assert torch.autograd.gradcheck(frame_sse, (torch.rand(2, 4, 3, 3, dtype=torch.float64, requires_grad=True),
+                                                torch.rand(2, 4, 3, 3, dtype=torch.float64, requires_grad=True)))

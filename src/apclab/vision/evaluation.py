@@ -17,7 +17,6 @@ import math
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from apclab.analysis import cluster_scores, knn_accuracy
 from apclab.config import Config
@@ -71,22 +70,65 @@ def psnr(mse: float) -> float:
     return float("inf") if mse <= 0 else 10.0 * math.log10(1.0 / mse)
 
 
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2  # Wang et al.'s constants for values in [0, 1]
+
+
+def _gaussian_band(size: int, window: int, sigma: float, like: torch.Tensor) -> torch.Tensor:
+    """(size, size - window + 1): column j holds the normalized Gaussian window over pixels j..j+window-1, so
+    that z @ band blurs the rows of z (no padding) and band.T @ z its columns."""
+    offsets = torch.arange(window, dtype=like.dtype, device=like.device) - window // 2
+    g = torch.exp(-(offsets**2) / (2 * sigma**2))
+    g = g / g.sum()
+    n = size - window + 1
+    band = like.new_zeros(size, n)
+    rows = torch.arange(window, device=like.device)[:, None] + torch.arange(n, device=like.device)
+    band[rows, torch.arange(n, device=like.device).expand(window, n)] = g[:, None].expand(window, n)
+    return band
+
+
+def _blur(z: torch.Tensor, band: torch.Tensor) -> torch.Tensor:
+    """The Gaussian-windowed mean of z (..., S, S) at every window position, (..., S', S'), as two products
+    with the banded matrix (the window is separable): transposed, which SSIM's mean over positions does not
+    see."""
+    return (z @ band).transpose(-1, -2) @ band
+
+
+def _ssim_from(mu_p, mu_q, pp, qq, pq) -> torch.Tensor:
+    """SSIM's mean over positions and channels from the windowed means mu, mean squares pp, qq and mean
+    product pq of two images: (..., C, S', S') -> (...)."""
+    var_p, var_q, cov = pp - mu_p**2, qq - mu_q**2, pq - mu_p * mu_q
+    numerator = (2 * mu_p * mu_q + SSIM_C1) * (2 * cov + SSIM_C2)
+    m = numerator / ((mu_p**2 + mu_q**2 + SSIM_C1) * (var_p + var_q + SSIM_C2))
+    return m.mean((-3, -2, -1))
+
+
 def ssim(pred: torch.Tensor, true: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
     """SSIM of each RGB frame (Wang et al. 2004; Gaussian window, no padding): (..., 4, S, S) -> (...)."""
-    lead = pred.shape[:-3]
-    p, q = pred[..., :3, :, :].reshape(-1, 3, *pred.shape[-2:]), true[..., :3, :, :].reshape(-1, 3, *pred.shape[-2:])
-    g = torch.exp(-((torch.arange(window, dtype=p.dtype, device=p.device) - window // 2) ** 2) / (2 * sigma**2))
-    g = g / g.sum()
-    k = (g[:, None] * g[None, :]).expand(3, 1, window, window)
+    p, q = pred[..., :3, :, :], true[..., :3, :, :]
+    band = _gaussian_band(p.shape[-1], window, sigma, p)
+    return _ssim_from(_blur(p, band), _blur(q, band), _blur(p * p, band), _blur(q * q, band), _blur(p * q, band))
 
-    def blur(z):
-        return F.conv2d(z, k, groups=3)
 
-    mu_p, mu_q = blur(p), blur(q)
-    var_p, var_q, cov = blur(p * p) - mu_p**2, blur(q * q) - mu_q**2, blur(p * q) - mu_p * mu_q
-    c1, c2 = 0.01**2, 0.03**2
-    m = ((2 * mu_p * mu_q + c1) * (2 * cov + c2)) / ((mu_p**2 + mu_q**2 + c1) * (var_p + var_q + c2))
-    return m.mean((-3, -2, -1)).view(lead)
+class _Windowed:
+    """SSIM against the frames of a batch x (B, F, 4, S, S), each frame's windowed mean and mean square (RGB)
+    computed once for every pair it enters: a rollout's x_{t+k} against frame t+k, copying frame t against it."""
+
+    def __init__(self, x: torch.Tensor, window: int = 11, sigma: float = 1.5):
+        self.rgb = x[:, :, :3]
+        self.band = _gaussian_band(x.shape[-1], window, sigma, x)
+        self.mu, self.sq = _blur(self.rgb, self.band), _blur(self.rgb * self.rgb, self.band)
+
+    def of(self, pred: torch.Tensor, frames: slice) -> torch.Tensor:
+        """SSIM of pred (B, n, 4, S, S) against x[:, frames]: (B, n)."""
+        p, q = pred[:, :, :3], self.rgb[:, frames]
+        return _ssim_from(_blur(p, self.band), self.mu[:, frames], _blur(p * p, self.band), self.sq[:, frames],
+                          _blur(p * q, self.band))
+
+    def between(self, first: slice, second: slice) -> torch.Tensor:
+        """SSIM of x[:, first] against x[:, second] (as many frames each): (B, n)."""
+        p, q = self.rgb[:, first], self.rgb[:, second]
+        return _ssim_from(self.mu[:, first], self.mu[:, second], self.sq[:, first], self.sq[:, second],
+                          _blur(p * q, self.band))
 
 
 class _Pool:
@@ -97,15 +139,16 @@ class _Pool:
         self.n = {"rgb": 0, "depth": 0}
         self.ssim, self.frames = 0.0, 0
 
-    def add(self, pred: torch.Tensor, true: torch.Tensor, with_ssim: bool = False) -> None:
-        err = (pred - true) ** 2  # (..., 4, S, S)
+    def add(self, pred: torch.Tensor, true: torch.Tensor, ssim: torch.Tensor | None = None) -> None:
+        """Pool the squared errors of pred against true (..., 4, S, S), and the frames' SSIM (...) if given."""
+        err = (pred - true) ** 2
         self.sq["rgb"] += float(err[..., :3, :, :].sum())
         self.n["rgb"] += err[..., :3, :, :].numel()
         self.sq["depth"] += float(err[..., 3, :, :].sum())
         self.n["depth"] += err[..., 3, :, :].numel()
-        if with_ssim:
-            self.ssim += float(ssim(pred, true).sum())
-            self.frames += int(math.prod(pred.shape[:-3]))
+        if ssim is not None:
+            self.ssim += float(ssim.sum())
+            self.frames += ssim.numel()
 
     def psnr(self, part: str) -> float:
         return psnr(self.sq[part] / max(self.n[part], 1))
@@ -185,9 +228,11 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
         pools["causal"].add(causal, x[:, 1:])
         pools["in_sample"].add(predict_frames(model, z, x, a), x[:, 1:])
         pools["copy"].add(x[:, :-1], x[:, 1:])
+        windowed = _Windowed(x)
         for k in ks:  # x_{t+k} imagined from frame t, t = 0..T-k, against frame t copied
-            rolled[k].add(imagined[k], x[:, k:], with_ssim=True)
-            copied[k].add(x[:, : x.shape[1] - k], x[:, k:], with_ssim=True)
+            later, earlier = slice(k, None), slice(0, x.shape[1] - k)
+            rolled[k].add(imagined[k], x[:, later], windowed.of(imagined[k], later))
+            copied[k].add(x[:, earlier], x[:, later], windowed.between(earlier, later))
         if len(z) > 1:  # s2 of the next episode, which starts in another room (episode i starts in i % rooms)
             pools["causal_other"].add(predict_frames(model, z_t.roll(-1, 0), x, a), x[:, 1:])
             pools["in_sample_other"].add(predict_frames(model, z.roll(-1, 0), x, a), x[:, 1:])

@@ -67,10 +67,27 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     return out
 
 
+class _FrameSSE(torch.autograd.Function):
+    """((pred - true)^2).sum over each frame, keeping only the difference for the backward pass (2 d g): three
+    passes over the frames fewer than autograd's square, the same values and gradients bit for bit."""
+
+    @staticmethod
+    def forward(ctx, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        d = pred - true
+        ctx.save_for_backward(d)
+        return (d * d).sum((-3, -2, -1))
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:  # type: ignore[override]
+        (d,) = ctx.saved_tensors
+        grad = d * (2 * g)[..., None, None, None]
+        return (grad if ctx.needs_input_grad[0] else None), (-grad if ctx.needs_input_grad[1] else None)
+
+
 def frame_sse(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """||x_hat - x||^2 of each frame, summed over its 4 x S x S values as eq. 1 and 3 sum over the state:
     (..., 4, S, S) -> (...). Summed, not averaged, so that eq. 1's lam ||s2||^2 keeps the paper's weight."""
-    return ((pred - true) ** 2).sum((-3, -2, -1))
+    return _FrameSSE.apply(pred, true)
 
 
 def updates_for(cfg: Config, n_episodes: int) -> int:
