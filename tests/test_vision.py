@@ -217,14 +217,14 @@ def test_ssim_and_the_dimensions_s2_uses():
     # the separable window's products against the 11 x 11 Gaussian window as one 2-D convolution
     g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
     k2 = (g[:, None] * g[None, :] / g.sum() ** 2).expand(3, 1, 11, 11)
-    a, b = (torch.rand(2, 3, 24, 24, dtype=torch.float64) for _ in range(2))
+    a, b = (torch.rand(2, 3, 24, 30, dtype=torch.float64) for _ in range(2))  # frames need not be square
     mu_a, mu_b = (torch.nn.functional.conv2d(z, k2, groups=3) for z in (a, b))
     var_a, var_b, cov = (torch.nn.functional.conv2d(z, k2, groups=3) - m
                          for z, m in ((a * a, mu_a**2), (b * b, mu_b**2), (a * b, mu_a * mu_b)))
     c2 = 0.03**2
     direct = ((2 * mu_a * mu_b + c1) * (2 * cov + c2) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2)))
     direct = direct.mean((1, 2, 3))
-    pad = torch.zeros(2, 1, 24, 24, dtype=torch.float64)  # the depth channel, which SSIM does not read
+    pad = torch.zeros(2, 1, 24, 30, dtype=torch.float64)  # the depth channel, which SSIM does not read
     torch.testing.assert_close(ssim(torch.cat([a, pad], 1), torch.cat([b, pad], 1)), direct)
     # each frame's windowed moments computed once for every pair it enters: the SSIM of each pair alone
     x = torch.rand(3, 6, 4, 32, 32, dtype=torch.float64)

@@ -86,11 +86,17 @@ def _gaussian_band(size: int, window: int, sigma: float, like: torch.Tensor) -> 
     return band
 
 
-def _blur(z: torch.Tensor, band: torch.Tensor) -> torch.Tensor:
-    """The Gaussian-windowed mean of z (..., S, S) at every window position, (..., S', S'), as two products
-    with the banded matrix (the window is separable): transposed, which SSIM's mean over positions does not
-    see."""
-    return (z @ band).transpose(-1, -2) @ band
+def _blur(z: torch.Tensor, bands: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """The Gaussian-windowed mean of z (..., H, W) at every window position, (..., W', H'), as two products with
+    banded matrices (the window is separable), bands = (W's, H's): transposed, which SSIM's mean over positions
+    does not see."""
+    across, down = bands
+    return (z @ across).transpose(-1, -2) @ down
+
+
+def _gaussian_bands(like: torch.Tensor, window: int, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The banded matrices of `_blur` for frames shaped like `like` (..., H, W): across (W), then down (H)."""
+    return (_gaussian_band(like.shape[-1], window, sigma, like), _gaussian_band(like.shape[-2], window, sigma, like))
 
 
 def _ssim_from(mu_p, mu_q, pp, qq, pq) -> torch.Tensor:
@@ -105,8 +111,8 @@ def _ssim_from(mu_p, mu_q, pp, qq, pq) -> torch.Tensor:
 def ssim(pred: torch.Tensor, true: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
     """SSIM of each RGB frame (Wang et al. 2004; Gaussian window, no padding): (..., 4, S, S) -> (...)."""
     p, q = pred[..., :3, :, :], true[..., :3, :, :]
-    band = _gaussian_band(p.shape[-1], window, sigma, p)
-    return _ssim_from(_blur(p, band), _blur(q, band), _blur(p * p, band), _blur(q * q, band), _blur(p * q, band))
+    bands = _gaussian_bands(p, window, sigma)
+    return _ssim_from(_blur(p, bands), _blur(q, bands), _blur(p * p, bands), _blur(q * q, bands), _blur(p * q, bands))
 
 
 class _Windowed:
@@ -115,20 +121,20 @@ class _Windowed:
 
     def __init__(self, x: torch.Tensor, window: int = 11, sigma: float = 1.5):
         self.rgb = x[:, :, :3]
-        self.band = _gaussian_band(x.shape[-1], window, sigma, x)
-        self.mu, self.sq = _blur(self.rgb, self.band), _blur(self.rgb * self.rgb, self.band)
+        self.bands = _gaussian_bands(x, window, sigma)
+        self.mu, self.sq = _blur(self.rgb, self.bands), _blur(self.rgb * self.rgb, self.bands)
 
     def of(self, pred: torch.Tensor, frames: slice) -> torch.Tensor:
         """SSIM of pred (B, n, 4, S, S) against x[:, frames]: (B, n)."""
         p, q = pred[:, :, :3], self.rgb[:, frames]
-        return _ssim_from(_blur(p, self.band), self.mu[:, frames], _blur(p * p, self.band), self.sq[:, frames],
-                          _blur(p * q, self.band))
+        return _ssim_from(_blur(p, self.bands), self.mu[:, frames], _blur(p * p, self.bands), self.sq[:, frames],
+                          _blur(p * q, self.bands))
 
     def between(self, first: slice, second: slice) -> torch.Tensor:
         """SSIM of x[:, first] against x[:, second] (as many frames each): (B, n)."""
         p, q = self.rgb[:, first], self.rgb[:, second]
         return _ssim_from(self.mu[:, first], self.mu[:, second], self.sq[:, first], self.sq[:, second],
-                          _blur(p * q, self.band))
+                          _blur(p * q, self.bands))
 
 
 class _Pool:
