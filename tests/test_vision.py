@@ -458,12 +458,12 @@ def test_config_keys_the_image_model_never_reads_are_refused(tmp_path, capsys):
 def test_frame_sse_is_autograds_square_bit_for_bit():
     torch.manual_seed(0)
     logits = torch.randn(6, 4, 16, 16).contiguous(memory_format=torch.channels_last)  # as the decoder's output
-    true = torch.rand(2, 4, 4, 16, 16)[:, 1:].clone().requires_grad_(True)
+    frames = torch.rand(2, 4, 4, 16, 16)
     results = []
     for sse in (frame_sse, lambda p, t: ((p - t) ** 2).sum((-3, -2, -1))):
         z = logits.clone().requires_grad_(True)
-        t = true.detach().clone().requires_grad_(True)
-        value = sse(torch.sigmoid(z).view(2, 3, 4, 16, 16), t)
+        t = frames.clone().requires_grad_(True)
+        value = sse(torch.sigmoid(z).view(2, 3, 4, 16, 16), t[:, 1:])  # the targets a slice, as x[:, 1:]
         (value * torch.arange(1.0, 4.0)).sum().backward()  # a different weight on each frame
         results.append((value.detach(), z.grad, t.grad))
     for ours, autograds in zip(*results, strict=True):

@@ -145,16 +145,16 @@ class _Pool:
         self.n = {"rgb": 0, "depth": 0}
         self.ssim, self.frames = 0.0, 0
 
-    def add(self, pred: torch.Tensor, true: torch.Tensor, ssim: torch.Tensor | None = None) -> None:
+    def add(self, pred: torch.Tensor, true: torch.Tensor, frames_ssim: torch.Tensor | None = None) -> None:
         """Pool the squared errors of pred against true (..., 4, S, S), and the frames' SSIM (...) if given."""
         err = (pred - true) ** 2
         self.sq["rgb"] += float(err[..., :3, :, :].sum())
         self.n["rgb"] += err[..., :3, :, :].numel()
         self.sq["depth"] += float(err[..., 3, :, :].sum())
         self.n["depth"] += err[..., 3, :, :].numel()
-        if ssim is not None:
-            self.ssim += float(ssim.sum())
-            self.frames += ssim.numel()
+        if frames_ssim is not None:
+            self.ssim += float(frames_ssim.sum())
+            self.frames += frames_ssim.numel()
 
     def psnr(self, part: str) -> float:
         return psnr(self.sq[part] / max(self.n[part], 1))
