@@ -144,3 +144,31 @@ def test_experiment_list_and_unknown(capsys):
         assert name in listed
     assert main(["experiment", "nope", "--out", "x"]) == 2
     assert "unknown experiment" in capsys.readouterr().err
+
+
+def test_experiments_asking_for_the_same_model_share_one_training(tmp_path):
+    """With a models directory (reproduce's OUT/.models), the second experiment asking for the same model loads
+    what the first trained and gets its own copy of the run; another seed is another model."""
+    from apclab.experiments.common import Context, train_rooms
+    from apclab.training import load_run
+
+    cfg = preset("debug")
+    rooms = list(load_rooms().values())[:2]
+    models = tmp_path / "models"
+    trained = []
+    for name in ("first", "second"):
+        ctx = Context(cfg, "debug", tmp_path / name, None, models=models)
+        model, _, _ = train_rooms(ctx, "rooms", rooms, 5, 64)
+        trained.append(model)
+    entries = [d for d in models.iterdir() if d.name != "locks"]
+    assert len(entries) == 1
+    first, second = (load_run(tmp_path / n / "runs" / "rooms")[0].state_dict() for n in ("first", "second"))
+    assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
+    assert all(torch.equal(a, b) for a, b in zip(trained[0].state_dict().values(),
+                                                 trained[1].state_dict().values(), strict=True))
+    assert not list(tmp_path.glob("*/runs/*.partial"))
+    assert sorted(p.name for p in (tmp_path / "second" / "runs" / "rooms").iterdir()) == sorted(
+        p.name for p in entries[0].iterdir() if p.name != ".lock")
+    ctx = Context(cfg, "debug", tmp_path / "third", None, models=models)
+    train_rooms(ctx, "rooms", rooms, 5, 64, seed=2)
+    assert len([d for d in models.iterdir() if d.name != "locks"]) == 2

@@ -393,3 +393,31 @@ def _call_arguments(text: str, start: int) -> str:
         if depth == 0:
             return text[start:i]
     raise AssertionError("unbalanced call")
+
+
+def test_a_waiting_run_lock_blocks_until_the_holder_ends(tmp_path):
+    """RunLock(wait=True) (a model shared between experiments) waits for the holder instead of refusing."""
+    import threading
+
+    from apclab.runloop import RunLock
+
+    events = []
+    holder = RunLock(tmp_path)
+    holder.__enter__()
+
+    def waiter():
+        with RunLock(tmp_path, wait=True):
+            events.append("waiter")
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    t.join(timeout=0.5)
+    assert t.is_alive() and events == []  # blocked while the holder holds it
+    events.append("holder ends")
+    holder.__exit__(None, None, None)
+    t.join(timeout=10)
+    assert not t.is_alive() and events == ["holder ends", "waiter"]
+    from apclab.errors import ApclabError
+
+    with pytest.raises(ApclabError, match="another apclab process"), RunLock(tmp_path), RunLock(tmp_path):
+        pass

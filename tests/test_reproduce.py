@@ -99,7 +99,7 @@ def test_another_preset_or_code_version_reruns(copy, monkeypatch):
     assert not rep.is_current(out / "sweep-length", {**key, "code_hash": "0" * 64})
     ran = []
 
-    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
+    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1, models=None):
         ran.append(name)
         (d / "metrics.json").write_text("{}")
 
@@ -170,7 +170,7 @@ def test_an_interrupted_experiment_continues_in_place_a_stale_one_starts_afresh(
     cfg, code = preset("debug"), rep.code_version()
     found = {}
 
-    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
+    def fake(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1, models=None):
         found[name] = (d / "sentinel").exists()
         (d / "metrics.json").write_text("{}")
 
@@ -246,7 +246,7 @@ def test_cli_reproduce_prints_where_the_report_is(copy, capsys):
 
 
 def test_an_interrupt_still_writes_the_report_and_the_next_run_continues(copy, monkeypatch):
-    def interrupted(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1):
+    def interrupted(name, d, cfg, preset, overrides, progress=None, log=None, seeds=1, models=None):
         (d / "sentinel").write_text("")
         raise KeyboardInterrupt
 
@@ -304,3 +304,17 @@ def test_report_says_whether_each_bar_was_met_and_marks_a_debug_run(copy, monkey
     page = (copy / "index.html").read_text()
     assert re.search(rf'data-experiment="{name}" data-status="skipped" data-bar="bar missed"', page)
     assert "They are not results" in page  # the debug banner
+
+
+def test_models_are_shared_under_the_code_version_and_earlier_codes_models_removed(first, copy):
+    """OUT/.models/<code>/: each gridworld model the run trained, once (every experiment asking for the same one
+    loads it); a rerun removes what earlier code trained."""
+    out, _ = first
+    code = rep.code_version()["code_hash"][:16]
+    assert [d.name for d in (out / rep.MODELS).iterdir()] == [code]
+    runs = [d for d in out.glob("*/runs/*") if (d / "checkpoints").is_dir()]
+    entries = [d for d in (out / rep.MODELS / code).iterdir() if d.name != "locks"]
+    assert runs and len(entries) == len(runs)  # the quick two ask for no model twice: one entry per run
+    (copy / rep.MODELS / ("0" * 16)).mkdir()
+    rep.reproduce(copy, "debug", QUICK)
+    assert [d.name for d in (copy / rep.MODELS).iterdir()] == [code]

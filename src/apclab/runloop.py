@@ -213,16 +213,17 @@ class RunLock:
     """One writer per run directory: an exclusive `flock` on `RUN/.lock`, which names the holder's pid. The
     kernel drops the lock when its process dies, so a lock left by a killed run never blocks a resume."""
 
-    def __init__(self, run_dir: Path, doing: str = "training into this run directory"):
+    def __init__(self, run_dir: Path, doing: str = "training into this run directory", wait: bool = False):
         self.path = run_dir / ".lock"
         self.doing = doing
+        self.wait = wait  # block until the holder ends instead of refusing
         self.fd: int | None = None
 
     def __enter__(self) -> RunLock:
         while True:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_EX if self.wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
                 os.close(fd)

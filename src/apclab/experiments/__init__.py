@@ -56,10 +56,11 @@ def model_kind(name: str) -> str:
 
 def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides: dict[str, Any],
                    progress: Callable | None = None, log: Callable[[str], None] = lambda s: None,
-                   seeds: int = 1) -> dict:
+                   seeds: int = 1, models: Path | None = None) -> dict:
     """Run experiment `name` into `out`. With `seeds` > 1, once per training seed into `out/seed-K/`, and
     `out/metrics.json` holds each headline metric's mean, per-seed values and 95% interval (seeds.py); an
-    experiment whose module sets `SEEDS_INSIDE` trains its seeds itself, and `seeds` > 1 sets its `seeds`."""
+    experiment whose module sets `SEEDS_INSIDE` trains its seeds itself, and `seeds` > 1 sets its `seeds`.
+    `models`: a directory where experiments that train the same gridworld model share it (common.train_rooms)."""
     from apclab.experiments.seeds import run_seeds
 
     module = _module(name)
@@ -70,6 +71,6 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     if getattr(module, "SEEDS_INSIDE", False) and seeds > 1:  # it runs its seeds itself (a parameter `seeds`)
         params, seeds = replace(params, seeds=seeds), 1
     if seeds == 1:
-        return module.run(Context(cfg, preset, out, params, progress, log))
-    return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log)), out, cfg, seeds,
-                     plot=getattr(module, "plot_seeds", None))
+        return module.run(Context(cfg, preset, out, params, progress, log, models=models))
+    return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log, models=models)),
+                     out, cfg, seeds, plot=getattr(module, "plot_seeds", None))

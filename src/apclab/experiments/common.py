@@ -4,9 +4,11 @@ and writing `metrics.json`, `summary.md` and figures."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import re
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
@@ -14,12 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from apclab import collect
 from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
 from apclab.models.apc import APC
+from apclab.runloop import RunLock, RunResult
 from apclab.training import train
 
 
@@ -34,6 +38,7 @@ class Context:
     progress: Callable[[int, int, dict], None] | None = None
     log: Callable[[str], None] = lambda s: None
     timings: dict[str, float] = field(default_factory=dict)
+    models: Path | None = None  # trained models shared between experiments (`apclab reproduce` sets it)
 
     @property
     def debug(self) -> bool:
@@ -98,17 +103,53 @@ def _check_param(where: str, value: Any, default: Any, typ: type | None) -> Any:
 
 def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: int, cfg: Config | None = None,
                 seed: int = 1, obs: str = "position") -> tuple[APC, Dataset, float]:
-    """Collect `episodes` walks in `rooms` and train a model on them into `out/runs/<tag>`."""
+    """Collect `episodes` walks in `rooms` and train a model on them into `out/runs/<tag>`.
+
+    With `ctx.models` set, the model is trained once in `ctx.models/<key>` for every experiment that asks for the
+    same one (the key: the rooms, the walks' length, number, seed and observation, the model, inference and
+    training config, torch's thread count) and copied into `out/runs/<tag>`; a second process asking for it
+    while it trains waits for it."""
     cfg = cfg or ctx.cfg
     ds = collect.rooms(rooms, episodes, tau, seed=seed, obs=obs)
     run = ctx.out / "runs" / tag
     run.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{tag}] training on {episodes} walks of tau = {tau} in {', '.join(r.name for r in rooms)}")
     t0 = time.perf_counter()
-    result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
+    if ctx.models is not None and not (run / "checkpoints").is_dir():
+        key = training_key(rooms, tau, episodes, seed, obs, cfg)
+        result = _train_shared(ctx, ds, cfg, key, run)
+    else:
+        result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
     seconds = time.perf_counter() - t0
     ctx.timings[f"train_{tag}_seconds"] = seconds
     return result.model, ds, seconds
+
+
+def training_key(rooms: list[Room], tau: int, episodes: int, seed: int, obs: str, cfg: Config) -> str:
+    """What a model trained by `train_rooms` depends on besides the code, as a hex digest."""
+    spec = {"rooms": [r.to_text() for r in rooms], "tau": tau, "episodes": episodes, "seed": seed, "obs": obs,
+            "model": dataclasses.asdict(cfg.model), "inference": dataclasses.asdict(cfg.inference),
+            "train": dataclasses.asdict(cfg.train), "threads": torch.get_num_threads()}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _train_shared(ctx: Context, ds: Dataset, cfg: Config, key: str, run: Path) -> RunResult:
+    """Train into (or load from) `ctx.models/<key>`, one process at a time, then copy that run to `run`."""
+    assert ctx.models is not None
+    entry, locks = ctx.models / key, ctx.models / "locks" / key
+    locks.mkdir(parents=True, exist_ok=True)
+    with RunLock(locks, "training this shared model", wait=True):
+        trained = (entry / "checkpoints").is_dir()
+        result = train(ds, cfg, entry, resume=trained, progress=ctx.progress)
+        if result.extra.get("already_complete"):
+            ctx.log(f"[{run.name}] the same model was trained for another experiment: {entry}")
+        partial = run.with_name(run.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        shutil.copytree(entry, partial, ignore=shutil.ignore_patterns(".lock"))
+        if run.exists():
+            shutil.rmtree(run)  # no checkpoints in it (else the model would not have been asked for): remnants
+        partial.rename(run)  # all of it or nothing: a copy cut short is redone, never resumed from
+    return result
 
 
 def _jsonable(v: Any) -> Any:

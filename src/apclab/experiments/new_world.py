@@ -104,8 +104,7 @@ def run(ctx: Context) -> dict:
     for walks in p.scratch_budgets:
         # From scratch: a fresh lower level on random walks in the new world's rooms, its own policy and a full
         # exploration of the new world for f2; scored on the same kind of queries.
-        sctx = Context(ctx.cfg, ctx.preset, ctx.out, replace(p, train_episodes=walks, seed=p.seed + 7),
-                       ctx.progress, ctx.log, ctx.timings)
+        sctx = replace(ctx, params=replace(p, train_episodes=walks, seed=p.seed + 7))  # timings shared
         s_lower, _ = learn_lower(sctx, new, tag=f"scratch-{walks}")
         s_memory = explore_world(sctx, s_lower, new_layout, p.seed + 1, steps=max(p.budgets))
         score = score_planning(learn_planner(s_lower, s_memory, p.seed), new, new_layout, p.queries, rng)

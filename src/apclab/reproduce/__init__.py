@@ -5,6 +5,7 @@ current, the machine), `report` (the HTML page of a `Reproduction`), `runner` (r
 """
 
 from apclab.reproduce.records import (
+    MODELS,
     RUN_RECORD,
     STAMP,
     Outcome,
@@ -20,5 +21,5 @@ from apclab.reproduce.records import (
 )
 from apclab.reproduce.runner import reproduce
 
-__all__ = ["RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_out", "code_version", "command",
+__all__ = ["MODELS", "RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_out", "code_version", "command",
            "default_seeds", "experiment_key", "is_current", "machine", "reproduce", "select"]

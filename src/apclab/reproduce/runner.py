@@ -11,6 +11,10 @@ with the same key continues in the same directory (training resumes from its che
 key, or a failure, makes the next run start that experiment afresh in an emptied directory. A directory that
 holds files but no stamp was not written by `reproduce`: it is refused, never emptied.
 
+Experiments that train the same gridworld model (the same rooms, walks, config and torch thread count) share one
+training in `OUT/.models/<code>/` (experiments.common.train_rooms): the first trains it, the others copy it into
+their own `runs/`, a process that asks while another trains it waits. Models of earlier code are removed.
+
 A failing experiment does not stop the others; it is recorded (error and traceback in its stamp) and shown as
 failed in the report. Library code: no printing; the caller passes progress callbacks.
 """
@@ -33,6 +37,7 @@ from apclab.config import preset as preset_config
 from apclab.errors import ApclabError, Interrupted, Stopped
 from apclab.experiments import EXPERIMENTS, run_experiment
 from apclab.reproduce.records import (
+    MODELS,
     RUN_RECORD,
     STAMP,
     Outcome,
@@ -87,8 +92,9 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     out.mkdir(parents=True, exist_ok=True)
     # one reproduce per OUT; SIGTERM stops it as Ctrl-C does
     with RunLock(out, "running reproduce into this directory"), _sigterm_interrupts():
+        models = _shared_models(out, code)
         return _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started,
-                    outcomes)
+                    outcomes, models)
 
 
 def _stop(signum, frame) -> None:
@@ -110,14 +116,28 @@ def _sigterm_interrupts():
         signal.signal(signal.SIGTERM, old)
 
 
-def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started, outcomes):
+def _shared_models(out: Path, code: dict) -> Path:
+    """`OUT/.models/<code>`: the gridworld models experiments share (experiments.common.train_rooms); those that
+    earlier code trained are removed."""
+    root = out / MODELS
+    models = root / code["code_hash"][:16]
+    if root.is_dir():
+        for d in root.iterdir():
+            if d != models:
+                shutil.rmtree(d) if d.is_dir() else d.unlink()
+    models.mkdir(parents=True, exist_ok=True)
+    return models
+
+
+def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, jobs, seeds, t0, started, outcomes,
+         models):
     interrupted: KeyboardInterrupt | None = None
     try:
         if jobs > 1:
-            _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done, seeds)
+            _in_processes(out, names, preset, cfg, code, host, jobs, outcomes, done, seeds, models)
         for name in names:
             if name not in outcomes:
-                outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log, seeds)
+                outcomes[name] = _one(out, name, preset, cfg, code, host, progress_for, log, seeds, models)
                 done(outcomes[name])
     except KeyboardInterrupt as e:  # the report still shows what finished; a rerun continues where this stopped
         interrupted = e
@@ -134,7 +154,8 @@ def _run(out, names, preset, cfg, code, host, only, progress_for, done, log, job
 
 
 def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
-         progress_for: Callable[[str], Callable | None], log: Callable[[str], None], seeds: int = 1) -> Outcome:
+         progress_for: Callable[[str], Callable | None], log: Callable[[str], None], seeds: int = 1,
+         models: Path | None = None) -> Outcome:
     d = out / name
     try:
         key = experiment_key(name, preset, cfg, code, seeds)
@@ -152,7 +173,7 @@ def _one(out: Path, name: str, preset: str, cfg: Config, code: dict, host: dict,
     log(f"[reproduce] {name}: {'continuing' if resumed else 'running'} into {d}")
     t0 = time.perf_counter()
     try:
-        run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log, seeds=seeds)
+        run_experiment(name, d, cfg, preset, {}, progress=progress_for(name), log=log, seeds=seeds, models=models)
         status, error, tb = "ok", "", ""
     except Interrupted as e:  # training stopped by a signal, its checkpoint written: the stamp stays `running`
         raise Stopped(e.signum) from None
@@ -189,7 +210,8 @@ def _quiet(s: str) -> None:
 
 
 def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: dict, host: dict, jobs: int,
-                  outcomes: dict[str, Outcome], done: Callable[[Outcome], None], seeds: int = 1) -> None:
+                  outcomes: dict[str, Outcome], done: Callable[[Outcome], None], seeds: int = 1,
+                  models: Path | None = None) -> None:
     """Run `names` in `jobs` worker processes (spawned: no forked torch state), recording each as it ends."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -197,7 +219,8 @@ def _in_processes(out: Path, names: list[str], preset: str, cfg: Config, code: d
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_worker_init)
     try:
-        futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet, seeds): n for n in names}
+        futures = {pool.submit(_one, out, n, preset, cfg, code, host, _no_progress, _quiet, seeds, models): n
+                   for n in names}
         for f in as_completed(futures):
             outcomes[futures[f]] = f.result()
             done(outcomes[futures[f]])
