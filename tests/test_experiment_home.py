@@ -46,3 +46,25 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     again = run_experiment("home-clusters", out, preset("debug"), "debug", {})
     assert "collect_train_seconds" not in again and again["ari"] == m["ari"]
     assert again["psnr_causal"] == m["psnr_causal"]
+
+
+def test_seeds_in_a_reproduce_share_one_collection_linked_into_each(tmp_path):
+    """With a models directory (reproduce's OUT/.models), the seeds' runs collect the home once: each seed's
+    data/ holds hard links to the one collection (no second copy on disk), and no collection time of its own."""
+    from apclab.experiments import home_clusters
+    from apclab.experiments.common import Context
+
+    p = home_clusters.params_for("debug")
+    models = tmp_path / "models"
+    got = []
+    for k in range(2):
+        ctx = Context(preset("debug"), "debug", tmp_path / f"seed-{k}", p, models=models)
+        ds = home_clusters._dataset(ctx, "heldout", p, 6, p.seed + 1)
+        got.append((ds, ctx.timings))
+    (a, ta), (b, tb) = got
+    assert "collect_heldout_seconds" in ta and "collect_heldout_seconds" not in tb
+    assert a.path != b.path and a.n_episodes == b.n_episodes == 6
+    files = sorted(f.name for f in a.path.iterdir())
+    assert files == sorted(f.name for f in b.path.iterdir())
+    assert all((a.path / f).stat().st_ino == (b.path / f).stat().st_ino for f in files)
+    assert (a.read(list(range(6)))["rgb"] == b.read(list(range(6)))["rgb"]).all()

@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
 import shutil
 import time
@@ -127,28 +128,50 @@ def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: i
 
 def training_key(rooms: list[Room], tau: int, episodes: int, seed: int, obs: str, cfg: Config) -> str:
     """What a model trained by `train_rooms` depends on besides the code, as a hex digest."""
-    spec = {"rooms": [r.to_text() for r in rooms], "tau": tau, "episodes": episodes, "seed": seed, "obs": obs,
-            "model": dataclasses.asdict(cfg.model), "inference": dataclasses.asdict(cfg.inference),
-            "train": dataclasses.asdict(cfg.train), "threads": torch.get_num_threads()}
+    return digest({"rooms": [r.to_text() for r in rooms], "tau": tau, "episodes": episodes, "seed": seed,
+                   "obs": obs, "model": dataclasses.asdict(cfg.model), "inference": dataclasses.asdict(cfg.inference),
+                   "train": dataclasses.asdict(cfg.train), "threads": torch.get_num_threads()})
+
+
+def digest(spec: dict) -> str:
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def _train_shared(ctx: Context, ds: Dataset, cfg: Config, key: str, run: Path) -> RunResult:
-    """Train into (or load from) `ctx.models/<key>`, one process at a time, then copy that run to `run`."""
-    assert ctx.models is not None
-    entry, locks = ctx.models / key, ctx.models / "locks" / key
+def shared_lock(models: Path, key: str) -> RunLock:
+    """The lock one process holds while it makes `models/<key>`; another process asking for it waits."""
+    locks = models / "locks" / key
     locks.mkdir(parents=True, exist_ok=True)
-    with RunLock(locks, "training this shared model", wait=True):
-        trained = (entry / "checkpoints").is_dir()
-        result = train(ds, cfg, entry, resume=trained, progress=ctx.progress)
+    return RunLock(locks, "making this shared model or dataset", wait=True)
+
+
+def link_tree(src: Path, dst: Path) -> None:
+    """`dst` as a copy of the directory `src` whose files are hard links (no second copy on disk): all of it or
+    nothing, through `dst.partial`. A `dst` already there is replaced."""
+    partial = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    shutil.copytree(src, partial, ignore=shutil.ignore_patterns(".lock"), copy_function=_link_or_copy)
+    if dst.exists():
+        shutil.rmtree(dst)
+    partial.rename(dst)
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # a file system without hard links
+        shutil.copy2(src, dst)
+
+
+def _train_shared(ctx: Context, ds: Dataset, cfg: Config, key: str, run: Path) -> RunResult:
+    """Train into (or load from) `ctx.models/<key>`, one process at a time, then link that run into `run`.
+    (The shared run is complete and never written again, so its files can be shared.)"""
+    assert ctx.models is not None
+    entry = ctx.models / key
+    with shared_lock(ctx.models, key):
+        result = train(ds, cfg, entry, resume=(entry / "checkpoints").is_dir(), progress=ctx.progress)
         if result.extra.get("already_complete"):
             ctx.log(f"[{run.name}] the same model was trained for another experiment: {entry}")
-        partial = run.with_name(run.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        shutil.copytree(entry, partial, ignore=shutil.ignore_patterns(".lock"))
-        if run.exists():
-            shutil.rmtree(run)  # no checkpoints in it (else the model would not have been asked for): remnants
-        partial.rename(run)  # all of it or nothing: a copy cut short is redone, never resumed from
+        link_tree(entry, run)  # `run` has no checkpoints (else it would have resumed): remnants are replaced
     return result
 
 

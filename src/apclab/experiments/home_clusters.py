@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from apclab import collect
-from apclab.experiments.common import Context, write_results
+from apclab.experiments.common import Context, digest, link_tree, shared_lock, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
 from apclab.vision.training import load_batch, train_vision
@@ -51,16 +51,35 @@ def params_for(preset: str) -> Params:
 
 
 def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> FramesDataset:
-    """Collect once; a later run of the experiment with the same parameters reuses the dataset."""
+    """Collect once; a later run of the experiment with the same parameters reuses the dataset. With
+    `ctx.models` (reproduce), the seeds share one collection there, linked into each seed's `data/`."""
+    from apclab.envs.homes import load_home
+
     path = ctx.out / "data" / f"{name}.frames"
     home = None if p.home == "builtin" else p.home
-    if is_frames_dataset(path):
-        ds = open_frames(path)
-        from apclab.envs.homes import load_home
+    text = load_home(home).text
+    if _is_current(path, episodes, p.tau, seed, text):
+        return open_frames(path)
+    if ctx.models is None:
+        return _collect(ctx, name, p, home, episodes, seed, path)
+    key = digest({"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed})
+    shared = ctx.models / key / f"{name}.frames"
+    with shared_lock(ctx.models, key):
+        if not _is_current(shared, episodes, p.tau, seed, text):
+            _collect(ctx, name, p, home, episodes, seed, shared)
+        link_tree(shared, path)
+    return open_frames(path)
 
-        if (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home")) == (episodes, p.tau, seed,
-                                                                                   load_home(home).text):
-            return ds
+
+def _is_current(path: Path, episodes: int, tau: int, seed: int, home_text: str) -> bool:
+    if not is_frames_dataset(path):
+        return False
+    ds = open_frames(path)
+    return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home")) == (episodes, tau, seed, home_text)
+
+
+def _collect(ctx: Context, name: str, p: Params, home: str | None, episodes: int, seed: int,
+             path: Path) -> FramesDataset:
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{NAME}] collecting {episodes} episodes of tau = {p.tau} in {p.home} ({p.workers} workers)")
     r = collect.home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
