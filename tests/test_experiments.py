@@ -147,8 +147,8 @@ def test_experiment_list_and_unknown(capsys):
 
 
 def test_experiments_asking_for_the_same_model_share_one_training(tmp_path):
-    """With a models directory (reproduce's OUT/.models), the second experiment asking for the same model loads
-    what the first trained and gets its own copy of the run; another seed is another model."""
+    """With a models directory (reproduce's OUT/.models), the first experiment trains in its own runs/, the second
+    asking for the same model gets that run as hard links and loads it; another seed is another model."""
     from apclab.experiments.common import Context, train_rooms
     from apclab.training import load_run
 
@@ -167,8 +167,10 @@ def test_experiments_asking_for_the_same_model_share_one_training(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(trained[0].state_dict().values(),
                                                  trained[1].state_dict().values(), strict=True))
     assert not list(tmp_path.glob("*/runs/*.partial"))
-    assert sorted(p.name for p in (tmp_path / "second" / "runs" / "rooms").iterdir()) == sorted(
-        p.name for p in entries[0].iterdir() if p.name != ".lock")
+    ours, theirs = (sorted(f for f in (tmp_path / n / "runs" / "rooms").rglob("*") if f.is_file())
+                    for n in ("first", "second"))
+    assert [f.name for f in ours] == [f.name for f in theirs] and ours  # the first trained in its own runs/
+    assert all(a.stat().st_ino == b.stat().st_ino for a, b in zip(ours, theirs, strict=True))  # hard links
     ctx = Context(cfg, "debug", tmp_path / "third", None, models=models)
     train_rooms(ctx, "rooms", rooms, 5, 64, seed=2)
     assert len([d for d in models.iterdir() if d.name != "locks"]) == 2

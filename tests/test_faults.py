@@ -379,7 +379,8 @@ def test_a_full_disk_during_reproduce_is_one_line_and_the_rerun_on_a_larger_disk
         line = full.stderr.strip().splitlines()[-1]
         assert line.startswith(f"apclab: error: {disk / 'out' / 'clusters' / 'runs' / 'tau10' / 'checkpoints'}/step-")
         assert "the disk is full" in line
-        assert not [p for p in disk.rglob(".*")], "a temporary file was left behind"
+        left = [p for p in disk.rglob(".*") if p != disk / "out" / ".models"]  # .models: what experiments share
+        assert not left, "a temporary file was left behind"
         assert json.loads((disk / "out" / "clusters" / "stamp.json").read_text())["status"] == "running"
         moved = tmp_path / "big-disk-out"
         shutil.copytree(disk / "out", moved)

@@ -3,7 +3,9 @@ and writing `metrics.json`, `summary.md` and figures."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import math
@@ -11,7 +13,7 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,7 @@ from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
 from apclab.models.apc import APC
-from apclab.runloop import RunLock, RunResult
+from apclab.runloop import RunLock
 from apclab.training import train
 
 
@@ -106,21 +108,24 @@ def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: i
                 seed: int = 1, obs: str = "position") -> tuple[APC, Dataset, float]:
     """Collect `episodes` walks in `rooms` and train a model on them into `out/runs/<tag>`.
 
-    With `ctx.models` set, the model is trained once in `ctx.models/<key>` for every experiment that asks for the
-    same one (the key: the rooms, the walks' length, number, seed and observation, the model, inference and
-    training config, torch's thread count) and copied into `out/runs/<tag>`; a second process asking for it
-    while it trains waits for it."""
+    With `ctx.models` set (reproduce), experiments that ask for the same model share one training: the first
+    trains it in its own `runs/<tag>` and, once complete, registers it as `ctx.models/<key>`; the others get
+    `runs/<tag>` from there. The key: the rooms, the walks' length, number, seed and observation, the model,
+    inference and training config, torch's thread count. A process that asks while another trains it waits."""
     cfg = cfg or ctx.cfg
     ds = collect.rooms(rooms, episodes, tau, seed=seed, obs=obs)
     run = ctx.out / "runs" / tag
     run.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{tag}] training on {episodes} walks of tau = {tau} in {', '.join(r.name for r in rooms)}")
     t0 = time.perf_counter()
-    if ctx.models is not None and not (run / "checkpoints").is_dir():
-        key = training_key(rooms, tau, episodes, seed, obs, cfg)
-        result = _train_shared(ctx, ds, cfg, key, run)
-    else:
+    if ctx.models is None:
         result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
+    else:
+        key = training_key(rooms, tau, episodes, seed, obs, cfg)
+        with shared(ctx.models, key, run, lambda d: (d / "checkpoints").is_dir()) as entry:
+            if entry is not None:
+                ctx.log(f"[{tag}] the same model was trained for another experiment: {entry}")
+            result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
     seconds = time.perf_counter() - t0
     ctx.timings[f"train_{tag}_seconds"] = seconds
     return result.model, ds, seconds
@@ -137,11 +142,25 @@ def digest(spec: dict) -> str:
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def shared_lock(models: Path, key: str) -> RunLock:
-    """The lock one process holds while it makes `models/<key>`; another process asking for it waits."""
+@contextlib.contextmanager
+def shared(models: Path, key: str, own: Path, made: Callable[[Path], bool]) -> Iterator[Path | None]:
+    """Make `own` (a run or dataset directory) once for every experiment that asks for `key`.
+
+    Holding `models/locks/<key>` (a second process asking waits): where `own` is not made yet (`made(own)`
+    false) but `models/<key>` is, `own` becomes a copy of it and the body sees that path (else None); the body
+    makes or finishes `own` in place; then, if `models/<key>` is not there yet, `own` is registered as it. Both
+    copies are hard links: a made run or dataset is never written again."""
     locks = models / "locks" / key
     locks.mkdir(parents=True, exist_ok=True)
-    return RunLock(locks, "making this shared model or dataset", wait=True)
+    entry = models / key
+    with RunLock(locks, "making this shared model or dataset", wait=True):
+        found = None
+        if not made(own) and made(entry):
+            link_tree(entry, own)
+            found = entry
+        yield found
+        if made(own) and not made(entry):
+            link_tree(own, entry)
 
 
 def link_tree(src: Path, dst: Path) -> None:
@@ -149,7 +168,11 @@ def link_tree(src: Path, dst: Path) -> None:
     nothing, through `dst.partial`. A `dst` already there is replaced."""
     partial = dst.with_name(dst.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    shutil.copytree(src, partial, ignore=shutil.ignore_patterns(".lock"), copy_function=_link_or_copy)
+    try:
+        shutil.copytree(src, partial, ignore=shutil.ignore_patterns(".lock"), copy_function=_link_or_copy)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     if dst.exists():
         shutil.rmtree(dst)
     partial.rename(dst)
@@ -158,21 +181,10 @@ def link_tree(src: Path, dst: Path) -> None:
 def _link_or_copy(src: str, dst: str) -> None:
     try:
         os.link(src, dst)
-    except OSError:  # a file system without hard links
-        shutil.copy2(src, dst)
-
-
-def _train_shared(ctx: Context, ds: Dataset, cfg: Config, key: str, run: Path) -> RunResult:
-    """Train into (or load from) `ctx.models/<key>`, one process at a time, then link that run into `run`.
-    (The shared run is complete and never written again, so its files can be shared.)"""
-    assert ctx.models is not None
-    entry = ctx.models / key
-    with shared_lock(ctx.models, key):
-        result = train(ds, cfg, entry, resume=(entry / "checkpoints").is_dir(), progress=ctx.progress)
-        if result.extra.get("already_complete"):
-            ctx.log(f"[{run.name}] the same model was trained for another experiment: {entry}")
-        link_tree(entry, run)  # `run` has no checkpoints (else it would have resumed): remnants are replaced
-    return result
+    except OSError as e:
+        if e.errno == errno.ENOSPC:
+            raise
+        shutil.copy2(src, dst)  # a file system without hard links
 
 
 def _jsonable(v: Any) -> Any:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from apclab import collect
-from apclab.experiments.common import Context, digest, link_tree, shared_lock, write_results
+from apclab.experiments.common import Context, digest, shared, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
 from apclab.vision.training import load_batch, train_vision
@@ -52,22 +52,22 @@ def params_for(preset: str) -> Params:
 
 def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> FramesDataset:
     """Collect once; a later run of the experiment with the same parameters reuses the dataset. With
-    `ctx.models` (reproduce), the seeds share one collection there, linked into each seed's `data/`."""
+    `ctx.models` (reproduce), the seeds share one collection (common.shared)."""
     from apclab.envs.homes import load_home
 
     path = ctx.out / "data" / f"{name}.frames"
     home = None if p.home == "builtin" else p.home
     text = load_home(home).text
-    if _is_current(path, episodes, p.tau, seed, text):
-        return open_frames(path)
+
+    def made(d: Path) -> bool:
+        return _is_current(d, episodes, p.tau, seed, text)
+
     if ctx.models is None:
-        return _collect(ctx, name, p, home, episodes, seed, path)
+        return open_frames(path) if made(path) else _collect(ctx, name, p, home, episodes, seed, path)
     key = digest({"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed})
-    shared = ctx.models / key / f"{name}.frames"
-    with shared_lock(ctx.models, key):
-        if not _is_current(shared, episodes, p.tau, seed, text):
-            _collect(ctx, name, p, home, episodes, seed, shared)
-        link_tree(shared, path)
+    with shared(ctx.models, key, path, made):
+        if not made(path):
+            _collect(ctx, name, p, home, episodes, seed, path)
     return open_frames(path)
 
 

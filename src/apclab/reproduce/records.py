@@ -31,7 +31,7 @@ from apclab.fileio import atomic_write_text
 STAMP = "stamp.json"  # in OUT/<name>/: the key and outcome of the run that wrote the results
 RUN_RECORD = "reproduce.json"  # in OUT/: the last invocation (preset, selection, outcomes, machine, time)
 REPORT = "index.html"
-MODELS = ".models"  # in OUT/: gridworld models trained once for every experiment that asks for the same one
+MODELS = ".models"  # in OUT/: models (and collections) made once for every experiment that asks for the same one
 
 
 @dataclass

@@ -12,8 +12,9 @@ key, or a failure, makes the next run start that experiment afresh in an emptied
 holds files but no stamp was not written by `reproduce`: it is refused, never emptied.
 
 Experiments that train the same gridworld model (the same rooms, walks, config and torch thread count) share one
-training in `OUT/.models/<code>/` (experiments.common.train_rooms): the first trains it, the others copy it into
-their own `runs/`, a process that asks while another trains it waits. Models of earlier code are removed.
+training through `OUT/.models/<code>/` (experiments.common.train_rooms): the first trains it in its own `runs/`
+and registers it there, the others link it into theirs, a process that asks while another trains it waits.
+What earlier code made is removed.
 
 A failing experiment does not stop the others; it is recorded (error and traceback in its stamp) and shown as
 failed in the report. Library code: no printing; the caller passes progress callbacks.
