@@ -574,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "DIR/index.html (self-contained: figures embedded). An experiment whose results in DIR are "
                        "current (same preset, config, parameters and code version) is skipped. A failing "
                        "experiment does not stop the others; it is shown as failed and the exit status is 1. "
+                       "Experiments that train the same model share one training (DIR/.models). "
                        "docs/reproduce.md")
     r.add_argument("--out", required=True, help="output directory (made if missing)")
     r.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
