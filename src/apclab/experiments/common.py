@@ -118,14 +118,11 @@ def train_rooms(ctx: Context, tag: str, rooms: list[Room], tau: int, episodes: i
     run.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{tag}] training on {episodes} walks of tau = {tau} in {', '.join(r.name for r in rooms)}")
     t0 = time.perf_counter()
-    if ctx.models is None:
+    key = training_key(rooms, tau, episodes, seed, obs, cfg)
+    with shared(ctx.models, key, run, lambda d: (d / "checkpoints").is_dir()) as entry:
+        if entry is not None:
+            ctx.log(f"[{tag}] the same model was trained for another experiment: {entry}")
         result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
-    else:
-        key = training_key(rooms, tau, episodes, seed, obs, cfg)
-        with shared(ctx.models, key, run, lambda d: (d / "checkpoints").is_dir()) as entry:
-            if entry is not None:
-                ctx.log(f"[{tag}] the same model was trained for another experiment: {entry}")
-            result = train(ds, cfg, run, resume=(run / "checkpoints").is_dir(), progress=ctx.progress)
     seconds = time.perf_counter() - t0
     ctx.timings[f"train_{tag}_seconds"] = seconds
     return result.model, ds, seconds
@@ -143,13 +140,17 @@ def digest(spec: dict) -> str:
 
 
 @contextlib.contextmanager
-def shared(models: Path, key: str, own: Path, made: Callable[[Path], bool]) -> Iterator[Path | None]:
-    """Make `own` (a run or dataset directory) once for every experiment that asks for `key`.
+def shared(models: Path | None, key: str, own: Path, made: Callable[[Path], bool]) -> Iterator[Path | None]:
+    """Make `own` (a run or dataset directory) once for every experiment that asks for `key` (without a
+    `models` directory: nothing shared, the body makes `own` as it would alone).
 
     Holding `models/locks/<key>` (a second process asking waits): where `own` is not made yet (`made(own)`
     false) but `models/<key>` is, `own` becomes a copy of it and the body sees that path (else None); the body
     makes or finishes `own` in place; then, if `models/<key>` is not there yet, `own` is registered as it. Both
     copies are hard links: a made run or dataset is never written again."""
+    if models is None:
+        yield None
+        return
     locks = models / "locks" / key
     locks.mkdir(parents=True, exist_ok=True)
     entry = models / key

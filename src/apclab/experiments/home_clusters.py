@@ -62,8 +62,6 @@ def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> Fr
     def made(d: Path) -> bool:
         return _is_current(d, episodes, p.tau, seed, text)
 
-    if ctx.models is None:
-        return open_frames(path) if made(path) else _collect(ctx, name, p, home, episodes, seed, path)
     key = digest({"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed})
     with shared(ctx.models, key, path, made):
         if not made(path):
@@ -78,14 +76,12 @@ def _is_current(path: Path, episodes: int, tau: int, seed: int, home_text: str) 
     return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home")) == (episodes, tau, seed, home_text)
 
 
-def _collect(ctx: Context, name: str, p: Params, home: str | None, episodes: int, seed: int,
-             path: Path) -> FramesDataset:
+def _collect(ctx: Context, name: str, p: Params, home: str | None, episodes: int, seed: int, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{NAME}] collecting {episodes} episodes of tau = {p.tau} in {p.home} ({p.workers} workers)")
     r = collect.home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
     ctx.timings[f"collect_{name}_seconds"] = r.seconds
     ctx.timings[f"collect_{name}_frames_per_s"] = r.frames_per_s
-    return open_frames(path)
 
 
 def _figure_predictions(model, cfg, ev: FramesDataset, path: Path, steps: int = 6) -> None:

@@ -118,8 +118,8 @@ def _sigterm_interrupts():
 
 
 def _shared_models(out: Path, code: dict) -> Path:
-    """`OUT/.models/<code>`: the gridworld models experiments share (experiments.common.train_rooms); those that
-    earlier code trained are removed."""
+    """`OUT/.models/<code>`: the models and collections experiments share (experiments.common.shared); what
+    earlier code made is removed."""
     root = out / MODELS
     models = root / code["code_hash"][:16]
     if root.is_dir():
