@@ -3,6 +3,7 @@ worked by hand. Rooms of unequal size are what makes the posterior differ from u
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from fractions import Fraction
 
@@ -131,6 +132,34 @@ def test_trivial_baselines_against_the_walks_positions(five_rooms):
     assert m["raw_first_knn_room_accuracy"] < m["raw_walk_knn_room_accuracy"] < ceiling[-1] + 0.05
 
 
+def test_the_raw_knn_baseline_takes_every_tie_and_does_not_depend_on_the_references_order():
+    """Raw one-hot observations tie at every distance. The vote (analysis.knn_accuracy_with_ties) counts every
+    reference as near as the k-th, and a tie between labels scores 1/m: against a brute-force loop on integer
+    points, the same for the reference set in any order, and scikit-learn's where nothing ties."""
+    from apclab.analysis import knn_accuracy, knn_accuracy_with_ties
+
+    rng = np.random.default_rng(0)
+    ref, ref_labels = rng.integers(0, 2, (300, 6)).astype(np.float32), rng.integers(0, 4, 300)
+    x, labels = rng.integers(0, 2, (120, 6)).astype(np.float32), rng.integers(0, 4, 120)
+    by_hand = 0.0
+    for q, y in zip(x, labels, strict=True):
+        d = ((ref - q) ** 2).sum(1)
+        kth = np.sort(d)[4]
+        votes = np.bincount(ref_labels[d <= kth], minlength=4)
+        top = np.flatnonzero(votes == votes.max())
+        by_hand += (y in top) / len(top)
+    got = knn_accuracy_with_ties(ref, ref_labels, x, labels, 5, chunk=7)
+    assert got == pytest.approx(by_hand / len(x), abs=1e-12)
+    for _ in range(3):
+        order = rng.permutation(len(ref))
+        assert knn_accuracy_with_ties(ref[order], ref_labels[order], x, labels, 5) == pytest.approx(got, abs=1e-12)
+    orders = {knn_accuracy(ref[o], ref_labels[o], x, labels, 5) for o in (rng.permutation(300) for _ in range(6))}
+    assert len(orders) > 1  # scikit-learn's ties go to the earlier reference: its score moves with the order
+    # no ties (continuous points, two labels and an odd k): the same as scikit-learn's
+    cont, cont_x, two, two_x = rng.normal(size=(300, 6)), rng.normal(size=(120, 6)), ref_labels % 2, labels % 2
+    assert knn_accuracy_with_ties(cont, two, cont_x, two_x, 5) == knn_accuracy(cont, two, cont_x, two_x, 5)
+
+
 def test_walks_seen_in_training_are_found(five_rooms):
     from apclab import collect
     from apclab.evaluation import seen_in_training
@@ -143,6 +172,8 @@ def test_walks_seen_in_training_are_found(five_rooms):
     expected = np.array([(o.tobytes(), a.tobytes()) in pairs for o, a in zip(test.obs, test.actions, strict=True)])
     np.testing.assert_array_equal(seen, expected)
     assert 0.3 < seen.mean() < 1.0  # walks of 2 steps in five 5x5 rooms repeat often
+    as_float = dataclasses.replace(test, obs=test.obs.astype(np.float32))  # the same walks stored as float32
+    np.testing.assert_array_equal(seen_in_training(train, as_float), expected)
     long_train, long_test = collect.rooms(five_rooms, 50, 15, seed=1), collect.rooms(five_rooms, 50, 15, seed=3)
     assert not seen_in_training(long_train, long_test).any()
 

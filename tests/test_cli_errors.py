@@ -1,4 +1,4 @@
-"""The CLI's error contract (DESIGN.md) through real processes, the summary line of a success, and `--help`.
+"""The CLI's error contract (docs/errors.md) through real processes, the summary line of a success, and `--help`.
 
 Every kind of bad input, with its exact message, is a row of tests/test_errors.py (the table of docs/errors.md);
 here a few of them run as real processes: one line `apclab: error: ...` on stderr, exit status 2, no traceback."""
@@ -130,7 +130,7 @@ def test_subprocess_help():
 
 def test_json_output_is_strict_json():
     """`--json` and the experiment summary are strict JSON: a metric that could not be computed is null."""
-    from apclab.cli import strict_json
+    from apclab.fileio import strict_json
 
     text = strict_json({"room_accuracy": float("nan"), "x": [1.0, float("inf")], "n": 3})
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict constant {c}")) == {

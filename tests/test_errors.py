@@ -1,9 +1,9 @@
 """Every kind of bad input each command can get, with its exact message: the rows of docs/errors.md.
 
 Each row runs the CLI in-process in a fresh working directory (so paths in messages are relative) and checks
-DESIGN.md's contract: exit status 2, one line `apclab: error: MESSAGE` on stderr naming the file, line, flag or
-field at fault, no traceback, nothing on stdout, and the working directory unchanged afterwards: no output file
-left behind, not even a half-written one, and nothing of an existing run touched.
+the contract docs/errors.md states: exit status 2, one line `apclab: error: MESSAGE` on stderr naming the file,
+line, flag or field at fault, no traceback, nothing on stdout, and the working directory unchanged afterwards: no
+output file left behind, not even a half-written one, and nothing of an existing run touched.
 
 A message ending in `...` is matched up to there (the rest is another library's wording: a TOML position, a
 safetensors header error). `{cwd}` stands for the working directory; `{sections}`, `{train keys}`,

@@ -64,6 +64,27 @@ def test_rises_is_false_for_a_model_whose_s2_does_not_move(tmp_path, monkeypatch
         size=(ds.n_episodes, ds.tau + 1, cfg.model.d)).astype(np.float32))
     m = run_experiment("inference-trajectories", tmp_path, preset("debug"), "debug", {})
     assert m["rises"] is False and max(m["room_accuracy_by_t"]) < 0.3
+    assert m["meets_bars"] is False  # far from the ceiling at t = tau
+
+
+def test_the_bars_of_clusters_and_planning_scale_fail_for_a_broken_model():
+    """The flags the report judges a claim by: a model whose s2 is noise (room accuracy at chance, ARI 0) fails
+    clusters' bars; a planner that never reaches its goal fails planning-scale's, though its costs are low and
+    the saving grows (what the growth flags alone would call a success)."""
+    from apclab.experiments import clusters, planning_scale
+    from apclab.reproduce.report import bar_status
+
+    assert clusters.bars({"room_accuracy_ratio": 0.99, "ari": 0.85}) == {"room_accuracy_ratio": True, "ari": True}
+    assert clusters.bars({"room_accuracy_ratio": 0.21, "ari": 0.0}) == {"room_accuracy_ratio": False, "ari": False}
+    assert not any(clusters.bars({"room_accuracy_ratio": float("nan"), "ari": float("nan")}).values())
+    rows = [{"rooms": n, "room_side": side, "success_rate": 0.0, "path_over_optimal": float("nan"),
+             "graph_over_apc": 2.0 * n * side} for n in (9, 16) for side in (5, 7)]
+    b = planning_scale.bars(rows)
+    assert b == {"success_every_size": False, "path_over_optimal_largest": False, "graph_over_apc_largest": True}
+    assert planning_scale._grows(rows, "room_side", "rooms") and planning_scale._grows(rows, "rooms", "room_side")
+    assert bar_status({"meets_bars": all(b.values()), "ratio_grows_with_rooms": True}) == "bar missed"
+    fine = [{**r, "success_rate": 1.0, "path_over_optimal": 1.01} for r in rows]
+    assert all(planning_scale.bars(fine).values())
 
 
 def test_clusters(tmp_path):
@@ -72,6 +93,7 @@ def test_clusters(tmp_path):
     assert m["ari"] > 0.03  # clusters of s2 agree with the rooms beyond chance (ARI 0; the debug model: 0.09)
     assert 0.9 <= m["bayes_room_accuracy"] <= 1.0  # tau = 10 in the built-in rooms
     assert m["room_accuracy"] > 0.3  # above chance (0.2) even for the debug model
+    assert m["meets_bars"] == (m["room_accuracy_ratio"] >= 0.95 and m["ari"] >= 0.8)
 
 
 def test_one_shot(tmp_path):

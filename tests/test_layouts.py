@@ -137,7 +137,7 @@ def test_round_trip_text():
 
 
 def test_design_example_hallway_is_disconnected():
-    # DESIGN.md's example [hall-v] (.#.#. in every row) has three separate free columns: rejected.
+    # a hallway [hall-v] of .#.#. in every row has three separate free columns: rejected.
     msg = bad_rooms("[hall-v]\n.#.#.\n.#.#.\n.#.#.\n.#.#.\n.#.#.\n")
     assert msg == "x.rooms:1: room [hall-v] has free cells that are not 4-connected"
 

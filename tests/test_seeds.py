@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from scipy import stats
 from apclab.config import preset
 from apclab.experiments import run_experiment
 from apclab.experiments.seeds import aggregate, interval
+from apclab.fileio import strict_json
 
 
 def test_interval_is_students_t_on_a_hand_worked_case():
@@ -29,10 +31,28 @@ def test_aggregate_averages_headline_metrics_and_keeps_the_rest():
     assert m["acc"] == pytest.approx(0.6) and m["acc_seeds"] == [0.5, 0.7] and len(m["acc_ci95"]) == 2
     assert m["rises"] is False and m["rises_seeds"] == [True, False]  # a flag holds only if it held for every seed
     assert m["n_episodes"] == 200 and "n_episodes_seeds" not in m and m["train_x_seconds"] == 3.0
-    # a curve is aggregated point by point; a list the seeds share (a grid) and other lists are kept as they are
+    # a curve is aggregated point by point; a list the seeds share (a grid) is kept as it is, and one that differs
+    # without a mean (names, a band of one seed's walks) only as each seed's
     assert m["by_t"] == pytest.approx([0.3, 0.5]) and m["by_t_seeds"] == [[0.2, 0.5], [0.4, 0.5]]
     assert m["by_t_ci95"][0] == pytest.approx(interval([0.2, 0.4])) and m["by_t_ci95"][1] == pytest.approx([0.5, 0.5])
-    assert m["alphas"] == [0.0, 1.0] and "alphas_seeds" not in m and m["names"] == ["a"] and m["seeds"] == 2
+    assert m["alphas"] == [0.0, 1.0] and "alphas_seeds" not in m and m["seeds"] == 2
+    assert "names" not in m and m["names_seeds"] == [["a"], ["b"]]
+
+
+def test_a_metric_a_seed_could_not_compute_leaves_the_mean_null():
+    """null (evaluate --json) or NaN on any seed, first or later: the mean and interval are null, every seed's
+    value is kept; a flag one seed could not tell is null unless another seed's is false."""
+    for values in ([None, 0.5, 0.7], [0.5, None, 0.7], [0.5, 0.7, float("nan")]):
+        m = aggregate([{"ari": v, "met": f} for v, f in zip(values, (True, None, True), strict=True)])
+        assert math.isnan(m["ari"]) and m["ari_ci95"] is None and m["seeds"] == 3
+        assert [x for x in m["ari_seeds"] if not math.isnan(x)] == [v for v in values if v is not None and v == v]
+        assert m["met"] is None and m["met_seeds"] == [True, None, True]
+        assert json.loads(strict_json(m))["ari"] is None
+    assert aggregate([{"met": None}, {"met": False}])["met"] is False
+    rows = aggregate([{"by_size": [{"rooms": 9, "repay": None}]}, {"by_size": [{"rooms": 9, "repay": 3.0}]}])
+    assert rows["by_size"][0]["rooms"] == 9 and rows["by_size"][0]["repay_seeds"][1] == 3.0
+    keyed = aggregate([{"psnr": {"1": 20.0, "10": None}}, {"psnr": {"1": 22.0, "10": None}}])
+    assert keyed["psnr"] == {"1": 21.0, "10": None}
 
 
 def test_aggregate_averages_an_object_of_numbers_key_by_key():
@@ -72,3 +92,16 @@ def test_the_number_of_seeds_is_part_of_reproduces_key():
     code, cfg = code_version(), preset("debug")
     assert experiment_key("clusters", "debug", cfg, code, 3) != experiment_key("clusters", "debug", cfg, code, 1)
     assert command("clusters", Path("out"), "small", 3).endswith("--preset small --seeds 3")
+
+
+def test_seeds_of_an_experiment_that_runs_its_own_are_its_parameter(tmp_path, monkeypatch):
+    """context-rl's seeds are PPO's on one APC model: `--seeds 3` sets `ppo_seeds` and runs it once (three runs
+    would repeat the two agents without s2 on the same seeds: intervals of width 0)."""
+    from apclab.experiments import context_rl
+
+    calls = []
+    monkeypatch.setattr(context_rl, "run", lambda ctx: calls.append(ctx.params) or {"x": 1.0})
+    run_experiment("context-rl", tmp_path, preset("debug"), "debug", {}, seeds=3)
+    assert len(calls) == 1 and calls[0].ppo_seeds == 3
+    run_experiment("context-rl", tmp_path / "one", preset("debug"), "debug", {}, seeds=1)
+    assert calls[1].ppo_seeds == context_rl.params_for("debug").ppo_seeds

@@ -51,6 +51,10 @@ def test_the_wrapped_env_passes_check_env_flat_and_dict(model_cfg):
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"obs", "s2"} and obs["s2"].shape == (model.cfg.d,)
+    # the env as apclab registers it: its spec records the wrapper, so Gymnasium can make it again
+    made = S2Observation(gym.make("apclab/GridRoom-v0", room="kitchen"), model, cfg.inference)
+    check_env(made, skip_render_check=True)
+    assert made.spec.additional_wrappers[-1].name == "S2Observation"
 
 
 def test_in_a_vector_env_each_copy_infers_its_own_s2(model_cfg):

@@ -44,6 +44,34 @@ def knn_accuracy(ref_s2: np.ndarray, ref_labels: np.ndarray, s2: np.ndarray, lab
     return float(knn.score(s2, labels))
 
 
+def knn_accuracy_with_ties(ref: np.ndarray, ref_labels: np.ndarray, x: np.ndarray, labels: np.ndarray, k: int,
+                           chunk: int = 512) -> float:
+    """Room accuracy of a k-NN vote that does not depend on the order of the reference set: every reference
+    point as near as the k-th nearest votes (R's `class::knn` convention), and where labels tie for the most
+    votes a query scores 1/m for m tied labels, its true one among them (the expected accuracy of a random
+    tie-break). For raw observations, where distances are square roots of whole numbers and ties are the rule
+    (the first cell of a walk ties with every walk that starts there); `knn_accuracy` is scikit-learn's, whose
+    ties go to the earlier reference point. ref (R, D), x (N, D): compared in float64."""
+    ref = np.asarray(ref, dtype=np.float64).reshape(len(ref), -1)
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+    names, ref_ids = np.unique(ref_labels, return_inverse=True)
+    k = min(k, len(ref))
+    ref_sq = (ref * ref).sum(1)
+    score = 0.0
+    for lo in range(0, len(x), chunk):
+        q = x[lo:lo + chunk]
+        d = np.maximum((q * q).sum(1)[:, None] + ref_sq[None, :] - 2.0 * q @ ref.T, 0.0)  # squared distances
+        kth = np.partition(d, k - 1, axis=1)[:, k - 1:k]
+        near = d <= kth * (1 + 1e-9) + 1e-9  # every point as near as the k-th (rounding of equal distances)
+        votes = np.stack([(near & (ref_ids == c)[None, :]).sum(1) for c in range(len(names))], axis=1)
+        top = votes == votes.max(1, keepdims=True)
+        truth = np.searchsorted(names, labels[lo:lo + chunk])
+        known = (truth < len(names)) & (names[np.minimum(truth, len(names) - 1)] == labels[lo:lo + chunk])
+        hit = top[np.arange(len(q)), np.minimum(truth, len(names) - 1)] & known
+        score += float((hit / top.sum(1)).sum())
+    return score / len(x)
+
+
 def cluster_scores(s2: np.ndarray, labels: np.ndarray, seed: int = 0) -> dict[str, float]:
     """`ari`: KMeans with one cluster per label vs the labels; `silhouette` of the true labelling."""
     k = len(np.unique(labels))

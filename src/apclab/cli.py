@@ -6,13 +6,13 @@ Every bad input ends with one line `apclab: error: ...` on stderr and exit statu
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 from apclab.errors import ApclabError
+from apclab.fileio import strict_json
 
 DEFAULT_PRESET = "small"  # of every command that takes --preset (train, experiment, reproduce, demo)
 
@@ -43,22 +43,6 @@ def _config(args: argparse.Namespace, kind: str = "episodes"):
             raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
         cfg = replace(cfg, train=replace(cfg.train, seed=args.seed))
     return cfg
-
-
-def strict_json(obj, indent: int | None = None) -> str:
-    """JSON a strict parser reads: a NaN or an infinity (a metric that could not be computed) becomes null."""
-    import math
-
-    def clean(v):
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, list | tuple):
-            return [clean(x) for x in v]
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        return v
-
-    return json.dumps(clean(obj), indent=indent, allow_nan=False)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -533,8 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Alternate inference of s2 over each episode (eq. 1-2) and learning with s2 "
                        "frozen (eq. 3-4). Writes config.toml, metrics.jsonl and checkpoints/ into --out.",
                        epilog=EPILOG_TRAIN.format(small=", ".join(
-                           f"{sec}.{k}={v!r}" for sec, kv in PRESETS["small"].items() if sec != "vision"
-                           for k, v in kv.items())) + keys)
+                           f"{sec}.{k}={v!r}" for sec, kv in PRESETS["small"].items() for k, v in kv.items()))
+                       + keys)
     t.add_argument("--data", required=True, help="dataset from `apclab collect`: a .npz of walks (the APC "
                    "model of eq. 1-4), or a frames dataset directory of `collect --home` (the image model, "
                    "scaled APC on RGB-D frames; its keys are the vision.* ones)")
@@ -565,8 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seeds", type=int, default=1, help="training seeds (train.seed + 0..N-1), each run into "
                    "DIR/seed-K/; DIR/metrics.json then holds each headline metric M as the mean, M_seeds and the "
                    "95%% interval M_ci95 (default 1)")
-    x.add_argument("--rooms", help="rooms file, for experiments that take one (planning, changing-goals, new-world)")
-    x.add_argument("--world", help="world file, for experiments that take one (planning, changing-goals, new-world)")
+    x.add_argument("--rooms", help="rooms file, for experiments that take one (planning, planning-scale, "
+                   "changing-goals, new-world, learned-subgoals)")
+    x.add_argument("--world", help="world file, for experiments that take one (planning, changing-goals, new-world, "
+                   "learned-subgoals)")
     x.set_defaults(func=cmd_experiment)
 
     r = sub.add_parser("reproduce", help="every experiment, then DIR/index.html (skips current results)",

@@ -6,7 +6,6 @@ episodes (another seed), writes `metrics.json`, `summary.md` and `s2_pca.png` (f
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -14,7 +13,7 @@ from apclab import collect, data
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.evaluation import evaluate, infer_dataset
-from apclab.fileio import sha256_file
+from apclab.fileio import sha256_file, strict_json
 from apclab.plots import scatter_by_label
 from apclab.training import train
 
@@ -43,7 +42,7 @@ def run_demo(out: Path, progress: Callable | None = None, log: Callable[[str], N
     s2 = infer_dataset(result.model, eval_ds, cfg)
     scatter_by_label(s2, eval_ds.labels, eval_ds.label_names, out / "s2_pca.png",
                      title=f"Final s2 (d = {cfg.model.d}, PCA) of held-out walks, tau = {TAU}")
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    (out / "metrics.json").write_text(strict_json(metrics, indent=1))
     (out / "summary.md").write_text(
         "# apclab demo\n\n"
         f"Five built-in rooms, tau = {TAU}, `{preset_name}` preset, trained in {result.seconds:.0f} s.\n\n"

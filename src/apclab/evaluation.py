@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from apclab.analysis import cluster_scores, knn_accuracy, state_matches
+from apclab.analysis import cluster_scores, knn_accuracy, knn_accuracy_with_ties, state_matches
 from apclab.bayes import predictive_ceiling, room_ceiling, room_posterior
 from apclab.config import Config
 from apclab.data import Dataset
@@ -105,10 +105,13 @@ def trivial_baselines(train_ds: Dataset, ds: Dataset, labels: np.ndarray, k: int
     ref = train_ds.subset(np.arange(min(reference, train_ds.n_episodes)))
     known = labels >= 0
     if known.any() and ref.obs.shape[1:] == ds.obs.shape[1:]:
-        out["raw_first_knn_room_accuracy"] = knn_accuracy(ref.obs[:, 0], ref.labels, ds.obs[known, 0],
-                                                           labels[known], k)
-        out["raw_walk_knn_room_accuracy"] = knn_accuracy(ref.obs.reshape(ref.n_episodes, -1), ref.labels,
-                                                          ds.obs[known].reshape(int(known.sum()), -1), labels[known], k)
+        # raw observations tie everywhere (every walk from the same cell is as near as any other): the vote
+        # takes all the ties, so the baseline does not depend on the reference walks' order
+        out["raw_first_knn_room_accuracy"] = knn_accuracy_with_ties(ref.obs[:, 0], ref.labels, ds.obs[known, 0],
+                                                                    labels[known], k)
+        out["raw_walk_knn_room_accuracy"] = knn_accuracy_with_ties(
+            ref.obs.reshape(ref.n_episodes, -1), ref.labels, ds.obs[known].reshape(int(known.sum()), -1),
+            labels[known], k)
     return out
 
 
@@ -121,7 +124,7 @@ def _rows(x: np.ndarray) -> np.ndarray:
 def seen_in_training(train_ds: Dataset, ds: Dataset) -> np.ndarray:
     """(N,) bool: episode n of `ds` occurs verbatim among the training walks (same observations, same actions).
     Short walks in small rooms repeat by chance; a score on them partly measures memory."""
-    if train_ds.obs.shape[1:] != ds.obs.shape[1:] or train_ds.obs.dtype != ds.obs.dtype:
+    if train_ds.obs.shape[1:] != ds.obs.shape[1:]:  # _walk_rows compares values (float64), not stored types
         return np.zeros(ds.n_episodes, dtype=bool)
     return np.isin(_walk_rows(ds), _walk_rows(train_ds))
 

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import json
+import math
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from apclab.errors import ApclabError
 
@@ -63,6 +66,22 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> None:
     finally:
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def strict_json(obj: Any, indent: int | None = None, default: Callable[[Any], Any] | None = None) -> str:
+    """JSON a strict parser reads: a NaN or an infinity (a metric that could not be computed) becomes null.
+    Every results file (metrics.json, the reproduce records) and every `--json` output is written through it."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(obj), indent=indent, allow_nan=False, default=default)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

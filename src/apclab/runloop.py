@@ -42,6 +42,7 @@ from apclab.checkpoint import (
 )
 from apclab.config import Config, from_dict, to_toml
 from apclab.errors import ApclabError, ApclabWarning, Interrupted
+from apclab.fileio import strict_json
 
 Progress = Callable[[int, int, dict], None]
 
@@ -107,7 +108,7 @@ class MetricsLog:
 
     def log(self, step: int, values: dict[str, float]) -> None:
         with open(self.path, "a") as f:
-            f.write(json.dumps({"step": step, **values}) + "\n")
+            f.write(strict_json({"step": step, **values}) + "\n")
         if self._tb is not None:
             for k, v in values.items():
                 self._tb.add_scalar(k, v, step)

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
 
-class S2Observation(gym.Wrapper):
+class S2Observation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Append the APC model's online `s2` to each observation.
 
     ## Observation
@@ -42,7 +42,9 @@ class S2Observation(gym.Wrapper):
     def __init__(self, env: gym.Env, model: APC, cfg: InferenceConfig, flatten: bool = True):
         """Wrap `env` with `model`'s online inference under `cfg` (e.g. the run's `cfg.inference`); `flatten`
         picks the Box (True) or the Dict observation."""
-        super().__init__(env)
+        # recorded in the env's spec, so that Gymnasium can make the wrapped env again (check_env on gym.make's)
+        gym.utils.RecordConstructorArgs.__init__(self, model=model, cfg=cfg, flatten=flatten)
+        gym.Wrapper.__init__(self, env)
         space = env.observation_space
         _check_spaces("S2Observation", space, env.action_space, model)
         self.model, self.flatten = model, flatten

@@ -59,7 +59,8 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
                    seeds: int = 1, models: Path | None = None) -> dict:
     """Run experiment `name` into `out`. With `seeds` > 1, once per training seed into `out/seed-K/`, and
     `out/metrics.json` holds each headline metric's mean, per-seed values and 95% interval (seeds.py); an
-    experiment whose module sets `SEEDS_INSIDE` trains its seeds itself, and `seeds` > 1 sets its `seeds`.
+    experiment whose module sets `SEEDS_INSIDE` trains its seeds itself, and `seeds` > 1 sets that parameter
+    (`SEEDS_INSIDE = True`: its `seeds`; a name: that parameter, e.g. context-rl's `ppo_seeds`).
     `models`: a directory where experiments that train the same gridworld model share it (common.train_rooms)."""
     from apclab.experiments.seeds import run_seeds
 
@@ -68,8 +69,9 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     if seeds < 1:
         raise ApclabError(f"seeds: must be >= 1, got {seeds}")
     out.mkdir(parents=True, exist_ok=True)
-    if getattr(module, "SEEDS_INSIDE", False) and seeds > 1:  # it runs its seeds itself (a parameter `seeds`)
-        params, seeds = replace(params, seeds=seeds), 1
+    inside = getattr(module, "SEEDS_INSIDE", False)
+    if inside and seeds > 1:  # it runs its seeds itself (a parameter `seeds`, or the one named)
+        params, seeds = replace(params, **{"seeds" if inside is True else inside: seeds}), 1
     if seeds == 1:
         return module.run(Context(cfg, preset, out, params, progress, log, models=models))
     return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log, models=models)),

@@ -25,7 +25,7 @@ VALIDATED = ("room_accuracy", "bayes_room_accuracy", "room_accuracy_ratio", "ari
 @dataclass(frozen=True)
 class Params:
     tau: int = 10
-    train_episodes: int = 192_000
+    train_episodes: int = 192_000  # walks collected to train on; the budget is the preset's train.episodes
     per_room: int = 100
     final_steps: int = 100  # inference run on over the whole walk after its last step, for the scored s2
 
@@ -49,4 +49,12 @@ def run(ctx: Context) -> dict:
     scatter_by_label(s2, ev.labels, ev.label_names, ctx.out / "clusters_pca.png",
                      title=f"Final s2 after tau = {p.tau} steps, {p.per_room} episodes per room (PCA)")
     metrics["s2_norm_mean"] = float(np.linalg.norm(s2, axis=1).mean())
+    metrics["bars"] = bars(metrics)
+    metrics["meets_bars"] = all(metrics["bars"].values())
     return write_results(ctx, NAME, CLAIM, metrics, ["clusters_pca.png"])
+
+
+def bars(metrics: dict) -> dict[str, bool]:
+    """The claim's bars on the test walks (docs/experiments/clusters.md): room accuracy within 5% of the exact
+    ceiling and ARI >= 0.8 (a NaN, a score that could not be computed, fails)."""
+    return {"room_accuracy_ratio": bool(metrics["room_accuracy_ratio"] >= 0.95), "ari": bool(metrics["ari"] >= 0.8)}

@@ -25,6 +25,7 @@ from apclab import collect
 from apclab.config import Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
+from apclab.fileio import strict_json
 from apclab.models.apc import APC
 from apclab.runloop import RunLock
 from apclab.training import train
@@ -205,7 +206,7 @@ def write_results(ctx: Context, name: str, claim: str, metrics: dict, figures: l
     metrics = _jsonable({**metrics, **ctx.timings})
     full = {**metrics, "config": dataclasses.asdict(ctx.cfg), "params": dataclasses.asdict(ctx.params),
             "preset": ctx.preset}
-    (ctx.out / "metrics.json").write_text(json.dumps(full, indent=1))
+    (ctx.out / "metrics.json").write_text(strict_json(full, indent=1))
     rows = "".join(f"| {k} | {_fmt(v)} |\n" for k, v in metrics.items())
     figs = "".join(f"![{f}]({f})\n\n" for f in figures)
     (ctx.out / "summary.md").write_text(

@@ -40,6 +40,9 @@ CLAIM = ("apclab.wrappers.S2Observation in an RL stack: where the right move dep
 AGENTS = ("ppo_raw", "ppo_stack", "ppo_s2")
 LABELS = {"ppo_raw": "PPO, raw observation", "ppo_stack": "PPO, last {stack} observations",
           "ppo_s2": "PPO, observation + APC s2"}
+# its seeds are PPO's, run here for every agent on the same APC model: `--seeds N` sets ppo_seeds (training the
+# APC model again per seed would leave the two agents without s2 with the same runs N times, an interval of 0)
+SEEDS_INSIDE = "ppo_seeds"
 EVAL_SEED = 1_000_000  # env seeds of the scored episodes: EVAL_SEED + i, never a training episode's
 
 

@@ -224,8 +224,9 @@ def run(ctx: Context) -> dict:
                 ev.label_names, ctx.out / "home_s2_pca.png")
     bars = {"ari": metrics["ari"] >= 0.8,
             "psnr_causal": metrics["psnr_causal"] >= metrics["psnr_copy_last_frame"] + 1.0,
-            "rollout_5": "5" not in metrics["rollout_psnr"]
-            or metrics["rollout_psnr"]["5"] > metrics["rollout_psnr_copy"]["5"]}
+            # episodes shorter than 5 steps show nothing at k = 5: the bar is not met
+            "rollout_5": "5" in metrics["rollout_psnr"]
+            and metrics["rollout_psnr"]["5"] > metrics["rollout_psnr_copy"]["5"]}
     metrics.update({"train_updates": result.step, "rooms": ev.label_names, "bars": bars,
                     "meets_bars": all(bars.values())})
     (ctx.out / "home.json").write_text(json.dumps({"home": p.home, "rooms": ev.label_names}))

@@ -30,7 +30,7 @@ CLAIM = ("Paper Fig. 2D: as the agent explores a room for tau = 15 steps, infere
 @dataclass(frozen=True)
 class Params:
     tau: int = 15
-    train_episodes: int = 192_000
+    train_episodes: int = 192_000  # walks collected to train on; the budget is the preset's train.episodes
     eval_episodes: int = 2000
     reference_episodes: int = 4000
     paths_per_room: int = 6
@@ -60,7 +60,8 @@ def run(ctx: Context) -> dict:
     ceiling = bayes_ceiling(ev)[1:]
     band = [wilson_ci95(a, ev.n_episodes) for a in acc]
     names = ev.label_names
-    figures = [_plot_curve(ctx.out, acc, band, ceiling.tolist(), f"95% binomial interval ({ev.n_episodes} walks)"),
+    figures = [_plot_curve(ctx.out, acc, band, ceiling.tolist(), f"95% binomial interval ({ev.n_episodes} walks)",
+                           knn_k=ctx.cfg.eval.knn_k),
                *_plot_paths(ctx, paths, ev.labels, names, p.paths_per_room)]
     metrics = {
         "room_accuracy_by_t": acc, "room_accuracy_by_t_binomial_ci95": band,
@@ -69,10 +70,11 @@ def run(ctx: Context) -> dict:
         "room_accuracy_ratio": acc[-1] / float(ceiling[-1]),
         "rises": rises(acc, ev.n_episodes),
         "within_ceiling": within_ceiling(band, ceiling.tolist()),
+        "meets_bars": bool(acc[-1] >= 0.95 * float(ceiling[-1])),  # at t = tau within 5% of the exact ceiling
         "val_room_accuracy_by_t": val_acc, "val_room_accuracy": val_acc[-1],
         "val_bayes_room_accuracy": float(bayes_ceiling(val)[-1]),
         "test_walks_in_training_share": float(seen_in_training(train_ds, ev).mean()),  # tau = 15: walks rarely repeat
-        "n_episodes": ev.n_episodes,
+        "n_episodes": ev.n_episodes, "knn_k": ctx.cfg.eval.knn_k,
     }
     return write_results(ctx, NAME, CLAIM, metrics, figures)
 
@@ -87,7 +89,8 @@ def within_ceiling(band: list[list[float] | None], ceiling: list[float]) -> bool
 def plot_seeds(out: Path, m: dict) -> list[str]:
     """The accuracy curve over the training seeds: their mean, each seed, and the 95% interval of the mean."""
     return [_plot_curve(out, m["room_accuracy_by_t"], m["room_accuracy_by_t_ci95"], m["bayes_room_accuracy_by_t"],
-                        f"95% interval over {m['seeds']} training seeds", m["room_accuracy_by_t_seeds"])]
+                        f"95% interval over {m['seeds']} training seeds", m["room_accuracy_by_t_seeds"],
+                        knn_k=m.get("knn_k", 5))]
 
 
 def rises(acc: list[float], n: int) -> bool:
@@ -101,12 +104,12 @@ def rises(acc: list[float], n: int) -> bool:
 
 
 def _plot_curve(out: Path, acc: list[float], band: list, ceiling: list[float], band_label: str,
-                each: list[list[float]] | None = None) -> str:
+                each: list[list[float]] | None = None, knn_k: int = 5) -> str:
     t = np.arange(1, len(acc) + 1)
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for k, seed_curve in enumerate(each or []):
         ax.plot(t, seed_curve, "-", color="C0", lw=0.7, alpha=0.4, label="each training seed" if k == 0 else None)
-    ax.plot(t, acc, "o-", color="C0", label="APC: 5-NN on s2 after t steps" + (" (mean)" if each else ""))
+    ax.plot(t, acc, "o-", color="C0", label=f"APC: {knn_k}-NN on s2 after t steps" + (" (mean)" if each else ""))
     if any(b is not None for b in band):
         low = [b[0] if b else a for a, b in zip(acc, band, strict=True)]
         high = [b[1] if b else a for a, b in zip(acc, band, strict=True)]

@@ -23,7 +23,7 @@ CLAIM = ("Paper Fig. 9B: with a model trained on episodes of tau = 5, inference 
 @dataclass(frozen=True)
 class Params:
     tau: int = 5
-    train_episodes: int = 192_000
+    train_episodes: int = 192_000  # walks collected to train on; the budget is the preset's train.episodes
     per_room: int = 100
     one_shot_trials: int = 200  # single episodes scored (the figure draws one per room)
 
@@ -63,7 +63,7 @@ def _plot(ctx, bg, bg_labels, s2, labels, hits, names) -> str:
     colors = plt.cm.tab10(np.arange(len(names)))
     for i, name in enumerate(names):
         m = bg_labels == i
-        ax.scatter(xy[m, 0], xy[m, 1], s=8, alpha=0.25, color=colors[i], label=f"{name} (100 episodes)")
+        ax.scatter(xy[m, 0], xy[m, 1], s=8, alpha=0.25, color=colors[i], label=f"{name} ({int(m.sum())} episodes)")
         first = np.nonzero(labels == i)[0][:1]
         for j in first:
             ax.scatter(shot_xy[j, 0], shot_xy[j, 1], s=180, marker="*" if hits[j] else "X", color=colors[i],

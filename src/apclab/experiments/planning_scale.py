@@ -154,6 +154,8 @@ def run(ctx: Context) -> dict:
         "ratio_grows_with_room_side": _grows(rows, "rooms", "room_side"),
         "by_size": rows,
     }
+    metrics["bars"] = bars(rows)
+    metrics["meets_bars"] = all(metrics["bars"].values())
     _plot(ctx, rows)
     notes = ("Costs are means over the queries of each size, in model evaluations (one per (state, action) a "
              "planner asks the successor of; APC: each f2 and duration call, and each read of the goal room's "
@@ -161,6 +163,16 @@ def run(ctx: Context) -> dict:
              "room side (the policy) and world (the exploration); queries_to_repay_one_off = one_off_cost / "
              "(graph_cost - apc_cost).")
     return write_results(ctx, NAME, CLAIM, metrics, ["planning_scale.png"], notes=notes)
+
+
+def bars(rows: list[dict]) -> dict[str, bool]:
+    """The claim's bars (docs/experiments/planning-scale.md), beside the two growth flags: every query of every
+    size reaches its goal; at the largest world paths within 5% of optimal and >= 10x fewer model evaluations
+    than the graph search. A planner that fails a query fails the first, whatever its costs."""
+    big = max(rows, key=lambda r: (r["rooms"], r["room_side"]))
+    return {"success_every_size": all(r["success_rate"] == 1.0 for r in rows),
+            "path_over_optimal_largest": bool(big["path_over_optimal"] <= 1.05),
+            "graph_over_apc_largest": bool(big["graph_over_apc"] >= 10.0)}
 
 
 def _grows(rows: list[dict], fixed: str, along: str) -> bool:

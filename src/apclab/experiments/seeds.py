@@ -24,12 +24,16 @@ from typing import Any
 from scipy import stats
 
 from apclab.config import Config
-from apclab.fileio import atomic_write_text
+from apclab.fileio import atomic_write_text, strict_json
 
 
-def headline(key: str, value: Any) -> bool:
-    numeric = isinstance(value, int | float) and not isinstance(value, bool)
-    return (numeric or isinstance(value, bool)) and not key.endswith("_seconds") and not key.startswith("n_")
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _missing(v: Any) -> bool:
+    """A metric a seed could not compute: null in its metrics.json (None) or NaN."""
+    return v is None or (isinstance(v, float) and not math.isfinite(v))
 
 
 def interval(values: list[float]) -> list[float] | None:
@@ -46,8 +50,10 @@ def interval(values: list[float]) -> list[float] | None:
 def aggregate(per_seed: list[dict]) -> dict:
     """The metrics of several seeds' runs as one: headline metrics averaged with `_seeds` and `_ci95` beside
     them, row by row in a table metric (a list of dicts), key by key in an object of numbers (`rollout_psnr`:
-    its means, `_seeds` and `_ci95` objects beside it); everything else (lists, strings, timings) as the first
-    seed gave it."""
+    its means, `_seeds` and `_ci95` objects beside it). Timings, counts and whatever the seeds share (a grid,
+    names) as the first seed gave it; anything else that differs between seeds (a band of one seed's walks, a
+    route) only as `_seeds`, each seed's. A headline metric a seed could not compute (null or NaN) makes its mean
+    and interval null, its `_seeds` keep every seed's value."""
     first = per_seed[0]
     out: dict[str, Any] = {}
     for key, value in first.items():
@@ -68,20 +74,26 @@ def aggregate(per_seed: list[dict]) -> dict:
                 if any(f"{k}{tail}" in sub for k in value):
                     out[f"{key}{tail}"] = {k: sub[f"{k}{tail}"] for k in value if f"{k}{tail}" in sub}
             continue
-        if not headline(key, value) or not all(key in m for m in per_seed):
+        values = [m.get(key) for m in per_seed]
+        if key.endswith("_seconds") or key.startswith("n_") or not all(key in m for m in per_seed):
             out[key] = value
-            continue
-        values = [m[key] for m in per_seed]
-        if isinstance(value, int) and not isinstance(value, bool) and len(set(values)) == 1:
-            out[key] = value  # an identifier or a count the seeds share (tau, d): not a measurement
-            continue
-        if isinstance(value, bool):
-            out[key], out[f"{key}_seeds"] = all(values), values
-            continue
-        values = [float(v) for v in values]
-        out[key] = sum(values) / len(values)
-        out[f"{key}_seeds"] = values
-        out[f"{key}_ci95"] = interval(values)
+        elif all(_number(v) or _missing(v) for v in values) and not all(_missing(v) for v in values):
+            if all(isinstance(v, int) for v in values) and len(set(values)) == 1:
+                out[key] = value  # an identifier or a count the seeds share (tau, d): not a measurement
+                continue
+            # a seed that could not compute it (null, NaN) leaves the mean and the interval undefined (null)
+            numbers = [math.nan if _missing(v) else float(v) for v in values]
+            out[key] = sum(numbers) / len(numbers)
+            out[f"{key}_seeds"] = numbers
+            out[f"{key}_ci95"] = interval(numbers)
+        elif all(isinstance(v, bool) or v is None for v in values) and any(isinstance(v, bool) for v in values):
+            # a flag holds if it held for every seed; with no seed against it, one that could not tell leaves it null
+            out[key] = False if False in values else (None if None in values else True)
+            out[f"{key}_seeds"] = values
+        elif any(v != value for v in values):
+            out[f"{key}_seeds"] = values  # differs between seeds and has no mean: each seed's, labelled so
+        else:
+            out[key] = value
     out["seeds"] = len(per_seed)
     return out
 
@@ -91,7 +103,7 @@ def _curve(v: Any) -> bool:
 
 
 def _keyed(v: Any) -> bool:
-    return isinstance(v, dict) and bool(v) and all(isinstance(x, int | float) for x in v.values())
+    return isinstance(v, dict) and bool(v) and all(isinstance(x, int | float) or x is None for x in v.values())
 
 
 def _rows(v: Any) -> bool:
@@ -121,6 +133,6 @@ def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, s
         plot(out, metrics)
     full = json.loads((out / "seed-0" / "metrics.json").read_text())
     hidden = {k: v for k, v in full.items() if k not in per_seed[0]}  # config, params, preset
-    atomic_write_text(out / "metrics.json", json.dumps({**metrics, **hidden, "seed_dirs":
+    atomic_write_text(out / "metrics.json", strict_json({**metrics, **hidden, "seed_dirs":
                                                         [f"seed-{k}" for k in range(seeds)]}, indent=1))
     return metrics

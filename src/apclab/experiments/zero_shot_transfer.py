@@ -29,7 +29,7 @@ CLAIM = ("Paper Fig. 5: trained on two hallways only, s2 interpolated between th
 @dataclass(frozen=True)
 class Params:
     tau: int = 15
-    train_episodes: int = 128_000
+    train_episodes: int = 128_000  # walks collected to train on; the budget is the preset's train.episodes
     per_room: int = 200
     points: int = 201  # the generated room changes within narrow bands of alpha: sample finely
     low: float = -0.5  # line parameter alpha: 0 = hall-v centre, 1 = hall-h centre

@@ -26,7 +26,7 @@ import apclab
 from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.experiments import EXPERIMENTS, module_name
-from apclab.fileio import atomic_write_text
+from apclab.fileio import atomic_write_text, strict_json
 
 STAMP = "stamp.json"  # in OUT/<name>/: the key and outcome of the run that wrote the results
 RUN_RECORD = "reproduce.json"  # in OUT/: the last invocation (preset, selection, outcomes, machine, time)
@@ -206,5 +206,5 @@ def now() -> str:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, default=str))
+    atomic_write_text(path, strict_json(obj, indent=1, default=str))
 
