@@ -94,5 +94,6 @@ def test_three_level_debug(tmp_path):
     assert [r["floors"] for r in m["by_floors"]] == [2, 4]
     for r in m["by_floors"]:
         assert {"floors", "level3_cost", "level2_cost", "level3_success"} <= set(r)
-    assert isinstance(m["meets_bars"], bool)
+    assert set(m["bars"]) == {"s3_ari", "level3_cheaper_at_largest", "level3_success"}
+    assert m["meets_bars"] == all(m["bars"].values()) and m["bars"]["s3_ari"] == (m["s3_ari"] >= 0.8)
     assert (tmp_path / "s3_clusters.png").is_file() and (tmp_path / "three_level_cost.png").is_file()

@@ -129,6 +129,8 @@ def test_learned_subgoals_debug(learned_run):
     assert m["fixed"]["success_rate"] < 1.0
     assert m["fixed"]["actions_per_room"] <= 4
     assert m["door_sides_found"] <= m["door_sides"]
+    assert m["bars"] == {"learned_success_rate": m["learned"]["success_rate"] == 1.0,
+                         "fixed_success_rate_below_1": True} and m["meets_bars"] == all(m["bars"].values())
     assert (out / "subgoal_policies.png").is_file() and (out / "subgoal_arms.png").is_file()
 
 

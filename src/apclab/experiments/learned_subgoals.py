@@ -221,7 +221,6 @@ def run(ctx: Context) -> dict:
                     "a2_ari": float(np.mean(aris)) if aris else float("nan"),
                     "rooms_with_one_action_per_door": float(np.mean(match))},
         "doors_per_room": true_exits / layout.n_slots,
-        "bars": {"learned_success_rate": 1.0, "fixed_success_rate_below": 1.0},
         "door_sides": true_exits,
         "door_sides_found": len(exits),
         "exploration_steps": p.explorers * p.explore_steps,
@@ -231,7 +230,9 @@ def run(ctx: Context) -> dict:
         "world": world.to_text(),
     }
     # The claim: the learned set reaches every room (success 1.0) where the fixed set cannot (below 1.0).
-    metrics["meets_bars"] = metrics["learned"]["success_rate"] == 1.0 and metrics["fixed"]["success_rate"] < 1.0
+    metrics["bars"] = {"learned_success_rate": metrics["learned"]["success_rate"] == 1.0,
+                       "fixed_success_rate_below_1": metrics["fixed"]["success_rate"] < 1.0}
+    metrics["meets_bars"] = all(metrics["bars"].values())
     figures = [plot_world(ctx, layout, learned_actions, net, tables, s2), plot_arms(ctx, metrics)]
     return write_results(ctx, NAME, CLAIM, metrics, figures)
 

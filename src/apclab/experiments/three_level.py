@@ -268,10 +268,13 @@ def run(ctx: Context) -> dict:
                 f"evaluations, success {row['level3_success']:.2f}")
         rows.append(row)
     metrics = {**scores, "by_floors": rows, "floors": [f.to_text() for f in floors],
-               "level3_cheaper_at_largest": rows[-1]["level3_cost"] < rows[-1]["level2_cost"],
-               "bars": {"s3_ari": 0.8, "level3_success": 1.0}}
-    metrics["meets_bars"] = bool(metrics["s3_ari"] >= 0.8 and metrics["level3_cheaper_at_largest"]
-                                 and all(r["level3_success"] == 1.0 for r in rows))
+               "level3_cheaper_at_largest": rows[-1]["level3_cost"] < rows[-1]["level2_cost"]}
+    # each bar, held or not (as every experiment's `bars`): s3's ARI >= 0.8, the third level cheaper at the
+    # largest building, every plan across floors reaching its goal
+    metrics["bars"] = {"s3_ari": bool(metrics["s3_ari"] >= 0.8),
+                       "level3_cheaper_at_largest": bool(metrics["level3_cheaper_at_largest"]),
+                       "level3_success": all(r["level3_success"] == 1.0 for r in rows)}
+    metrics["meets_bars"] = all(metrics["bars"].values())
     figures = [plot_s3(ctx, ref, train_ds.labels[:len(ref)], new_s3), plot_costs(ctx, rows)]
     return write_results(ctx, NAME, CLAIM, metrics, figures)
 
