@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import apclab
 from apclab import collect, data
@@ -55,6 +56,7 @@ class Row:
 
 RUN_SET = "--preset debug --set train.episodes=64 --set train.checkpoint_every=1"  # the trained run's config
 CKPT = "run/checkpoints/step-00000002"
+CKPT1 = "run/checkpoints/step-00000001"
 
 
 def _arrays(tiny: TinyRun) -> dict[str, np.ndarray]:
@@ -132,6 +134,56 @@ def write_in_ckpt(name: str, content: bytes | Callable[[bytes], bytes]) -> Calla
         path.write_bytes(content(path.read_bytes()) if callable(content) else content)
 
     return edit
+
+
+def set_state(key: str, value, ckpt: str = CKPT) -> Callable[[Path], None]:
+    """Set (or, with ..., delete) one top-level field of a checkpoint's state.json, as it is."""
+    def edit(cwd: Path) -> None:
+        path = cwd / ckpt / "state.json"
+        state = json.loads(path.read_text())
+        state.pop(key) if value is ... else state.__setitem__(key, value)
+        path.write_text(json.dumps(state))
+
+    return edit
+
+
+def edit_optimizer(change: Callable[[dict], dict], ckpt: str = CKPT) -> Callable[[Path], None]:
+    """Rewrite a checkpoint's optimizer.safetensors as `change(its tensors)`."""
+    def edit(cwd: Path) -> None:
+        from safetensors.torch import load_file, save_file
+
+        path = cwd / ckpt / "optimizer.safetensors"
+        save_file(change(load_file(str(path))), str(path))
+
+    return edit
+
+
+def _moment_of_wrong_shape(t: dict) -> dict:
+    key = sorted(k for k in t if k.endswith("/exp_avg"))[0]
+    return {**t, key: torch.zeros(3)}
+
+
+def _with_future(a: dict, steps: int = 3, action: int | None = None) -> dict:
+    fo = a["obs"][:, :steps].copy()
+    fa = a["actions"][:, :steps].copy() if action is None else np.full((len(fo), steps), action, dtype=np.int64)
+    return {"future_obs": fo, "future_actions": fa}
+
+
+def zip_member(name: str, content: bytes) -> Callable[[Path, TinyRun], None]:
+    """A set-up writing the small dataset, then adding a zip member that is not a .npy array."""
+    def setup(cwd: Path, tiny: TinyRun) -> None:
+        import zipfile
+
+        npz()(cwd, tiny)
+        with zipfile.ZipFile(cwd / "d.npz", "a") as z:
+            z.writestr(name, content)
+
+    return setup
+
+
+def only_oldest(cwd: Path) -> None:
+    """Drop the run's newest checkpoint: the run then resumes (from CKPT1), and loads its optimizer state."""
+    shutil.rmtree(cwd / CKPT)
 
 
 def only_newest(cwd: Path) -> None:
@@ -214,6 +266,8 @@ ROWS: list[Row] = [
         "bad.rooms: no rooms in file", {"bad.rooms": "; only a comment\n\n"}),
     Row("collect", "--room not in the rooms file", f"collect --rooms my.rooms --room a --room c {C}",
         "my.rooms: no room named 'c' (has: a, b)", {"my.rooms": ROOMS_AB}),
+    Row("collect", "--room given twice", f"collect --rooms my.rooms --room a --room a {C}",
+        "my.rooms: room 'a' is asked for twice; name each room once", {"my.rooms": ROOMS_AB}),
     Row("collect", "--room not a built-in room", f"collect --room garage {C}",
         f"<builtin rooms>: no room named 'garage' (has: {BUILTIN_NAMES})"),
     Row("collect", "rooms of different sizes", f"collect --rooms mixed.rooms {C}",
@@ -329,8 +383,30 @@ ROWS: list[Row] = [
       for k in ("obs", "actions", "labels", "label_names", "meta")],
     Row("train", "dataset: obs of the wrong shape", TRAIN, "d.npz: obs has shape (10, 5), expected (N, T+1, D)",
         setup=npz(obs=lambda a: a["obs"][:, :, 0])),
-    Row("train", "dataset: obs of a non-numeric dtype", TRAIN, "d.npz: obs has dtype <U1, expected a numeric type",
+    Row("train", "dataset: obs of a non-numeric dtype", TRAIN,
+        "d.npz: obs has dtype <U1, expected a real numeric type (bool, int or float)",
         setup=npz(obs=lambda a: np.full(a["obs"].shape, "x"))),
+    Row("train", "dataset: obs of a complex dtype", TRAIN,
+        "d.npz: obs has dtype complex128, expected a real numeric type (bool, int or float)",
+        setup=npz(obs=lambda a: a["obs"].astype(np.complex128))),
+    Row("train", "dataset: a zip member that is not a .npy array", TRAIN, "d.npz: member 'notes' is not a .npy array",
+        setup=zip_member("notes", b"\x80\x04\x95 not an array")),
+    Row("train", "dataset: label_names not strings", TRAIN,
+        "d.npz: label_names has dtype int64, expected strings (the contexts' names)",
+        setup=npz(label_names=lambda a: np.arange(len(a["label_names"])))),
+    Row("train", "dataset: meta.obs_spec with a size below 1", TRAIN,
+        "d.npz: meta.obs_spec[1].size must be an integer >= 1, got -5",
+        setup=npz(meta=_meta(obs_spec=[{"name": "position", "kind": "onehot", "size": 30},
+                                       {"name": "x", "kind": "real", "size": -5}]))),
+    Row("train", "dataset: meta.obs_spec of an unknown kind", TRAIN,
+        "d.npz: meta.obs_spec[0].kind must be one of onehot, binary, integer, real, got 'colour'",
+        setup=npz(meta=_meta(obs_spec=[{"name": "position", "kind": "colour", "size": 25}]))),
+    Row("train", "dataset: future_actions out of range", TRAIN, "d.npz: future_actions must lie in [0, 4), got "
+        "[99, 99]", setup=npz(**{k: (lambda a, k=k: _with_future(a, action=99)[k])
+                                  for k in ("future_obs", "future_actions")})),
+    Row("train", "dataset: future_obs of no steps", TRAIN,
+        "d.npz: future_obs has shape (10, 0, 25), expected (10, T', 25) with T' >= 1",
+        setup=npz(**{k: (lambda a, k=k: _with_future(a, steps=0)[k]) for k in ("future_obs", "future_actions")})),
     Row("train", "dataset: obs with nan or inf", TRAIN,
         "d.npz: obs has 1 non-finite values (nan or inf), the first in episode 3",
         setup=npz(obs=lambda a: _edited({"obs": a["obs"].astype(np.float32)}, "obs", (3, 2, 0), np.nan))),
@@ -477,6 +553,27 @@ ROWS: list[Row] = [
     Row("train", "--resume: checkpoint without state.json", f"train --data d.npz {RUN_SET} --out run --resume",
         f"{CKPT}/state.json: missing (incomplete checkpoint)",
         setup=trained_run(only_newest, remove(f"{CKPT}/state.json"))),
+    Row("train", "--resume: checkpoint state without its config", f"train --data d.npz {RUN_SET} --out run --resume",
+        f"{CKPT}/state.json: config must be a JSON object, got None",
+        setup=trained_run(only_newest, set_state("config", ...))),
+    Row("train", "--resume: checkpoint state with a count of the wrong type",
+        f"train --data d.npz {RUN_SET} --out run --resume", f"{CKPT}/state.json: obs_dim must be an integer >= 1, "
+        "got 'abc'", setup=trained_run(only_newest, set_state("obs_dim", "abc"))),
+    Row("train", "--resume: optimizer learning rate not a number", f"train --data d.npz {RUN_SET} --out run --resume",
+        f"{CKPT1}/state.json: optimizer.param_groups.lr must be like 0.003, got 'fast'",
+        setup=trained_run(only_oldest, lambda cwd: set_state("optimizer", {"param_groups": [
+            {**json.loads((cwd / CKPT1 / "state.json").read_text())["optimizer"]["param_groups"][0], "lr": "fast"}]},
+            CKPT1)(cwd))),
+    Row("train", "--resume: optimizer moments of the wrong shape", f"train --data d.npz {RUN_SET} --out run --resume",
+        f"{CKPT1}/optimizer.safetensors: ...",
+        setup=trained_run(only_oldest, edit_optimizer(_moment_of_wrong_shape, CKPT1))),
+    Row("train", "--resume: optimizer state empty", f"train --data d.npz {RUN_SET} --out run --resume",
+        f"{CKPT1}/optimizer.safetensors: the optimizer state of ...",
+        setup=trained_run(only_oldest, edit_optimizer(lambda t: {}, CKPT1))),
+    Row("train", "--resume: optimizer without the RNG state", f"train --data d.npz {RUN_SET} --out run --resume",
+        f"{CKPT1}/optimizer.safetensors: rng/torch must be torch's RNG state (...",
+        setup=trained_run(only_oldest, edit_optimizer(lambda t: {k: v for k, v in t.items() if k != "rng/torch"},
+                                                      CKPT1))),
     Row("train", "--resume: checkpoint from a newer apclab", f"train --data d.npz {RUN_SET} --out run --resume",
         f"{CKPT}/state.json: written by apclab 9.0.0, newer than this apclab {apclab.__version__}; upgrade "
         "apclab to read it", setup=trained_run(only_newest, edit_state(apclab_version="9.0.0"))),

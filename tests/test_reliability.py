@@ -271,7 +271,7 @@ def test_overflowing_dataset_stops_a_real_process_with_exit_status_2(tmp_path):
     assert "Traceback" not in proc.stderr
     # inference meets the overflow first: its gradient on s2 is infinite
     assert proc.stderr.rstrip("\n").split("\n")[-1] == "apclab: error: " + FAULTS["first"]
-    assert list_checkpoints(tmp_path / "run") == []
+    assert not (tmp_path / "run").exists()  # nothing kept: no config.toml, run.json or log of a run that never was
 
 
 def test_disk_full_while_writing_a_dataset_leaves_nothing(tmp_path, monkeypatch, capsys):

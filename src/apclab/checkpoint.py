@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import json
+import math
 import os
 import re
 import shutil
@@ -139,7 +140,33 @@ def read_state(ckpt: Path) -> dict[str, Any]:
     if _version_tuple(version) > _version_tuple(apclab.__version__):
         raise CheckpointError(f"{path}: written by apclab {version}, newer than this apclab "
                               f"{apclab.__version__}; upgrade apclab to read it")
+    _check_fields(path, state)
     return state
+
+
+# what save_checkpoint writes into state.json besides the step, and what each must be (a hand-edited or damaged
+# file is refused by field, before anything reads it)
+_TEXT = ("apclab_version", "dataset_hash", "dataset_path", "dataset_kind", "model")
+_COUNTS = {"obs_dim": 1, "n_actions": 1, "tau": 1, "size": 1, "processes": 1, "episodes": 0}
+
+
+def _check_fields(path: Path, state: dict) -> None:
+    for key in ("config", "optimizer"):
+        if not isinstance(state.get(key), dict):
+            raise CheckpointError(f"{path}: {key} must be a JSON object, got {state.get(key)!r:.60}")
+    groups = state["optimizer"].get("param_groups")
+    if not isinstance(groups, list) or not groups or not all(isinstance(g, dict) for g in groups):
+        raise CheckpointError(f"{path}: optimizer.param_groups must be a non-empty list of objects")
+    for key in _TEXT:
+        if key in state and not isinstance(state[key], str):
+            raise CheckpointError(f"{path}: {key} must be a string, got {state[key]!r:.60}")
+    for key, low in _COUNTS.items():
+        v = state.get(key, low)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise CheckpointError(f"{path}: {key} must be an integer >= {low}, got {v!r:.60}")
+    names = state.get("label_names", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise CheckpointError(f"{path}: label_names must be a list of strings")
 
 
 def _version_tuple(v: str) -> tuple[int, ...]:
@@ -175,19 +202,82 @@ def load_weights(ckpt: Path, model: torch.nn.Module) -> None:
 
 
 def load_optimizer(ckpt: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, meta: dict) -> None:
+    """The optimizer's state and the torch RNG state of `ckpt`, each checked against the live optimizer before
+    any is set: hyperparameters of the same kinds, every parameter's Adam moments of its shape and dtype and a
+    step count, the RNG state torch's own size. A damaged or edited file is refused by name, never half-loaded
+    (the first update would fail on a moment of the wrong shape, after the run's log was cut back)."""
     path = ckpt / "optimizer.safetensors"
     tensors = _load_tensors(path)
-    names = [n for n, _ in model.named_parameters()]
+    params = dict(model.named_parameters())
+    names = list(params)
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
         if key.startswith("rng/"):
             continue
         name, _, field = key.rpartition("/")
-        if name not in names:
+        if name not in params:
             raise CheckpointError(f"{path}: optimizer state for unknown parameter {name!r}")
         state.setdefault(names.index(name), {})[field] = value
-    groups = meta["optimizer"]["param_groups"]
+    if isinstance(opt, torch.optim.Adam):
+        for i, name in enumerate(names):
+            st, p = state.get(i, {}), params[name]
+            if set(st) != _ADAM_FIELDS:
+                raise CheckpointError(f"{path}: the optimizer state of {name!r} holds {sorted(st) or 'nothing'}, "
+                                      f"expected {sorted(_ADAM_FIELDS)}")
+            for field in ("exp_avg", "exp_avg_sq"):
+                if st[field].shape != p.shape or st[field].dtype != p.dtype:
+                    raise CheckpointError(f"{path}: {name}/{field} is {st[field].dtype} {tuple(st[field].shape)}, "
+                                          f"the parameter {p.dtype} {tuple(p.shape)}")
+            if st["step"].numel() != 1 or not st["step"].is_floating_point():
+                raise CheckpointError(f"{path}: {name}/step must be one float, got {st['step'].dtype} "
+                                      f"{tuple(st['step'].shape)}")
+    rng = tensors.get("rng/torch")
+    if rng is None or rng.dtype != torch.uint8 or rng.shape != torch.get_rng_state().shape:
+        raise CheckpointError(f"{path}: rng/torch must be torch's RNG state ({tuple(torch.get_rng_state().shape)} "
+                              f"uint8), got {'nothing' if rng is None else f'{rng.dtype} {tuple(rng.shape)}'}")
+    groups = _checked_groups(ckpt / "state.json", meta["optimizer"]["param_groups"], opt)
     groups[0]["params"] = list(range(len(names)))
     opt.load_state_dict({"state": state, "param_groups": groups})
-    if "rng/torch" in tensors:
-        torch.set_rng_state(tensors["rng/torch"])
+    torch.set_rng_state(rng)
+
+
+_ADAM_FIELDS = {"step", "exp_avg", "exp_avg_sq"}
+
+
+def _checked_groups(path: Path, saved: list[dict], opt: torch.optim.Optimizer) -> list[dict]:
+    """The saved param_groups, each value of the kind the live optimizer's has (a number for lr, two numbers
+    for betas...), with Adam's ranges (lr > 0, 0 <= betas < 1, eps >= 0, weight_decay >= 0)."""
+    live = opt.state_dict()["param_groups"]
+    if len(saved) != len(live):
+        raise CheckpointError(f"{path}: optimizer.param_groups has {len(saved)} groups, the optimizer {len(live)}")
+    out = []
+    for g, ref in zip(saved, live, strict=True):
+        for key, want in ref.items():
+            if key == "params":
+                continue
+            if key not in g:
+                raise CheckpointError(f"{path}: optimizer.param_groups lacks {key!r}")
+            if not _same_kind(g[key], want):
+                raise CheckpointError(f"{path}: optimizer.param_groups.{key} must be like {want!r}, got {g[key]!r:.60}")
+        numbers = {"lr": g.get("lr"), "eps": g.get("eps"), "weight_decay": g.get("weight_decay")}
+        bad = [k for k, v in numbers.items() if isinstance(v, int | float) and not (math.isfinite(v) and v >= 0)]
+        betas = g.get("betas")
+        if (isinstance(g.get("lr"), int | float) and not g["lr"] > 0) or bad or (
+                isinstance(betas, list) and not all(0 <= b < 1 for b in betas)):
+            raise CheckpointError(f"{path}: optimizer.param_groups out of range (lr {g.get('lr')!r}, betas "
+                                  f"{betas!r}, eps {g.get('eps')!r}, weight_decay {g.get('weight_decay')!r})")
+        out.append(dict(g))
+    return out
+
+
+def _same_kind(v: Any, want: Any) -> bool:
+    if want is None:  # a flag left to torch's default (foreach, fused)
+        return v is None or isinstance(v, bool)
+    if isinstance(want, bool):
+        return isinstance(v, bool)
+    if isinstance(want, int | float):
+        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if isinstance(want, list | tuple):
+        return isinstance(v, list) and len(v) == len(want) and all(_same_kind(x, y) for x, y in zip(v, want,
+                                                                                                   strict=True))
+    return isinstance(v, type(want))

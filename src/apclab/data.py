@@ -90,6 +90,31 @@ def _finite(p: Path, name: str, x: np.ndarray) -> None:
                                f"in episode {episode}")
 
 
+def _real(x: np.ndarray) -> bool:
+    """bool, integer or floating point: what an observation can be (not complex, not strings)."""
+    return x.dtype == bool or np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)
+
+
+SPEC_KINDS = ("onehot", "binary", "integer", "real")  # analysis.state_matches reads each segment by its kind
+
+
+def _check_spec(p: Path, spec: Any) -> None:
+    """meta.obs_spec: a list of segments, each an object with a name, a kind of SPEC_KINDS and a size >= 1."""
+    if not isinstance(spec, list) or not spec:
+        raise DatasetError(f"{p}: meta.obs_spec must be a non-empty list of segments, got {spec!r}")
+    for i, seg in enumerate(spec):
+        if not isinstance(seg, dict):
+            raise DatasetError(f"{p}: meta.obs_spec[{i}] must be an object with name, kind and size")
+        size = seg.get("size")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise DatasetError(f"{p}: meta.obs_spec[{i}].size must be an integer >= 1, got {size!r}")
+        if seg.get("kind") not in SPEC_KINDS:
+            raise DatasetError(f"{p}: meta.obs_spec[{i}].kind must be one of {', '.join(SPEC_KINDS)}, "
+                               f"got {seg.get('kind')!r}")
+        if not isinstance(seg.get("name", ""), str):
+            raise DatasetError(f"{p}: meta.obs_spec[{i}].name must be a string, got {seg.get('name')!r}")
+
+
 def load(path: str | Path) -> Dataset:
     """Read and validate a dataset; every fault names the file and the array."""
     p = Path(path)
@@ -103,20 +128,26 @@ def load(path: str | Path) -> Dataset:
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError) as e:
+        # RuntimeError: an encrypted member; NotImplementedError: a compression zipfile cannot read
         raise DatasetError(f"{p}: not a readable .npz dataset ({e})") from None
+    except MemoryError as e:  # a member's header declares an array larger than memory
+        raise DatasetError(f"{p}: an array is larger than this machine's memory ({e})") from None
     except ValueError as e:  # object arrays need pickle, which is refused
         raise DatasetError(f"{p}: refused: {e}") from None
     for k in REQUIRED:
         if k not in arrays:
             raise DatasetError(f"{p}: missing array {k!r} (a dataset has {', '.join(REQUIRED)})")
+    for k, v in arrays.items():
+        if not isinstance(v, np.ndarray):  # a member not stored as .npy: np.load hands back its bytes
+            raise DatasetError(f"{p}: member {k!r} is not a .npy array")
     obs, actions, labels = arrays["obs"], arrays["actions"], arrays["labels"]
     if obs.ndim < 3:
         raise DatasetError(f"{p}: obs has shape {obs.shape}, expected (N, T+1, D)")
     if obs.ndim > 3:
         obs = obs.reshape(obs.shape[0], obs.shape[1], -1)
-    if not (np.issubdtype(obs.dtype, np.number) or obs.dtype == bool):
-        raise DatasetError(f"{p}: obs has dtype {obs.dtype}, expected a numeric type")
+    if not _real(obs):
+        raise DatasetError(f"{p}: obs has dtype {obs.dtype}, expected a real numeric type (bool, int or float)")
     _finite(p, "obs", obs)
     n, t1 = obs.shape[:2]
     if n == 0:
@@ -131,6 +162,9 @@ def load(path: str | Path) -> Dataset:
         raise DatasetError(f"{p}: labels has shape {labels.shape}, expected ({n},)")
     if not np.issubdtype(labels.dtype, np.integer):
         raise DatasetError(f"{p}: labels has dtype {labels.dtype}, expected int64")
+    if arrays["label_names"].dtype.kind != "U":
+        raise DatasetError(f"{p}: label_names has dtype {arrays['label_names'].dtype}, expected strings (the "
+                           f"contexts' names)")
     names = [str(x) for x in arrays["label_names"].reshape(-1)]
     twice = sorted({x for x in names if names.count(x) > 1})
     if twice:
@@ -151,6 +185,7 @@ def load(path: str | Path) -> Dataset:
         raise DatasetError(f"{p}: actions must lie in [0, {n_actions}), got [{actions.min()}, {actions.max()}]")
     meta.setdefault("n_actions", n_actions)
     meta.setdefault("obs_spec", [{"name": "obs", "kind": "real", "size": int(obs.shape[2])}])
+    _check_spec(p, meta["obs_spec"])
     if sum(s["size"] for s in meta["obs_spec"]) != obs.shape[2]:
         raise DatasetError(f"{p}: meta.obs_spec sizes add up to {sum(s['size'] for s in meta['obs_spec'])}, "
                            f"obs has {obs.shape[2]} values per step")
@@ -161,12 +196,21 @@ def load(path: str | Path) -> Dataset:
     if future_obs is not None:
         future_obs = future_obs.reshape(future_obs.shape[0], future_obs.shape[1], -1) if future_obs.ndim > 3 \
             else future_obs
-        if future_obs.shape[0] != n or future_obs.shape[2:] != obs.shape[2:] or future_obs.ndim != 3:
-            raise DatasetError(f"{p}: future_obs has shape {future_obs.shape}, expected ({n}, T', {obs.shape[2]})")
+        if future_obs.ndim != 3 or future_obs.shape[0] != n or future_obs.shape[2:] != obs.shape[2:] \
+                or future_obs.shape[1] < 1:
+            raise DatasetError(f"{p}: future_obs has shape {future_obs.shape}, expected ({n}, T', {obs.shape[2]}) "
+                               f"with T' >= 1")
+        if not _real(future_obs):
+            raise DatasetError(f"{p}: future_obs has dtype {future_obs.dtype}, expected a real numeric type")
         _finite(p, "future_obs", future_obs)
         if future_actions.shape != future_obs.shape[:2]:
             raise DatasetError(f"{p}: future_actions has shape {future_actions.shape}, "
                                f"expected {future_obs.shape[:2]}")
+        if not np.issubdtype(future_actions.dtype, np.integer):
+            raise DatasetError(f"{p}: future_actions has dtype {future_actions.dtype}, expected int64")
+        if future_actions.min() < 0 or future_actions.max() >= n_actions:
+            raise DatasetError(f"{p}: future_actions must lie in [0, {n_actions}), got "
+                               f"[{future_actions.min()}, {future_actions.max()}]")
     extra = {k: arrays[k] for k in ("positions", "slots") if k in arrays}
     return Dataset(obs, actions.astype(np.int64), labels.astype(np.int64), names, meta, future_obs,
                    None if future_actions is None else future_actions.astype(np.int64), extra)

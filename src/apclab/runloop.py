@@ -15,6 +15,7 @@ import fcntl
 import json
 import math
 import os
+import shutil
 import signal
 import threading
 import time
@@ -92,13 +93,23 @@ class Trainer:
         """Called after the last update of this call."""
 
 
+def _step(line: str) -> float:
+    """The step of a metrics.jsonl line; infinity (dropped on resume) for one a crash cut short or a hand
+    damaged: the log is a record of the run, and the checkpoint, not the log, is what a run resumes from."""
+    try:
+        step = json.loads(line).get("step")
+    except (ValueError, AttributeError):
+        return math.inf
+    return step if isinstance(step, int) and not isinstance(step, bool) else math.inf
+
+
 class MetricsLog:
     """JSON lines on disk (the source of truth), TensorBoard optional; keys namespaced (`train/loss`)."""
 
     def __init__(self, path: Path, tensorboard: bool, resume_step: int):
         self.path = path
         if path.exists():  # drop lines past the checkpoint we resume from: no step logged twice
-            keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= resume_step]
+            keep = [ln for ln in path.read_text(errors="replace").splitlines() if _step(ln) <= resume_step]
             path.write_text("".join(ln + "\n" for ln in keep))
         self._tb = None
         if tensorboard:
@@ -286,13 +297,26 @@ def run(trainer: Trainer, run_dir: str | Path, *, resume: bool = False, progress
     made = main and not run_dir.exists()
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
+    before = {p.name for p in run_dir.iterdir()} if main else set()
     lock = RunLock(run_dir) if main else contextlib.nullcontext()
     try:
         with lock:
-            return _run(trainer, run_dir, resume, progress, stop_after, ranks, main)
+            try:
+                return _run(trainer, run_dir, resume, progress, stop_after, ranks, main)
+            except BaseException:
+                if main and not list_checkpoints(run_dir):  # stopped before its first checkpoint: nothing to
+                    _remove_new(run_dir, before)  # resume from, so what this call wrote goes (config, log)
+                raise
     finally:
         if made and run_dir.is_dir() and not any(run_dir.iterdir()):
             run_dir.rmdir()  # refused before anything was written: leave no empty directory behind
+
+
+def _remove_new(run_dir: Path, before: set[str]) -> None:
+    """Remove what is in `run_dir` but was not in `before` (its names), less the lock being held."""
+    for p in run_dir.iterdir():
+        if p.name not in before and p.name != ".lock":
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
 
 
 def _run(trainer: Trainer, run_dir: Path, resume: bool, progress: Progress | None, stop_after: int | None,

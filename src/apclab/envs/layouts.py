@@ -356,6 +356,9 @@ def select_rooms(rooms: dict[str, Room], names: list[str] | tuple[str, ...] | No
     for n in names:
         if n not in rooms:
             raise ApclabError(f"{source}: no room named {n!r} (has: {', '.join(rooms)})")
+    twice = sorted({n for n in names if list(names).count(n) > 1})
+    if twice:  # each context has a label of its own: a room asked for twice would be two contexts of one name
+        raise ApclabError(f"{source}: room {twice[0]!r} is asked for twice; name each room once")
     return [rooms[n] for n in names]
 
 
