@@ -135,3 +135,15 @@ def test_json_output_is_strict_json():
     text = strict_json({"room_accuracy": float("nan"), "x": [1.0, float("inf")], "n": 3})
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict constant {c}")) == {
         "room_accuracy": None, "x": [1.0, None], "n": 3}
+
+
+def test_a_size_beyond_memory_is_one_line_and_leaves_no_run(tmp_path):
+    """A hypernet width no machine holds (about 400 GB of weights): torch's allocator fails; the CLI says so in one
+    line, exit status 2, and the run directory it had begun is gone."""
+    assert run_cli(["collect", "--episodes", "20", "--length", "3", "--out", "d.npz"], tmp_path).returncode == 0
+    proc = run_cli(["train", "--data", "d.npz", "--preset", "debug", "--set", "model.hyper_hidden=10000000",
+                    "--out", "run"], tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("apclab: error: out of memory ("), proc.stderr
+    assert not (tmp_path / "run").exists()

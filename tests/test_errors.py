@@ -266,6 +266,7 @@ ROWS: list[Row] = [
         "bad.rooms: no rooms in file", {"bad.rooms": "; only a comment\n\n"}),
     Row("collect", "--room not in the rooms file", f"collect --rooms my.rooms --room a --room c {C}",
         "my.rooms: no room named 'c' (has: a, b)", {"my.rooms": ROOMS_AB}),
+    Row("collect", "--seed negative", f"collect --seed -1 {C}", "--seed: must be in [0, 2^63 - 1], got -1"),
     Row("collect", "--room given twice", f"collect --rooms my.rooms --room a --room a {C}",
         "my.rooms: room 'a' is asked for twice; name each room once", {"my.rooms": ROOMS_AB}),
     Row("collect", "--room not a built-in room", f"collect --room garage {C}",
@@ -355,12 +356,14 @@ ROWS: list[Row] = [
     Row("collect", "--room-side even", f"collect --random-rooms 5 --room-side 4 {C}",
         "--room-side: must be odd and >= 3 (doors sit at the edge middles), got 4"),
     Row("collect", "--room-seed negative", f"collect --random-rooms 5 --room-seed -1 {C}",
-        "--room-seed: must be >= 0, got -1"),
+        "--room-seed: must be in [0, 2^63 - 1], got -1"),
     Row("collect", "--wall-share out of [0, 1)", f"collect --random-rooms 5 --wall-share 1.5 {C}",
         "--wall-share: must be in [0, 1), got 1.5"),
     Row("rooms", "--random: more distinct rooms than the side has", "rooms --random 17 --side 3 --out r.rooms",
         "--random 17: found only 16 distinct random rooms of side 3 at wall share 0.2 (20000 draws without a new "
         "one), fewer than the 17 asked for"),
+    Row("rooms", "--side too large", "rooms --random 2 --side 100001 --out s.rooms",
+        "--side: must be <= 255 (a room of side s has s^2 cells, each a value of every observation), got 100001"),
     Row("rooms", "--side below 3", "rooms --random 2 --side 1 --out r.rooms",
         "--side: must be odd and >= 3 (doors sit at the edge middles), got 1"),
     Row("rooms", "--out exists", "rooms --random 2 --out r.rooms",
@@ -525,7 +528,11 @@ ROWS: list[Row] = [
         setup=npz(), skip=lambda: "a CUDA device is visible" if _cuda() else None),
     Row("train", "--device unknown", f"{TRAIN} --device tpu", "argument --device: invalid choice: 'tpu' (choose from "
         "'cpu', 'cuda') (see apclab train --help)", setup=npz()),
-    Row("train", "--seed negative", f"{TRAIN} --seed -3", "--seed: must be >= 0, got -3", setup=npz()),
+    Row("train", "--seed negative", f"{TRAIN} --seed -3", "--seed: must be in [0, 2^63 - 1], got -3", setup=npz()),
+    Row("train", "--seed beyond 64 bits", f"{TRAIN} --seed 18446744073709551616",
+        "--seed: must be in [0, 2^63 - 1], got 18446744073709551616", setup=npz()),
+    Row("train", "--set train.threads too many", f"{TRAIN} --set train.threads=100000",
+        "--set: train.threads: must be <= 1024, got 100000", setup=npz()),
     # train: output and existing runs
     Row("train", "--out in a directory that does not exist", "train --data d.npz --preset debug --out no/run",
         "--out no/run: directory no does not exist", setup=npz()),
@@ -649,9 +656,12 @@ ROWS: list[Row] = [
     Row("experiment", "--set: text for a count", "experiment clusters --out x --set exp.tau=ten",
         "--set exp.tau: expected int, got str 'ten'"),
     Row("experiment", "--set: tau = 0 (tau < 1)", "experiment clusters --out x --set exp.tau=0",
-        "--set exp.tau: must be >= 1, got 0"),
+        "--set exp.tau: must be in [1, 2^63 - 1], got 0"),
     Row("experiment", "--set: negative episodes", "experiment one-shot --out x --set exp.train_episodes=-5",
-        "--set exp.train_episodes: must be >= 1, got -5"),
+        "--set exp.train_episodes: must be in [1, 2^63 - 1], got -5"),
+    Row("experiment", "--set: a count beyond 64 bits", "experiment sweep-dim --out x --set "
+        "exp.dims=99999999999999999999999", "--set exp.dims: expected integers in [1, 2^63 - 1] separated by "
+        "commas like '4,8,16,32,64', got '99999999999999999999999'"),
     Row("experiment", "fixed exits in a world with doors off the edge middles",
         "experiment planning --out x --world w.world",
         "w.world: this experiment's abstract actions are the fixed exits at edge middles, and this world has doors "
@@ -660,9 +670,9 @@ ROWS: list[Row] = [
     Row("experiment", "--set: a negative learning rate", "experiment planning-scale --out x --set exp.lr=-1",
         "--set exp.lr: must be >= 0 (0: train.lr of the config), got -1.0"),
     Row("experiment", "--set: a bad list of counts", "experiment sweep-length --out x --set exp.taus=2,x",
-        "--set exp.taus: expected integers >= 1 separated by commas like '2,5,15,25,50', got '2,x'"),
+        "--set exp.taus: expected integers in [1, 2^63 - 1] separated by commas like '2,5,15,25,50', got '2,x'"),
     Row("experiment", "--set: a list of counts with 0", "experiment sweep-dim --out x --set exp.dims=0,8",
-        "--set exp.dims: expected integers >= 1 separated by commas like '4,8,16,32,64', got '0,8'"),
+        "--set exp.dims: expected integers in [1, 2^63 - 1] separated by commas like '4,8,16,32,64', got '0,8'"),
     Row("experiment", "--set: not a list of integers", "experiment baselines --out x --set exp.ks=[1,2.5]",
         "--set exp.ks: expected a list of integers like [1, 2, 3, 5, 10, 15], got [1, 2.5]"),
     Row("experiment", "--set: a parameter out of the experiment's range", "experiment baselines --preset debug "
@@ -827,10 +837,10 @@ def test_experiment_parameters_are_counts_unless_their_default_is_zero():
         taus: str = "2,5"
 
     assert apply_params(P(), {"seed": 0, "tau": 1, "taus": 7}, "x") == P(1, 0, "7")
-    for key, value, message in [("tau", 0, "--set exp.tau: must be >= 1, got 0"),
-                                ("seed", -1, "--set exp.seed: must be >= 0, got -1"),
-                                ("taus", "2,,5", "--set exp.taus: expected integers >= 1 separated by commas like "
-                                                 "'2,5', got '2,,5'")]:
+    for key, value, message in [("tau", 0, "--set exp.tau: must be in [1, 2^63 - 1], got 0"),
+                                ("seed", -1, "--set exp.seed: must be in [0, 2^63 - 1], got -1"),
+                                ("taus", "2,,5", "--set exp.taus: expected integers in [1, 2^63 - 1] separated by "
+                                                 "commas like '2,5', got '2,,5'")]:
         with pytest.raises(ConfigError) as e:
             apply_params(P(), {key: value}, "x")
         assert str(e.value) == message

@@ -14,6 +14,7 @@ from pathlib import Path
 from apclab.errors import ApclabError
 from apclab.fileio import strict_json
 
+MAX_ROOM_SIDE = 255
 DEFAULT_PRESET = "small"  # of every command that takes --preset (train, experiment, reproduce, demo)
 
 EPILOG_TRAIN = ("Config keys (--set section.key=value). The defaults shown are the paper's values; a preset "
@@ -25,7 +26,15 @@ def _config(args: argparse.Namespace, kind: str = "episodes"):
     by --set that the model of `kind` never reads is refused by name (config.NOT_READ_BY)."""
     from dataclasses import replace
 
-    from apclab.config import ConfigError, check_applies, from_dict, given_keys, preset, read_toml, set_table
+    from apclab.config import (
+        check_applies,
+        check_seed,
+        from_dict,
+        given_keys,
+        preset,
+        read_toml,
+        set_table,
+    )
 
     if args.config and args.preset:
         raise ApclabError("--preset and --config: give one, not both")
@@ -39,8 +48,7 @@ def _config(args: argparse.Namespace, kind: str = "episodes"):
     cfg = from_dict(table, cfg, source="--set")
     check_applies(given_keys(table), kind, "--set")
     if args.seed is not None:
-        if args.seed < 0:
-            raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+        check_seed("--seed", args.seed)
         cfg = replace(cfg, train=replace(cfg.train, seed=args.seed))
     return cfg
 
@@ -106,9 +114,12 @@ def _remove_empty(dirs: list[Path]) -> None:
 
 def _check_counts(args: argparse.Namespace) -> None:
     """collect's counts, by flag (the library checks them again by argument name)."""
+    from apclab.config import check_seed
+
     for flag, value in (("--episodes", args.episodes), ("--length", args.length), ("--workers", args.workers)):
         if value < 1:
             raise ApclabError(f"{flag}: must be >= 1, got {value}")
+    check_seed("--seed", args.seed)
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -180,8 +191,11 @@ def _random_rooms(n: int, side: int, seed: int, wall_share: float, flags: tuple[
         raise ApclabError(f"{count}: must be >= 1, got {n}")
     if side < 3 or side % 2 == 0:
         raise ApclabError(f"{side_flag}: must be odd and >= 3 (doors sit at the edge middles), got {side}")
-    if seed < 0:
-        raise ApclabError(f"{seed_flag}: must be >= 0, got {seed}")
+    if side > MAX_ROOM_SIDE:  # a position is one-hot over side^2 cells, a basis matrix (side^2)^2 numbers
+        raise ApclabError(f"{side_flag}: must be <= {MAX_ROOM_SIDE} (a room of side s has s^2 cells, each a value of "
+                          f"every observation), got {side}")
+    if not 0 <= seed <= 2**63 - 1:
+        raise ApclabError(f"{seed_flag}: must be in [0, 2^63 - 1], got {seed}")
     if not 0 <= wall_share < 1:
         raise ApclabError(f"--wall-share: must be in [0, 1), got {wall_share}")
     try:
@@ -596,6 +610,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _out_of_memory(e: BaseException) -> bool:
+    return isinstance(e, MemoryError) or "can't allocate memory" in str(e) or "not enough memory" in str(e)
+
+
+def _memory_message(e: BaseException) -> str:
+    detail = " ".join(str(e).split())[:200]
+    return (f"out of memory ({detail or type(e).__name__}): a size in the config, the flags or the data asks for "
+            f"more than this machine has; what was complete before is kept")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -629,6 +653,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"command again (train: with --resume)", file=sys.stderr)
             return 2
         print(f"apclab: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    except MemoryError as e:  # a size asked for (a width, a batch, a room side) beyond this machine's memory
+        print(f"apclab: error: {_memory_message(e)}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        if not _out_of_memory(e):  # torch reports a failed allocation as a RuntimeError; anything else is a bug
+            raise
+        print(f"apclab: error: {_memory_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM where a command turns it into an interrupt (`Stopped`)
         import signal

@@ -114,8 +114,10 @@ class TrainConfig:
         _positive("train.episodes", self.episodes)
         _positive("train.log_every", self.log_every)
         _positive("train.checkpoint_every", self.checkpoint_every)
-        _nonnegative("train.seed", self.seed)
+        check_seed("train.seed", self.seed)
         _nonnegative("train.threads", self.threads)
+        if self.threads > MAX_THREADS:
+            raise ConfigError(f"train.threads: must be <= {MAX_THREADS}, got {self.threads}")
 
     @property
     def updates(self) -> int:
@@ -199,6 +201,16 @@ class Config:
 
 SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainConfig, "eval": EvalConfig,
             "vision": VisionConfig}
+
+
+MAX_SEED = 2**63 - 1  # seeds reach torch.manual_seed and numpy as signed 64-bit integers
+MAX_THREADS = 1024  # torch and OpenBLAS start this many threads; far more ends the process, not with an error
+
+
+def check_seed(name: str, v: int) -> None:
+    """A seed: an integer in [0, 2^63 - 1]."""
+    if not 0 <= v <= MAX_SEED:
+        raise ConfigError(f"{name}: must be in [0, 2^63 - 1], got {v}")
 
 
 def _positive(name: str, v: float) -> None:
