@@ -86,6 +86,14 @@ def test_damaged_datasets_are_refused(small, tmp_path):
     (bad / "dataset.json").write_text(json.dumps({**meta, "version": 9}))
     with pytest.raises(FramesError, match="version 9, this apclab reads version 1"):
         open_frames(bad)
+    for change, message in [({"chunks": 5}, r"chunks must be a non-empty list of objects, got 5"),
+                            ({"chunks": [{"episodes": 5}]}, r"chunks\[0\] must be an object with an integer index"),
+                            ({"chunks": [{"index": 0, "episodes": "x"}]}, r"chunks\[0\] must be an object"),
+                            ({"tau": "3"}, r"tau must be an integer >= 1, got '3'"),
+                            ({"label_names": [1, 2]}, r"label_names must be a non-empty list of strings")]:
+        (bad / "dataset.json").write_text(json.dumps({**meta, **change}))  # edited by hand: refused by field
+        with pytest.raises(FramesError, match=message):
+            open_frames(bad)
     (bad / "dataset.json").write_text("{")
     with pytest.raises(FramesError, match="dataset.json: not valid JSON"):
         open_frames(bad)

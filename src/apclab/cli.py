@@ -6,6 +6,7 @@ Every bad input ends with one line `apclab: error: ...` on stderr and exit statu
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -72,8 +73,8 @@ def _check_writable(flag: str, p: Path, directory: Path) -> None:
 
 def _writable_target(path: str) -> Path:
     p = Path(path)
-    if p.exists() and p.is_dir():
-        raise ApclabError(f"--out {p}: is a directory, expected a file path")
+    if (p.exists() and p.is_dir()) or path.endswith(("/", os.sep)):
+        raise ApclabError(f"--out {path}: is a directory, expected a file path")
     if not p.parent.exists():
         raise ApclabError(f"--out {p}: directory {p.parent} does not exist")
     _check_writable("--out", p, p.parent)
@@ -423,6 +424,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from apclab import reproduce
 
     names = reproduce.select(args.only)
+    for flag, value in (("--jobs", args.jobs), ("--seeds", args.seeds)):  # before a progress bar is drawn
+        if value is not None and value < 1:
+            raise ApclabError(f"{flag}: must be >= 1, got {value}")
     out = _output_dir(args.out, make_parents=True)
     reproduce.check_out(out, names)  # refused before a progress bar is drawn: the error stays one line
     made = _missing_dirs(out)

@@ -315,8 +315,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{p}: is a directory, expected a TOML file")
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"{p}: no such file")
+    if not p.is_file():  # a FIFO, a device: reading it could block or never end
+        raise ConfigError(f"{p}: not a regular file, expected a TOML file")
     try:
         return tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from apclab.errors import ApclabError
 BUILTIN_HOME = "builtin.home.toml"
 DEFAULT_DOOR_WIDTH = 1.2
 MIN_ROOM_SIDE = 1.5  # metres: the agent (radius 0.4) must fit and turn
+MAX_COORD = 1000.0  # metres: a home is a building, not a map (and MiniWorld draws in float32)
 AGENT_RADIUS = 0.4
 ROOM_KEYS = ("name", "x", "z", "wall", "floor", "ceiling")
 DOOR_KEYS = ("between", "width", "at")
@@ -136,6 +138,8 @@ def _span(value: Any, at: str) -> tuple[float, float]:
     if (not isinstance(value, list) or len(value) != 2
             or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
         raise HomeError(f"{at}: expected [min, max] in metres, got {value!r}")
+    if not all(math.isfinite(v) and abs(v) <= MAX_COORD for v in value):
+        raise HomeError(f"{at}: expected finite metres within [-{MAX_COORD:g}, {MAX_COORD:g}], got {value!r}")
     lo, hi = float(value[0]), float(value[1])
     if not hi - lo >= MIN_ROOM_SIDE:
         raise HomeError(f"{at}: [{lo}, {hi}] is {hi - lo:g} m wide, a room needs at least {MIN_ROOM_SIDE} m")
@@ -193,7 +197,7 @@ def parse_home(text: str, source: str = "<home>", fmt: str = "toml") -> Home:
         if name in [r.name for r in rooms]:
             raise HomeError(f"{at('room', i, 'name', name)}: room name {name!r} used twice")
         for key in ("wall", "floor", "ceiling"):
-            if raw[key] not in textures:
+            if not isinstance(raw[key], str) or raw[key] not in textures:
                 raise HomeError(f"{at('room', i, key, name)}: unknown texture {raw[key]!r} "
                                 f"(known: {', '.join(sorted(textures))})")
         x, z = _span(raw["x"], at("room", i, "x", name)), _span(raw["z"], at("room", i, "z", name))
@@ -234,12 +238,13 @@ def _parse_doors(doors_raw: Any, rooms: list[HomeRoom], at: _Where, source: str)
             raise HomeError(f"{at('door', k, 'between')}: rooms {pair[0]!r} and {pair[1]!r} share no wall")
         axis, wall, (lo, hi) = shared
         width = raw.get("width", DEFAULT_DOOR_WIDTH)
-        if isinstance(width, bool) or not isinstance(width, int | float) or not width >= 2 * AGENT_RADIUS + 0.1:
+        if isinstance(width, bool) or not isinstance(width, int | float) or not width >= 2 * AGENT_RADIUS + 0.1 \
+                or not math.isfinite(width):
             raise HomeError(f"{at('door', k, 'width')}: expected a number >= {2 * AGENT_RADIUS + 0.1:g} m "
                             f"(the agent is {2 * AGENT_RADIUS:g} m wide), got {width!r}")
         centre = raw.get("at", (lo + hi) / 2)
-        if isinstance(centre, bool) or not isinstance(centre, int | float):
-            raise HomeError(f"{at('door', k, 'at')}: expected a number, got {centre!r}")
+        if isinstance(centre, bool) or not isinstance(centre, int | float) or not math.isfinite(centre):
+            raise HomeError(f"{at('door', k, 'at')}: expected a finite number, got {centre!r}")
         d_lo, d_hi = float(centre) - width / 2, float(centre) + width / 2
         if d_lo < lo - 1e-9 or d_hi > hi + 1e-9:
             raise HomeError(f"{at('door', k, 'at' if 'at' in raw else 'width')}: the door spans "

@@ -120,6 +120,30 @@ def _fail(path: Path, msg: str) -> FramesError:
     return FramesError(f"{path / META}: {msg}")
 
 
+def _count(v: Any, low: int = 1) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+def _check_meta(p: Path, meta: dict) -> None:
+    """dataset.json's fields of the right kinds (a hand-edited or damaged file is refused by field)."""
+    for key in ("n_episodes", "tau", "size", "chunk_size", "n_actions"):
+        if not _count(meta[key]):
+            raise _fail(p, f"{key} must be an integer >= 1, got {meta[key]!r:.60}")
+    names = meta["label_names"]
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise _fail(p, "label_names must be a non-empty list of strings")
+    chunks = meta["chunks"]
+    if not isinstance(chunks, list) or not chunks:
+        raise _fail(p, f"chunks must be a non-empty list of objects, got {chunks!r:.60}")
+    for i, c in enumerate(chunks):
+        if not isinstance(c, dict) or not _count(c.get("index"), 0) or not _count(c.get("episodes")):
+            raise _fail(p, f"chunks[{i}] must be an object with an integer index >= 0 and episodes >= 1, "
+                           f"got {c!r:.80}")
+        sha = c.get("sha256", {})
+        if not isinstance(sha, dict) or not all(isinstance(v, str) for v in sha.values()):
+            raise _fail(p, f"chunks[{i}].sha256 must be an object of hex strings")
+
+
 def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
     """Open and check a frames dataset (metadata, every chunk's shape and dtype; `verify`: also sha256)."""
     p = Path(path)
@@ -141,6 +165,7 @@ def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
     for key in ("n_episodes", "tau", "size", "chunk_size", "n_actions", "label_names", "chunks"):
         if key not in meta:
             raise _fail(p, f"missing field {key!r}")
+    _check_meta(p, meta)
     ds = FramesDataset(p, meta)
     counts = [int(c["episodes"]) for c in meta["chunks"]]
     if sum(counts) != ds.n_episodes or any(n != ds.chunk_size for n in counts[:-1]):
