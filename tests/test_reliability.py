@@ -421,3 +421,20 @@ def test_a_waiting_run_lock_blocks_until_the_holder_ends(tmp_path):
 
     with pytest.raises(ApclabError, match="another apclab process"), RunLock(tmp_path), RunLock(tmp_path):
         pass
+
+
+def test_a_log_line_cut_short_does_not_block_resume(tiny_run, tmp_path, monkeypatch, capsys):
+    """A crash in the middle of writing metrics.jsonl leaves half a line; a hand-edited log may hold anything.
+    The checkpoint is what a run resumes from: --resume drops the unreadable lines and goes on."""
+    import shutil
+
+    shutil.copy(tiny_run.data, tmp_path / "d.npz")
+    shutil.copytree(tiny_run.run, tmp_path / "run")
+    shutil.rmtree(tmp_path / "run" / "checkpoints" / "step-00000002")  # resume from update 1
+    log = tmp_path / "run" / "metrics.jsonl"
+    log.write_text(log.read_text() + '{"step": 2, "train/lo\nnot json\n{"no_step": 1}\n')
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--data", "d.npz", "--preset", "debug", "--set", "train.episodes=64", "--set",
+                 "train.checkpoint_every=1", "--out", "run", "--resume"]) == 0
+    steps = [json.loads(line)["step"] for line in log.read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 2
