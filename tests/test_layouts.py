@@ -82,10 +82,9 @@ def test_row_before_any_header():
         ("[a", "x.rooms:2: bad room header '[a', expected [name]"),
         ("[]", "x.rooms:2: bad room header '[]', expected [name]"),
         ("[a]b", "x.rooms:2: bad room header '[a]b', expected [name]"),
-        ("[a b]", "x.rooms:2: bad room name 'a b' (no spaces or brackets, not '-')"),
-        ("[ ]", "x.rooms:2: bad room name '' (no spaces or brackets, not '-')"),
-        ("[-]", "x.rooms:2: bad room name '-' (no spaces or brackets, not '-')"),
-        ("[]]", "x.rooms:2: bad room name ']' (no spaces or brackets, not '-')"),
+        ("[a b]", "x.rooms:2: bad room name 'a b' (no spaces, not '-')"),
+        ("[ ]", "x.rooms:2: bad room name '' (no spaces, not '-')"),
+        ("[-]", "x.rooms:2: bad room name '-' (no spaces, not '-')"),
     ],
 )
 def test_bad_header(header, expected):

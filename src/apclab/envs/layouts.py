@@ -112,9 +112,8 @@ def parse_rooms(text: str, source: str = "<rooms>") -> dict[str, Room]:
             if not line.endswith("]") or len(line) < 3:
                 raise LayoutError(f"{where(source, lineno)}: bad room header {line!r}, expected [name]")
             name = line[1:-1].strip()
-            if not name or any(ch.isspace() or ch in "[]" for ch in name) or name == "-":
-                raise LayoutError(f"{where(source, lineno)}: bad room name {name!r} (no spaces or brackets, "
-                                  f"not '-')")
+            if not name or any(ch.isspace() for ch in name) or name == "-":
+                raise LayoutError(f"{where(source, lineno)}: bad room name {name!r} (no spaces, not '-')")
             if name in rooms:
                 raise LayoutError(f"{where(source, lineno)}: duplicate room name [{name}]")
             name_line, rows = lineno, []
