@@ -208,30 +208,6 @@ def test_one_hot_rows_are_read_in_place_to_the_gathered_inputs_gradient():
             assert transition.one_hot_rows(s, wrong) is None
 
 
-def test_the_error_term_in_blocks_of_episodes_is_the_one_block_bitwise(monkeypatch):
-    """`error_grad_rows` splits the episodes over torch's threads (each episode alone in the kernel): 1, 2 or 3
-    blocks, and blocks of any size, give the same bits as one block."""
-    from apclab.models import transition as tr
-
-    ds, obs, act = _data(episodes=97, tau=6)
-    torch.manual_seed(0)
-    model = BasisTransition(ds.obs_dim, 4, 8)
-    w = torch.randn(97, 8)
-    with torch.no_grad():
-        rows = torch.stack([model.one_hot_rows(obs[:, t], act[:, t]) for t in range(6)], 1)
-        target = obs[:, 1:7]
-        threads = torch.get_num_threads()
-        try:
-            torch.set_num_threads(1)
-            one = model.error_grad_rows(w, rows, target)
-            for n, block in ((2, 1), (3, 1), (2, 4096)):
-                torch.set_num_threads(n)
-                monkeypatch.setattr(tr, "ERROR_BLOCK_ROWS", block)
-                assert torch.equal(model.error_grad_rows(w, rows, target), one), (n, block)
-        finally:
-            torch.set_num_threads(threads)
-
-
 @pytest.mark.parametrize("window,final_steps", [("seen", 0), ("current", 4)])
 def test_rows_and_gathered_inputs_mix_within_an_episode(monkeypatch, window, final_steps):
     """Windows that keep the transitions seen keep one-hot ones as rows of M; a step that is not one-hot turns

@@ -12,11 +12,6 @@ and elsewhere (CUDA, other dtypes) torch.matmul is used. Results differ from tor
 
 from __future__ import annotations
 
-import os
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
-
-import numpy as np
 import torch
 
 MATMULS = ("auto", "torch")
@@ -91,40 +86,3 @@ def matmul_autograd(x: torch.Tensor, weight: torch.Tensor, matmul: str) -> torch
     if not onednn(x, matmul):
         return x @ weight.t()
     return _LinearFn.apply(x, weight, None, False, matmul, "fp32")
-
-
-_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (its threads, the pool); none in a forked child
-
-
-def _forget_pool() -> None:
-    global _POOL
-    _POOL = None  # a forked child has the pool's object but not its threads
-
-
-os.register_at_fork(after_in_child=_forget_pool)
-
-
-def in_row_blocks(fn: Callable, rows: tuple[np.ndarray, ...], cols: tuple = (), sums: int = 0,
-                  min_rows: int = 1) -> list:
-    """fn(*row blocks, *cols, *sums) on consecutive blocks of the arrays in `rows` (split along their first axis),
-    one block per torch thread and at least `min_rows` rows a block: compiled kernels that release the GIL
-    (numba's `nogil`) then run side by side. `cols` are passed whole. With `sums` > 0, each block also gets that
-    many float64 (W,) outputs of its own, W = rows[0].shape[1], and their totals are returned. A kernel that
-    treats each row alone (an episode's error term) gives the same bits for any number of blocks."""
-    n = rows[0].shape[0]
-    parts = max(1, min(torch.get_num_threads(), n // max(1, min_rows)))
-    bounds = np.linspace(0, n, parts + 1).astype(np.int64)
-    outs = [[np.empty(rows[0].shape[1]) for _ in range(sums)] for _ in range(parts)]
-    calls = [(lambda lo=lo, hi=hi, out=out: fn(*(a[lo:hi] for a in rows), *cols, *out))
-             for lo, hi, out in zip(bounds[:-1], bounds[1:], outs, strict=True)]
-    if parts > 1:
-        global _POOL
-        if _POOL is None or _POOL[0] < parts - 1:
-            _POOL = (parts - 1, ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="apclab-rows"))
-        futures = [_POOL[1].submit(c) for c in calls[1:]]
-        calls[0]()
-        for f in futures:
-            f.result()
-    else:
-        calls[0]()
-    return [sum(out[i] for out in outs) for i in range(sums)]

@@ -19,9 +19,7 @@ import math
 import torch
 from torch import nn
 
-from apclab.kernels import in_row_blocks, linear, matmul_autograd
-
-ERROR_BLOCK_ROWS = 4096  # rows of M (episodes x transitions x cells) below which the error term runs on one thread
+from apclab.kernels import linear, matmul_autograd
 
 
 def _one_hot(x: torch.Tensor) -> bool:
@@ -85,12 +83,8 @@ class BasisTransition(nn.Module):
             rows, target = rows[:, None], target[:, None]
         w = w.contiguous()
         g_w = torch.empty_like(w)
-        cells, scale, t = self.by_cells().numpy(), 2.0 / rows.shape[1], rows.shape[1]
-        # episodes in blocks, one per torch thread (the kernel releases the GIL; each episode alone, so the
-        # same bits for any number of blocks), blocks of at least ERROR_BLOCK_ROWS rows of M read
-        in_row_blocks(lambda w_, r_, t_, g_: online_kernels.gathered_error_grads(w_, r_, cells, t_, scale, g_),
-                      (w.numpy(), rows.contiguous().numpy(), target.contiguous().numpy(), g_w.numpy()),
-                      min_rows=max(1, ERROR_BLOCK_ROWS // (t * self.obs_dim)))
+        online_kernels.gathered_error_grads(w.numpy(), rows.contiguous().numpy(), self.by_cells().numpy(),
+                                            target.contiguous().numpy(), 2.0 / rows.shape[1], g_w.numpy())
         return g_w
 
     def inputs_of_rows(self, rows: torch.Tensor) -> torch.Tensor:

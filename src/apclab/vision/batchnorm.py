@@ -12,12 +12,13 @@ torch's to rounding (tests/test_vision.py).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numba
 import numpy as np
 import torch
 from torch import nn
-
-from apclab.kernels import in_row_blocks
 
 CHANNELS_LAST = torch.channels_last
 MIN_SPLIT_ROWS = 1024  # wide rows (16 C values each) below which a pass runs on one thread
@@ -80,9 +81,38 @@ def _two_affine(g: np.ndarray, x: np.ndarray, out: np.ndarray, a: np.ndarray, b:
             oi[j] = a[j] * gi[j] + b[j] * xi[j] + c[j]
 
 
+_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (its threads, the pool); none in a forked child
+
+
+def _forget_pool() -> None:
+    global _POOL
+    _POOL = None  # a forked child has the pool's object but not its threads
+
+
+os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _in_parts(fn, rows: tuple[np.ndarray, ...], cols: tuple[np.ndarray, ...] = (), sums: int = 0) -> list:
-    """`kernels.in_row_blocks` with blocks of at least MIN_SPLIT_ROWS wide rows."""
-    return in_row_blocks(fn, rows, cols, sums, min_rows=MIN_SPLIT_ROWS)
+    """fn(*row blocks, *cols, *sums) on consecutive blocks of the arrays in `rows`, one block per torch thread
+    (the kernels release the GIL, so the blocks run at once); `cols` are passed whole. With `sums` > 0, each
+    block also gets that many float64 (W,) outputs of its own, and their totals are returned."""
+    n = rows[0].shape[0]
+    parts = max(1, min(torch.get_num_threads(), n // MIN_SPLIT_ROWS))
+    bounds = np.linspace(0, n, parts + 1).astype(np.int64)
+    outs = [[np.empty(rows[0].shape[1]) for _ in range(sums)] for _ in range(parts)]
+    calls = [(lambda lo=lo, hi=hi, out=out: fn(*(a[lo:hi] for a in rows), *cols, *out))
+             for lo, hi, out in zip(bounds[:-1], bounds[1:], outs, strict=True)]
+    if parts > 1:
+        global _POOL
+        if _POOL is None or _POOL[0] < parts - 1:
+            _POOL = (parts - 1, ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="apclab-batchnorm"))
+        futures = [_POOL[1].submit(c) for c in calls[1:]]
+        calls[0]()
+        for f in futures:
+            f.result()
+    else:
+        calls[0]()
+    return [sum(out[i] for out in outs) for i in range(sums)]
 
 
 def _wide(rows: torch.Tensor) -> tuple[np.ndarray, int]:
