@@ -11,7 +11,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -96,6 +95,10 @@ def test_stopped_and_resumed_run_equals_uninterrupted(five_room_walks, tmp_path)
     parts = load_run(tmp_path / "parts")[0].state_dict()
     for k in full:
         assert torch.equal(full[k], parts[k]), k
+    # and the log: the same lines, the loss of a window cut by a stop summed across it (all but the rate)
+    logs = [[{k: v for k, v in json.loads(x).items() if k != "train/episodes_per_s"}
+             for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()] for d in ("full", "parts")]
+    assert logs[0] == logs[1] and len(logs[0]) == cfg.train.updates // cfg.train.log_every
 
 
 def test_existing_run_needs_resume_and_the_same_config(five_room_walks, tmp_path):
@@ -157,8 +160,9 @@ def test_sigkilled_training_resumes_to_identical_weights(tmp_path):
     assert steps == sorted(set(steps)) and steps[-1] == steps_total
     full_steps = [json.loads(x)["step"] for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     assert steps == full_steps
-    assert np.isfinite([json.loads(x)["train/loss"] for x in
-                        (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]).all()
+    losses = [[json.loads(x)["train/loss"] for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
+              for d in ("full", "killed")]
+    assert losses[0] == losses[1]  # a window cut by a kill is summed again from the checkpoint's part of it
 
 
 def test_tensorboard_event_files_beside_the_jsonl_log(five_room_walks, tmp_path):

@@ -167,6 +167,12 @@ def _check_fields(path: Path, state: dict) -> None:
     names = state.get("label_names", [])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise CheckpointError(f"{path}: label_names must be a list of strings")
+    window = state.get("log_window", {"n": 0, "sums": {}})
+    if (not isinstance(window, dict) or not isinstance(window.get("n"), int) or isinstance(window.get("n"), bool)
+            or window["n"] < 0 or not isinstance(window.get("sums"), dict)
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in window["sums"].values())):
+        raise CheckpointError(f"{path}: log_window must be {{\"n\": updates >= 0, \"sums\": {{term: number}}}}, "
+                              f"got {window!r:.60}")
 
 
 def _version_tuple(v: str) -> tuple[int, ...]:

@@ -345,13 +345,18 @@ def _run(trainer: Trainer, run_dir: Path, resume: bool, progress: Progress | Non
     end = total if stop_after is None else min(total, start + stop_after)
     b = trainer.batch_size
     t0 = tick = time.perf_counter()
-    first, value, sums, n_sum = float("nan"), float("nan"), {}, 0
+    first, value = float("nan"), float("nan")
+    # the log's current window (the loss terms summed since its last line): kept in a checkpoint that falls
+    # inside a window, so a resumed run writes the lines an uninterrupted one does (but for episodes_per_s)
+    window = (state or {}).get("log_window", {"n": 0, "sums": {}})
+    sums, n_sum, n_here = dict(window["sums"]), int(window["n"]), 0
 
     def checkpoint(done: int) -> Path | None:
         check_weights(done, trainer.model, run_dir)  # on every rank: DDP keeps their weights equal
         if main:
             return save_checkpoint(run_dir, done, trainer.model, trainer.opt,
-                                   {**run_state, "episodes": done * b, "processes": processes})
+                                   {**run_state, "episodes": done * b, "processes": processes,
+                                    "log_window": {"n": n_sum, "sums": sums}})
         return None
 
     try:
@@ -367,12 +372,14 @@ def _run(trainer: Trainer, run_dir: Path, resume: bool, progress: Progress | Non
                 for k, v in out.values.items():
                     sums[k] = sums.get(k, 0.0) + v
                 n_sum += 1
+                n_here += 1
                 due = done % cfg.train.checkpoint_every == 0 or done == end
-                if log is not None and (done % cfg.train.log_every == 0 or done == end or signum):
+                if done % cfg.train.log_every == 0 or done == total:  # the same steps however often it stopped
                     now = time.perf_counter()
-                    log.log(done, {"episodes": done * b, **{f"train/{k}": v / n_sum for k, v in sums.items()},
-                                   "train/episodes_per_s": n_sum * b / max(now - tick, 1e-9)})
-                    tick, sums, n_sum = now, {}, 0
+                    if log is not None:
+                        log.log(done, {"episodes": done * b, **{f"train/{k}": v / n_sum for k, v in sums.items()},
+                                       "train/episodes_per_s": n_here * b / max(now - tick, 1e-9)})
+                    tick, sums, n_sum, n_here = now, {}, 0, 0
                 kept = checkpoint(done) if due or signum else None
                 if main and progress is not None:
                     progress(done, total, {"loss": value})
