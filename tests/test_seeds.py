@@ -39,6 +39,15 @@ def test_aggregate_averages_headline_metrics_and_keeps_the_rest():
     assert "names" not in m and m["names_seeds"] == [["a"], ["b"]]
 
 
+def test_an_object_of_objects_is_aggregated_within():
+    m = aggregate([{"agents": {"apc": {"ret": 0.9, "curve": [0.1, 0.5]}, "a2c": {"ret": -0.2, "curve": [0.0, 0.1]}}},
+                   {"agents": {"apc": {"ret": 0.8, "curve": [0.3, 0.5]}, "a2c": {"ret": 0.4, "curve": [0.0, 0.3]}}}])
+    apc = m["agents"]["apc"]
+    assert apc["ret"] == pytest.approx(0.85) and apc["ret_seeds"] == [0.9, 0.8] and len(apc["ret_ci95"]) == 2
+    assert apc["curve"] == pytest.approx([0.2, 0.5]) and m["agents"]["a2c"]["ret_seeds"] == [-0.2, 0.4]
+    assert "agents_seeds" not in m and "seeds" not in m["agents"]
+
+
 def test_a_metric_a_seed_could_not_compute_leaves_the_mean_null():
     """null (evaluate --json) or NaN on any seed, first or later: the mean and interval are null, every seed's
     value is kept; a flag one seed could not tell is null unless another seed's is false."""

@@ -50,10 +50,12 @@ def interval(values: list[float]) -> list[float] | None:
 def aggregate(per_seed: list[dict]) -> dict:
     """The metrics of several seeds' runs as one: headline metrics averaged with `_seeds` and `_ci95` beside
     them, row by row in a table metric (a list of dicts), key by key in an object of numbers (`rollout_psnr`:
-    its means, `_seeds` and `_ci95` objects beside it). Timings, counts and whatever the seeds share (a grid,
-    names) as the first seed gave it; anything else that differs between seeds (a band of one seed's walks, a
-    route) only as `_seeds`, each seed's. A headline metric a seed could not compute (null or NaN) makes its mean
-    and interval null, its `_seeds` keep every seed's value."""
+    its means, `_seeds` and `_ci95` objects beside it), and inside any other object whose keys the seeds share
+    and whose values differ (changing-goals' `agents`: each agent's metrics with their `_seeds` and `_ci95`).
+    Timings, counts and whatever the seeds share (a grid, names) as the first seed gave it; anything else that
+    differs between seeds (a band of one seed's walks, a route) only as `_seeds`, each seed's. A headline metric
+    a seed could not compute (null or NaN) makes its mean and interval null, its `_seeds` keep every seed's
+    value."""
     first = per_seed[0]
     out: dict[str, Any] = {}
     for key, value in first.items():
@@ -73,6 +75,12 @@ def aggregate(per_seed: list[dict]) -> dict:
             for tail in ("_seeds", "_ci95"):
                 if any(f"{k}{tail}" in sub for k in value):
                     out[f"{key}{tail}"] = {k: sub[f"{k}{tail}"] for k in value if f"{k}{tail}" in sub}
+            continue
+        if isinstance(value, dict) and value and all(isinstance(m.get(key), dict) and m[key].keys() == value.keys()
+                                                     for m in per_seed) and any(m[key] != value for m in per_seed):
+            sub = aggregate([m[key] for m in per_seed])  # an object of objects (each agent's metrics): within
+            sub.pop("seeds")
+            out[key] = sub
             continue
         values = [m.get(key) for m in per_seed]
         if key.endswith("_seconds") or key.startswith("n_") or not all(key in m for m in per_seed):
