@@ -6,6 +6,7 @@ here a few of them run as real processes: one line `apclab: error: ...` on stder
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -137,9 +138,38 @@ def test_json_output_is_strict_json():
         "room_accuracy": None, "x": [1.0, None], "n": 3}
 
 
-def test_a_size_beyond_memory_is_one_line_and_leaves_no_run(tmp_path):
-    """A hypernet width no machine holds (about 400 GB of weights): torch's allocator fails; the CLI says so in one
-    line, exit status 2, and the run directory it had begun is gone."""
+def test_an_allocation_that_fails_during_a_run_is_one_line_and_leaves_no_run(tiny_run, tmp_path, monkeypatch,
+                                                                              capsys):
+    """torch's CPU allocator fails inside the first update (its RuntimeError, and CUDA's OutOfMemoryError): one
+    line, exit status 2, and the run directory the run had begun (config.toml, run.json) is gone."""
+    import shutil
+
+    import torch
+
+    from apclab import training
+    from apclab.cli import main
+
+    shutil.copy(tiny_run.data, tmp_path / "d.npz")
+    monkeypatch.chdir(tmp_path)
+    for error in (RuntimeError("[enforce fail at alloc_cpu.cpp:121] DefaultCPUAllocator: can't allocate memory: "
+                               "you tried to allocate 400000000000000 bytes"),
+                  torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")):
+        def fail(self, step, error=error):
+            raise error
+
+        monkeypatch.setattr(training.APCTrainer, "step", fail)
+        capsys.readouterr()
+        assert main(["train", "--data", "d.npz", "--preset", "debug", "--out", "run"]) == 2
+        err = capsys.readouterr().err
+        errors = [x for x in re.split(r"[\r\n]", err) if x.startswith("apclab: error:")]
+        assert "Traceback" not in err and len(errors) == 1 and err.rstrip("\n").endswith(errors[0]), err
+        assert errors[0].startswith("apclab: error: out of memory (")  # the progress bar, then this line
+        assert not (tmp_path / "run").exists()
+
+
+def test_a_size_beyond_memory_is_one_line(tmp_path):
+    """A hypernet width no machine holds (about 400 GB of weights): torch's allocator fails while the model is
+    built; the CLI says so in one line, exit status 2, and writes nothing."""
     assert run_cli(["collect", "--episodes", "20", "--length", "3", "--out", "d.npz"], tmp_path).returncode == 0
     proc = run_cli(["train", "--data", "d.npz", "--preset", "debug", "--set", "model.hyper_hidden=10000000",
                     "--out", "run"], tmp_path)

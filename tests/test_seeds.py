@@ -62,6 +62,12 @@ def test_a_metric_a_seed_could_not_compute_leaves_the_mean_null():
     assert rows["by_size"][0]["rooms"] == 9 and rows["by_size"][0]["repay_seeds"][1] == 3.0
     keyed = aggregate([{"psnr": {"1": 20.0, "10": None}}, {"psnr": {"1": 22.0, "10": None}}])
     assert keyed["psnr"] == {"1": 21.0, "10": None}
+    # NaN on every seed (learned-subgoals' fixed arm, which reaches no goal): the metric stays, its mean null
+    nan = float("nan")
+    every = aggregate([{"x": nan, "y": 1.0, "arm": {"cost": nan, "ok": 0.0}, "rows": [{"tau": 5, "p": nan}]}] * 2)
+    assert math.isnan(every["x"]) and every["x_ci95"] is None and len(every["x_seeds"]) == 2
+    assert math.isnan(every["arm"]["cost"]) and math.isnan(every["rows"][0]["p"]) and every["rows"][0]["tau"] == 5
+    assert json.loads(strict_json(every))["x"] is None
 
 
 def test_aggregate_averages_an_object_of_numbers_key_by_key():
@@ -114,3 +120,17 @@ def test_seeds_of_an_experiment_that_runs_its_own_are_its_parameter(tmp_path, mo
     assert len(calls) == 1 and calls[0].ppo_seeds == 3
     run_experiment("context-rl", tmp_path / "one", preset("debug"), "debug", {}, seeds=1)
     assert calls[1].ppo_seeds == context_rl.params_for("debug").ppo_seeds
+
+
+def test_seeds_beyond_the_seed_range_are_refused_before_any_runs(tmp_path, monkeypatch):
+    """Seed K trains with train.seed + K: a last seed past 2^63 - 1 is refused before seed 0 trains."""
+    from dataclasses import replace
+
+    from apclab.errors import ApclabError
+    from apclab.experiments import clusters
+
+    monkeypatch.setattr(clusters, "run", lambda ctx: pytest.fail("a seed ran"))
+    cfg = preset("debug")
+    cfg = replace(cfg, train=replace(cfg.train, seed=2**63 - 1))
+    with pytest.raises(ApclabError, match=r"the last, train.seed \+ 1, is beyond 2\^63 - 1"):
+        run_experiment("clusters", tmp_path, cfg, "debug", {}, seeds=2)

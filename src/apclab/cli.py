@@ -615,7 +615,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _out_of_memory(e: BaseException) -> bool:
-    return isinstance(e, MemoryError) or "can't allocate memory" in str(e) or "not enough memory" in str(e)
+    """A failed allocation: Python's MemoryError, torch's OutOfMemoryError (CUDA), or the RuntimeError of
+    torch's CPU allocator ("can't allocate memory") and of other devices ("out of memory")."""
+    import torch
+
+    text = str(e)
+    return (isinstance(e, MemoryError | torch.OutOfMemoryError) or "can't allocate memory" in text
+            or "not enough memory" in text or "out of memory" in text.lower())
 
 
 def _memory_message(e: BaseException) -> str:

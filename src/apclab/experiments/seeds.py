@@ -27,6 +27,11 @@ from apclab.config import Config
 from apclab.fileio import atomic_write_text, strict_json
 
 
+def _same(a: Any, b: Any) -> bool:
+    """Equal values, NaN equal to NaN (a metric no seed could compute is the same on every seed)."""
+    return a == b or json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
 def _number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
@@ -85,7 +90,7 @@ def aggregate(per_seed: list[dict]) -> dict:
         values = [m.get(key) for m in per_seed]
         if key.endswith("_seconds") or key.startswith("n_") or not all(key in m for m in per_seed):
             out[key] = value
-        elif all(_number(v) or _missing(v) for v in values) and not all(_missing(v) for v in values):
+        elif all(_number(v) or _missing(v) for v in values) and any(_number(v) for v in values):  # NaN: a number
             if all(isinstance(v, int) for v in values) and len(set(values)) == 1:
                 out[key] = value  # an identifier or a count the seeds share (tau, d): not a measurement
                 continue
@@ -98,7 +103,7 @@ def aggregate(per_seed: list[dict]) -> dict:
             # a flag holds if it held for every seed; with no seed against it, one that could not tell leaves it null
             out[key] = False if False in values else (None if None in values else True)
             out[f"{key}_seeds"] = values
-        elif any(v != value for v in values):
+        elif any(not _same(v, value) for v in values):
             out[f"{key}_seeds"] = values  # differs between seeds and has no mean: each seed's, labelled so
         else:
             out[key] = value
