@@ -55,6 +55,8 @@ def knn_accuracy_with_ties(ref: np.ndarray, ref_labels: np.ndarray, x: np.ndarra
     ref = np.asarray(ref, dtype=np.float64).reshape(len(ref), -1)
     x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
     names, ref_ids = np.unique(ref_labels, return_inverse=True)
+    truth = np.minimum(np.searchsorted(names, labels), len(names) - 1)
+    known = names[truth] == labels  # a label no reference point has is a miss
     k = min(k, len(ref))
     ref_sq = (ref * ref).sum(1)
     score = 0.0
@@ -65,9 +67,7 @@ def knn_accuracy_with_ties(ref: np.ndarray, ref_labels: np.ndarray, x: np.ndarra
         near = d <= kth * (1 + 1e-9) + 1e-9  # every point as near as the k-th (rounding of equal distances)
         votes = np.stack([(near & (ref_ids == c)[None, :]).sum(1) for c in range(len(names))], axis=1)
         top = votes == votes.max(1, keepdims=True)
-        truth = np.searchsorted(names, labels[lo:lo + chunk])
-        known = (truth < len(names)) & (names[np.minimum(truth, len(names) - 1)] == labels[lo:lo + chunk])
-        hit = top[np.arange(len(q)), np.minimum(truth, len(names) - 1)] & known
+        hit = top[np.arange(len(q)), truth[lo:lo + chunk]] & known[lo:lo + chunk]
         score += float((hit / top.sum(1)).sum())
     return score / len(x)
 

@@ -265,13 +265,11 @@ def _checked_groups(path: Path, saved: list[dict], opt: torch.optim.Optimizer) -
                 raise CheckpointError(f"{path}: optimizer.param_groups lacks {key!r}")
             if not _same_kind(g[key], want):
                 raise CheckpointError(f"{path}: optimizer.param_groups.{key} must be like {want!r}, got {g[key]!r:.60}")
-        numbers = {"lr": g.get("lr"), "eps": g.get("eps"), "weight_decay": g.get("weight_decay")}
-        bad = [k for k, v in numbers.items() if isinstance(v, int | float) and not (math.isfinite(v) and v >= 0)]
-        betas = g.get("betas")
-        if (isinstance(g.get("lr"), int | float) and not g["lr"] > 0) or bad or (
-                isinstance(betas, list) and not all(0 <= b < 1 for b in betas)):
-            raise CheckpointError(f"{path}: optimizer.param_groups out of range (lr {g.get('lr')!r}, betas "
-                                  f"{betas!r}, eps {g.get('eps')!r}, weight_decay {g.get('weight_decay')!r})")
+        # kinds checked above (finite numbers, two betas): Adam's ranges
+        if isinstance(opt, torch.optim.Adam) and not (g["lr"] > 0 and g["eps"] >= 0 and g["weight_decay"] >= 0
+                                                       and all(0 <= b < 1 for b in g["betas"])):
+            raise CheckpointError(f"{path}: optimizer.param_groups out of range (lr {g['lr']!r}, betas "
+                                  f"{g['betas']!r}, eps {g['eps']!r}, weight_decay {g['weight_decay']!r})")
         out.append(dict(g))
     return out
 

@@ -185,6 +185,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def _random_rooms(n: int, side: int, seed: int, wall_share: float, flags: tuple[str, str, str]):
     """Random rooms from the flags of collect (--random-rooms, --room-side, --room-seed) or rooms (--random,
     --side, --seed), each checked by its flag."""
+    from apclab.config import check_seed
     from apclab.envs.layouts import LayoutError, random_rooms
 
     count, side_flag, seed_flag = flags
@@ -195,8 +196,7 @@ def _random_rooms(n: int, side: int, seed: int, wall_share: float, flags: tuple[
     if side > MAX_ROOM_SIDE:  # a position is one-hot over side^2 cells, a basis matrix (side^2)^2 numbers
         raise ApclabError(f"{side_flag}: must be <= {MAX_ROOM_SIDE} (a room of side s has s^2 cells, each a value of "
                           f"every observation), got {side}")
-    if not 0 <= seed <= 2**63 - 1:
-        raise ApclabError(f"{seed_flag}: must be in [0, 2^63 - 1], got {seed}")
+    check_seed(seed_flag, seed)
     if not 0 <= wall_share < 1:
         raise ApclabError(f"--wall-share: must be in [0, 1), got {wall_share}")
     try:
@@ -424,9 +424,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from apclab import reproduce
 
     names = reproduce.select(args.only)
-    for flag, value in (("--jobs", args.jobs), ("--seeds", args.seeds)):  # before a progress bar is drawn
-        if value is not None and value < 1:
-            raise ApclabError(f"{flag}: must be >= 1, got {value}")
+    reproduce.check_counts(args.jobs, args.seeds)  # before a progress bar is drawn, as check_out below
     out = _output_dir(args.out, make_parents=True)
     reproduce.check_out(out, names)  # refused before a progress bar is drawn: the error stays one line
     made = _missing_dirs(out)
@@ -664,11 +662,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"apclab: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
-    except MemoryError as e:  # a size asked for (a width, a batch, a room side) beyond this machine's memory
-        print(f"apclab: error: {_memory_message(e)}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:
-        if not _out_of_memory(e):  # torch reports a failed allocation as a RuntimeError; anything else is a bug
+    except (MemoryError, RuntimeError) as e:  # a size asked for beyond this machine's memory (torch's allocators
+        if not _out_of_memory(e):  # report it as a RuntimeError); any other RuntimeError is a bug: its traceback
             raise
         print(f"apclab: error: {_memory_message(e)}", file=sys.stderr)
         return 2

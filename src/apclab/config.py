@@ -203,13 +203,13 @@ SECTIONS = {"model": ModelConfig, "inference": InferenceConfig, "train": TrainCo
             "vision": VisionConfig}
 
 
-MAX_SEED = 2**63 - 1  # seeds reach torch.manual_seed and numpy as signed 64-bit integers
+MAX_INT = 2**63 - 1  # seeds and counts reach torch and numpy as signed 64-bit integers
 MAX_THREADS = 1024  # torch and OpenBLAS start this many threads; far more ends the process, not with an error
 
 
 def check_seed(name: str, v: int) -> None:
     """A seed: an integer in [0, 2^63 - 1]."""
-    if not 0 <= v <= MAX_SEED:
+    if not 0 <= v <= MAX_INT:
         raise ConfigError(f"{name}: must be in [0, 2^63 - 1], got {v}")
 
 

@@ -8,7 +8,7 @@ from importlib import import_module
 from pathlib import Path
 from typing import Any
 
-from apclab.config import MAX_SEED, Config
+from apclab.config import MAX_INT, Config
 from apclab.errors import ApclabError
 from apclab.experiments.common import Context, apply_params
 
@@ -68,7 +68,7 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     params = apply_params(module.params_for(preset), exp_overrides, name)
     if seeds < 1:
         raise ApclabError(f"seeds: must be >= 1, got {seeds}")
-    if cfg.train.seed + seeds - 1 > MAX_SEED:  # seed K trains with train.seed + K: refused before seed 0 runs
+    if cfg.train.seed + seeds - 1 > MAX_INT:  # seed K trains with train.seed + K: refused before seed 0 runs
         raise ApclabError(f"train.seed = {cfg.train.seed} with {seeds} seeds: the last, train.seed + {seeds - 1}, "
                           f"is beyond 2^63 - 1")
     out.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from apclab import collect
-from apclab.config import Config, ConfigError, coerce, field_types
+from apclab.config import MAX_INT, Config, ConfigError, coerce, field_types
 from apclab.data import Dataset
 from apclab.envs.layouts import Room
 from apclab.fileio import strict_json
@@ -62,7 +62,6 @@ def held_out(rooms: list[Room], episodes: int, tau: int, obs: str = "position") 
 
 
 COUNTS = re.compile(r"\d+(,\d+)*")  # a string parameter listing counts: "2,5,15,25,50"
-MAX_COUNT = 2**63 - 1  # numpy and torch take counts and seeds as signed 64-bit integers
 
 
 def apply_params(params: Any, overrides: dict[str, Any], name: str) -> Any:
@@ -96,12 +95,12 @@ def _check_param(where: str, value: Any, default: Any, typ: type | None) -> Any:
         return tuple(value)
     value = coerce(where, value, typ) if typ is not None else value
     least = 0 if default == 0 else 1  # a parameter that defaults to 0 (a seed, 0 = automatic) may be 0
-    if isinstance(value, int) and not isinstance(value, bool) and not least <= value <= MAX_COUNT:
+    if isinstance(value, int) and not isinstance(value, bool) and not least <= value <= MAX_INT:
         raise ConfigError(f"{where}: must be in [{least}, 2^63 - 1], got {value}")
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{where}: must be finite, got {value}")
     if counts_text and (not COUNTS.fullmatch(value.replace(" ", "")) or
-                        any(not 1 <= int(x) <= MAX_COUNT for x in value.replace(" ", "").split(","))):
+                        any(not 1 <= int(x) <= MAX_INT for x in value.replace(" ", "").split(","))):
         raise ConfigError(f"{where}: expected integers in [1, 2^63 - 1] separated by commas like {default!r}, "
                           f"got {value!r}")
     return value

@@ -82,7 +82,8 @@ def aggregate(per_seed: list[dict]) -> dict:
                     out[f"{key}{tail}"] = {k: sub[f"{k}{tail}"] for k in value if f"{k}{tail}" in sub}
             continue
         if isinstance(value, dict) and value and all(isinstance(m.get(key), dict) and m[key].keys() == value.keys()
-                                                     for m in per_seed) and any(m[key] != value for m in per_seed):
+                                                     for m in per_seed) and any(not _same(m[key], value)
+                                                                                for m in per_seed):
             sub = aggregate([m[key] for m in per_seed])  # an object of objects (each agent's metrics): within
             sub.pop("seeds")
             out[key] = sub

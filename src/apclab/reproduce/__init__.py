@@ -10,6 +10,7 @@ from apclab.reproduce.records import (
     STAMP,
     Outcome,
     Reproduction,
+    check_counts,
     check_out,
     code_version,
     command,
@@ -21,5 +22,5 @@ from apclab.reproduce.records import (
 )
 from apclab.reproduce.runner import reproduce
 
-__all__ = ["MODELS", "RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_out", "code_version", "command",
-           "default_seeds", "experiment_key", "is_current", "machine", "reproduce", "select"]
+__all__ = ["MODELS", "RUN_RECORD", "STAMP", "Outcome", "Reproduction", "check_counts", "check_out", "code_version",
+           "command", "default_seeds", "experiment_key", "is_current", "machine", "reproduce", "select"]

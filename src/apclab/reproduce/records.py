@@ -174,6 +174,13 @@ def select(only: list[str] | None) -> list[str]:
     return [n for n in EXPERIMENTS if not only or n in only]
 
 
+def check_counts(jobs: int, seeds: int | None) -> None:
+    """--jobs and --seeds (None: the preset's default), by flag."""
+    for flag, value in (("--jobs", jobs), ("--seeds", seeds)):
+        if value is not None and value < 1:
+            raise ApclabError(f"{flag}: must be >= 1, got {value}")
+
+
 def check_out(out: Path, names: list[str]) -> None:
     """Refuse, before anything runs, an output directory reproduce could not write or would have to empty
     without knowing that it wrote it."""

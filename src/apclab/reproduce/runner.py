@@ -43,6 +43,7 @@ from apclab.reproduce.records import (
     STAMP,
     Outcome,
     Reproduction,
+    check_counts,
     check_out,
     code_version,
     command,
@@ -76,11 +77,8 @@ def reproduce(out: str | Path, preset: str = "small", only: list[str] | None = N
     training seeds per experiment (default: `default_seeds(preset)`).
     """
     out = Path(out)
+    check_counts(jobs, seeds)
     seeds = default_seeds(preset) if seeds is None else seeds
-    if jobs < 1:
-        raise ApclabError(f"--jobs: must be >= 1, got {jobs}")
-    if seeds < 1:
-        raise ApclabError(f"--seeds: must be >= 1, got {seeds}")
     names = select(only)
     cfg = preset_config(preset)
     if out.exists() and not out.is_dir():
