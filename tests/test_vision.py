@@ -299,6 +299,45 @@ def test_loader_workers_read_the_same_minibatches_and_bf16_trains(tmp_path):
         parse_set(["vision.loader_workers=-1"], DEBUG)
 
 
+def test_the_rollout_term_is_imagines_error_and_training_on_it_lowers_it(tmp_path):
+    """With vision.rollout_weight r the loss holds r x the error of x_{t+k} imagined open-loop (`imagine`'s, at
+    k = vision.rollout_steps; at k = 1 the next-frame term itself), none without it; descending it lowers the
+    k-step error below what the same steps without it reach; a k past the episodes is refused."""
+    torch.manual_seed(0)
+    x, a = torch.rand(4, 5, 4, 16, 16), torch.randint(0, 3, (4, 4))
+    m = VisionAPC(DEBUG, 16, 3)
+    assert "rollout" not in losses(m, DEBUG, x, a)
+    for k in (1, 3, 4):
+        cfg = parse_set(["vision.rollout_weight=0.5", f"vision.rollout_steps={k}"], DEBUG)
+        terms = losses(m, cfg, x, a)
+        with torch.no_grad():
+            far = m.imagine(x, a, (k,))[k]
+        assert torch.allclose(terms["rollout"], 0.5 * frame_sse(far, x[:, k:]).mean(), rtol=1e-5)
+        if k == 1:
+            assert torch.allclose(terms["rollout"], 0.5 * terms["pred"], rtol=1e-6)
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16, tau=4)  # colours a rollout can foresee
+    x, a, _ = load_batch(ds, np.arange(16), DEBUG, torch.device("cpu"))
+    errors = {}
+    for r in (0.0, 1.0):
+        cfg = parse_set([f"vision.rollout_weight={r}", "vision.rollout_steps=4"], DEBUG)
+        torch.manual_seed(0)
+        m = VisionAPC(cfg, 16, 3)
+        opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+        for _ in range(40):
+            terms = losses(m, cfg, x, a)
+            opt.zero_grad()
+            terms["loss"].backward()
+            opt.step()
+        with torch.no_grad():
+            errors[r] = float(frame_sse(m.imagine(x, a, (4,))[4], x[:, 4:]).mean())
+    assert errors[1.0] < 0.8 * errors[0.0], errors  # measured: 31.7 against 48.5
+    ds = synthetic(tmp_path / "short.frames", episodes=4, tau=3)
+    with pytest.raises(Exception, match=r"vision.rollout_steps: 5 is longer than the dataset's episodes \(3"):
+        train_vision(ds, parse_set(["vision.rollout_weight=1"], DEBUG), tmp_path / "run")
+    with pytest.raises(Exception, match=r"vision.rollout_weight: must be >= 0, got -1"):
+        parse_set(["vision.rollout_weight=-1"], DEBUG)
+
+
 def test_the_latent_term_draws_predicted_codes_to_the_next_frames_code():
     """With vision.latent_weight the loss holds w ||s_hat_{t+1} - s_{t+1}||^2 (none without it), and descending
     it shrinks the gap between the predicted code and the code of the frame it predicts; without the term, the

@@ -172,6 +172,10 @@ class VisionConfig:
     """Adam steps of prediction-error inference of s2 (eq. 1-2, all transitions of an episode) in evaluation"""
     latent_weight: float = 0.0
     """weight of ||s_hat_{t+1} - s_{t+1}||^2 (the target's gradient stopped) in the image model's loss; 0: none"""
+    rollout_weight: float = 0.0
+    """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
+    rollout_steps: int = 5
+    """k of the open-loop term `rollout_weight` weighs (at most the episodes' transitions)"""
     bf16: bool = False
     """train the image model under bf16 autocast (matrix products and convolutions in bfloat16; for a GPU)"""
     loader_workers: int = 0
@@ -179,12 +183,13 @@ class VisionConfig:
 
     def __post_init__(self) -> None:
         for name in ("width", "blocks", "state_dim", "rnn_hidden", "context_width", "context_hidden", "low_res",
-                     "batch_size", "pe_steps"):
+                     "batch_size", "pe_steps", "rollout_steps"):
             _positive(f"vision.{name}", getattr(self, name))
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
         _nonnegative("vision.loader_workers", self.loader_workers)
         _nonnegative("vision.latent_weight", self.latent_weight)
+        _nonnegative("vision.rollout_weight", self.rollout_weight)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))
         _choice("vision.context_input", self.context_input, ("rgb", "rgbd"))

@@ -279,12 +279,19 @@ class VisionAPC(nn.Module):
         online), then k steps of eq. 6-7 on the model's own predictions s_hat under the taken actions
         a_t..a_{t+k-1}, e_t held. x (B, T+1, 4, S, S), a (B, T) -> {k: (B, T-k+1, 4, S, S)}, the imagined
         x_{t+k} for t = 0..T-k. k = 1 is `predict_frames_causal`."""
-        seen, steps = x[:, :-1], a.shape[1]
-        if not ks or min(ks) < 1 or max(ks) > steps:
-            raise ValueError(f"rollout lengths {ks}: each must be 1..{steps}, the episodes' transitions")
+        seen = x[:, :-1]
         e = self.top_down(self.infer_s2_causal(seen))  # (B, T, E): e_t of start t
         s = self.encode(seen)  # (B, T, n): s_t of start t
         hs = self.hidden(e, self.lower_inputs(s, a))
+        return {k: self.decode(c, e[:, : c.shape[1]]) for k, c in self.open_loop(e, s, a, hs, ks).items()}
+
+    def open_loop(self, e: torch.Tensor, s: torch.Tensor, a: torch.Tensor, hs: torch.Tensor,
+                  ks: tuple[int, ...]) -> dict[int, torch.Tensor]:
+        """The states of `imagine`'s rollouts: e_t of each start (B, T, E), the codes s_t (B, T, n), actions
+        (B, T) and the teacher-forced h_1..h_T (B, T, H) -> {k: s_hat_{t+k} (B, T-k+1, n)} for t = 0..T-k."""
+        steps = a.shape[1]
+        if not ks or min(ks) < 1 or max(ks) > steps:
+            raise ValueError(f"rollout lengths {ks}: each must be 1..{steps}, the episodes' transitions")
         h = torch.cat([hs.new_zeros(hs.shape[0], 1, hs.shape[2]), hs[:, :-1]], dim=1)  # h_{t-1} of start t
         top, cur, out = self.W3(e), s, {}
         for j in range(max(ks)):  # step j of every rollout takes action a_{t+j}; starts past the end pad
@@ -292,5 +299,5 @@ class VisionAPC(nn.Module):
             h = torch.tanh(self.lower_inputs(cur, act) + self.W2(h) + top)
             cur = F.relu(self.W4(h))
             if j + 1 in ks:
-                out[j + 1] = self.decode(cur[:, : steps - j], e[:, : steps - j])
+                out[j + 1] = cur[:, : steps - j]
         return out

@@ -6,6 +6,8 @@ x_{t+1}), and descends
 
     L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2       (online: lam mean_t ||s2_t||^2)
         [+ w mean_t ||s_hat_{t+1} - sg(s_{t+1})||^2  with vision.latent_weight w > 0]
+        [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
+           open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
 (squared errors summed over each frame's pixels, averaged over frames and episodes: the first term is eq. 3 in
 pixel space, through the decoder; the prior is eq. 1's, which keeps s2 near 0, where prediction-error
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apclab.config import Config, to_dict
+from apclab.config import Config, ConfigError, to_dict
 from apclab.errors import ApclabError
 from apclab.runloop import RunResult, StepResult, Trainer, batch_indices, load_model, run, run_kind
 from apclab.vision.frames import FramesDataset
@@ -57,10 +59,18 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
     s2 = model.infer_s2_causal(x[:, :-1]) if cfg.vision.causal_s2 else model.infer_s2(x)  # (B, T, d) or (B, d)
     e = model.top_down(s2)
-    s_hat = model.unroll(e, model.lower_inputs(s[:, : a.shape[1]], a))[0]
+    hs = model.hidden(e, model.lower_inputs(s[:, : a.shape[1]], a))
+    s_hat = torch.relu(model.W4(hs))
     pred, s2 = model.decode(s_hat, e).float(), s2.float()  # (B, T, 4, S, S)
     out = {"pred": frame_sse(pred, x[:, 1:]).mean(), "prior": cfg.inference.lam * (s2**2).sum(-1).mean()}
     out["loss"] = out["pred"] + out["prior"]
+    if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
+        k = cfg.vision.rollout_steps
+        e_t = e if e.dim() == 3 else e[:, None].expand(-1, a.shape[1], -1)
+        far = model.open_loop(e_t, s[:, : a.shape[1]], a, hs, (k,))[k]
+        far = model.decode(far, e_t[:, : far.shape[1]]).float()
+        out["rollout"] = cfg.vision.rollout_weight * frame_sse(far, x[:, k:]).mean()
+        out["loss"] = out["loss"] + out["rollout"]
     if w:  # s_hat_{t+1} drawn to the code of the frame it predicts, so that a rollout can feed it back as s_t
         out["latent"] = w * ((s_hat.float() - s[:, 1:].detach().float()) ** 2).sum(-1).mean()
         out["loss"] = out["loss"] + out["latent"]
@@ -127,6 +137,9 @@ class VisionTrainer(Trainer):
 
     def __init__(self, ds: FramesDataset, cfg: Config, data_hash: str = "", data_path: str = "",
                  device: torch.device | None = None):
+        if cfg.vision.rollout_weight and cfg.vision.rollout_steps > ds.tau:
+            raise ConfigError(f"vision.rollout_steps: {cfg.vision.rollout_steps} is longer than the dataset's "
+                              f"episodes ({ds.tau} transitions)")
         self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
         self.device = device or torch.device("cpu")
         self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
