@@ -134,3 +134,27 @@ def test_seeds_beyond_the_seed_range_are_refused_before_any_runs(tmp_path, monke
     cfg = replace(cfg, train=replace(cfg.train, seed=2**63 - 1))
     with pytest.raises(ApclabError, match=r"the last, train.seed \+ 1, is beyond 2\^63 - 1"):
         run_experiment("clusters", tmp_path, cfg, "debug", {}, seeds=2)
+
+
+def test_sweep_dims_choice_over_seeds_is_one_d_chosen_on_the_mean_validation_scores():
+    """Two seeds that choose d = 8 and d = 16 on their own validation walks: the aggregate's choice is the d
+    of the best mean validation score (never their mean, 12), its test scores that d's seeds, mean and
+    interval; each seed's own choice is kept as `_seeds`."""
+    from apclab.experiments.sweep_dim import _best, choose_over_seeds
+
+    def seed(val_ari_8, val_ari_16, ari_8, ari_16):
+        rows = [{"d": 8, "ari": ari_8, "prediction_mse": 0.1, "val_ari": val_ari_8, "val_prediction_mse": 0.1},
+                {"d": 16, "ari": ari_16, "prediction_mse": 0.2, "val_ari": val_ari_16, "val_prediction_mse": 0.1}]
+        return {"by_d": rows, **_best(rows)}
+
+    per_seed = [seed(0.9, 0.5, 0.88, 0.52), seed(0.6, 0.7, 0.61, 0.69)]
+    assert [m["best_d_by_ari_minus_mse"] for m in per_seed] == [8, 16]
+    naive = aggregate(per_seed)
+    assert naive["best_d_by_ari_minus_mse"] == 12  # what a plain mean makes of two choices
+    m = choose_over_seeds(naive)
+    assert m["best_d_by_ari_minus_mse"] == 8  # mean validation ARI 0.75 against 0.6
+    assert m["best_d_by_ari_minus_mse_seeds"] == [8, 16] and "best_d_by_ari_minus_mse_ci95" not in m
+    assert m["best_d_test_ari"] == pytest.approx((0.88 + 0.61) / 2)
+    assert m["best_d_test_ari_seeds"] == [0.88, 0.61]
+    assert m["best_d_test_ari_ci95"] == interval([0.88, 0.61])
+    assert m["best_d_test_prediction_mse"] == pytest.approx(0.1)

@@ -78,4 +78,5 @@ def run_experiment(name: str, out: Path, cfg: Config, preset: str, exp_overrides
     if seeds == 1:
         return module.run(Context(cfg, preset, out, params, progress, log, models=models))
     return run_seeds(lambda d, c: module.run(Context(c, preset, d, params, progress, log, models=models)),
-                     out, cfg, seeds, plot=getattr(module, "plot_seeds", None))
+                     out, cfg, seeds, plot=getattr(module, "plot_seeds", None),
+                     choose=getattr(module, "choose_over_seeds", None))

@@ -132,15 +132,20 @@ def _row(rows: list[dict]) -> dict:
 
 
 def run_seeds(run_one: Callable[[Path, Config], dict], out: Path, cfg: Config, seeds: int,
-              plot: Callable[[Path, dict], list[str]] | None = None) -> dict:
+              plot: Callable[[Path, dict], list[str]] | None = None,
+              choose: Callable[[dict], dict] | None = None) -> dict:
     """`run_one(dir, cfg)` for each seed into `out/seed-K`, then `out/metrics.json` with the aggregate and,
-    given `plot`, the figures it draws from the aggregate into `out`."""
+    given `plot`, the figures it draws from the aggregate into `out`. `choose(aggregate)`: the aggregate with
+    what each seed chose on its own validation data (a mean of which means nothing) chosen again, once, on
+    the seeds' mean validation scores."""
     per_seed = []
     for k in range(seeds):
         d = out / f"seed-{k}"
         d.mkdir(parents=True, exist_ok=True)
         per_seed.append(run_one(d, replace(cfg, train=replace(cfg.train, seed=cfg.train.seed + k))))
     metrics = aggregate(per_seed)
+    if choose is not None:
+        metrics = choose(metrics)
     for fig in sorted((out / "seed-0").glob("*.png")):  # the figures of seed 0 stand for the run
         shutil.copy(fig, out / fig.name)
     if plot is not None:

@@ -4,7 +4,8 @@ Latent collapse (the paper, after Dawid and LeCun): a transition function that i
 everything into s2. `state_action_dependence` measures how much predictions change when (s_t, a_t) is
 replaced by another transition's, under the same s2: relative squared change, 0 for a fully collapsed model.
 Scored on test walks (`TEST_SEED`); `best_d_by_ari_minus_mse` is chosen on the validation walks
-(`VALIDATION_SEED`: `val_ari`, `val_prediction_mse` in each row), and its test scores reported beside it.
+(`VALIDATION_SEED`: `val_ari`, `val_prediction_mse` in each row), and its test scores reported beside it; over
+seeds, on the seeds' mean validation scores (`choose_over_seeds`).
 """
 
 from __future__ import annotations
@@ -70,10 +71,25 @@ def run(ctx: Context) -> dict:
                      "val_ari": on_val["ari"], "val_prediction_mse": on_val["prediction_mse"],
                      "train_seconds": seconds})
     figure = _plot(ctx, rows)
-    best = max(rows, key=lambda r: r["val_ari"] - r["val_prediction_mse"])  # chosen on validation walks
-    metrics = {"by_d": rows, "best_d_by_ari_minus_mse": best["d"], "best_d_test_ari": best["ari"],
-               "best_d_test_prediction_mse": best["prediction_mse"]}
-    return write_results(ctx, NAME, CLAIM, metrics, [figure])
+    return write_results(ctx, NAME, CLAIM, {"by_d": rows, **_best(rows)}, [figure])
+
+
+def _best(rows: list[dict]) -> dict:
+    """The d of the largest ARI minus MSE on the validation walks, and its test scores (with their seeds and
+    intervals where `rows` are the seeds' aggregate)."""
+    best = max(rows, key=lambda r: r["val_ari"] - r["val_prediction_mse"])
+    out = {"best_d_by_ari_minus_mse": best["d"]}
+    for key, name in (("ari", "best_d_test_ari"), ("prediction_mse", "best_d_test_prediction_mse")):
+        out[name] = best[key]
+        out.update({f"{name}{tail}": best[f"{key}{tail}"] for tail in ("_seeds", "_ci95") if f"{key}{tail}" in best})
+    return out
+
+
+def choose_over_seeds(m: dict) -> dict:
+    """Over seeds, d is chosen once, on the seeds' mean validation scores (a mean of the seeds' own choices,
+    8 and 16 -> 12, is no d of the sweep); each seed's own choice stays as `best_d_by_ari_minus_mse_seeds`."""
+    m = {k: v for k, v in m.items() if not k.startswith("best_d_") or k == "best_d_by_ari_minus_mse_seeds"}
+    return {**m, **_best(m["by_d"])}
 
 
 def _plot(ctx: Context, rows: list[dict]) -> str:
