@@ -338,6 +338,39 @@ def test_the_rollout_term_is_imagines_error_and_training_on_it_lowers_it(tmp_pat
         parse_set(["vision.rollout_weight=-1"], DEBUG)
 
 
+def test_batchnorm_statistics_are_re_estimated_with_the_final_weights(tmp_path):
+    """After the last update each BatchNorm's running mean and variance are the plain averages, over the
+    `vision.bn_batches` minibatches drawn as updates past the last, of its inputs' batch mean and unbiased
+    variance under the final weights (computed here from hooks); the weights are those of a run without it."""
+    from apclab.runloop import batch_indices
+
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    cfg = parse_set(["vision.epochs=2", "vision.bn_batches=3"], DEBUG)  # 4 updates of 8 episodes
+    run = train_vision(ds, cfg, tmp_path / "run")
+    plain = train_vision(ds, parse_set(["vision.bn_batches=0"], cfg), tmp_path / "plain")
+    for (k, p), q in zip(run.model.named_parameters(), plain.model.parameters(), strict=True):
+        assert torch.equal(p, q), k
+    name, norm = next((k, m) for k, m in run.model.named_modules() if isinstance(m, torch.nn.BatchNorm2d))
+    seen = []
+    hook = norm.register_forward_hook(lambda m, inp, out: seen.append(inp[0].detach().clone()))
+    model = run.model
+    model.train()
+    frozen = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        for j in range(3):
+            idx = batch_indices(cfg.train.seed, 4 + j, ds.n_episodes, cfg.vision.batch_size)
+            x, a, _ = load_batch(ds, idx, cfg, torch.device("cpu"))
+            losses(model, cfg, x, a)
+    hook.remove()
+    model.load_state_dict(frozen)  # the hooks' passes moved the running statistics: put them back
+    means = torch.stack([v.mean((0, 2, 3)) for v in seen])
+    variances = torch.stack([v.transpose(0, 1).flatten(1).var(1) for v in seen])
+    assert len(seen) == 3
+    assert torch.allclose(norm.running_mean, means.mean(0), atol=1e-5)
+    assert torch.allclose(norm.running_var, variances.mean(0), rtol=1e-4)
+    assert not torch.allclose(norm.running_mean, plain.model.state_dict()[f"{name}.running_mean"])
+
+
 def test_the_latent_term_draws_predicted_codes_to_the_next_frames_code():
     """With vision.latent_weight the loss holds w ||s_hat_{t+1} - s_{t+1}||^2 (none without it), and descending
     it shrinks the gap between the predicted code and the code of the frame it predicts; without the term, the

@@ -176,6 +176,8 @@ class VisionConfig:
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
     """k of the open-loop term `rollout_weight` weighs (at most the episodes' transitions)"""
+    bn_batches: int = 50
+    """minibatches over which BatchNorm's statistics are re-estimated after the last update, weights fixed; 0: none"""
     bf16: bool = False
     """train the image model under bf16 autocast (matrix products and convolutions in bfloat16; for a GPU)"""
     loader_workers: int = 0
@@ -190,6 +192,7 @@ class VisionConfig:
         _nonnegative("vision.loader_workers", self.loader_workers)
         _nonnegative("vision.latent_weight", self.latent_weight)
         _nonnegative("vision.rollout_weight", self.rollout_weight)
+        _nonnegative("vision.bn_batches", self.bn_batches)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))
         _choice("vision.context_input", self.context_input, ("rgb", "rgbd"))
@@ -259,7 +262,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "eval": {"reference_episodes": 500},
         "vision": {"width": 4, "blocks": 1, "state_dim": 32, "rnn_hidden": 32, "context_width": 4,
                    "context_hidden": 32, "lower_input": "depth", "context_pool": "max", "batch_size": 8, "epochs": 2.0,
-                   "pe_steps": 5},
+                   "pe_steps": 5, "bn_batches": 2},
     },
 }
 

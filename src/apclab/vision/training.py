@@ -14,6 +14,8 @@ pixel space, through the decoder; the prior is eq. 1's, which keeps s2 near 0, w
 inference starts; with a per-pixel mean instead it would outweigh the errors and crush s2 to 0). Everything is
 trained together by backpropagation: encoder, decoder, the s2 encoder, H and the RNN. The minibatch of update k
 is drawn by `default_rng([seed, k])`, so a resumed run reads what the uninterrupted one would have read.
+After the last update BatchNorm's running statistics are re-estimated with the final weights over
+`vision.bn_batches` minibatches (`VisionTrainer.recalibrate`), and the last checkpoint holds them.
 `VisionTrainer.step` is one update; the run loop (runloop.py) does the rest, as for grid APC.
 """
 
@@ -176,7 +178,33 @@ class VisionTrainer(Trainer):
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         self.opt.step()
+        if step == self.updates - 1:  # in the last update, so that its checkpoint holds the statistics
+            self.recalibrate()
         return StepResult({k: float(v.detach()) for k, v in terms.items()})
+
+    def recalibrate(self) -> None:
+        """BatchNorm's running statistics re-estimated with the final weights: reset, then the plain average of
+        the batch statistics of `vision.bn_batches` minibatches (drawn as updates past the last would be),
+        forward passes in training mode without gradients. Training's own running averages (momentum 0.1)
+        weigh the last ten or so minibatches of 16 episodes, of weights still moving: noisy enough to move
+        held-out PSNR by 1.3 dB between training seeds (docs/experiments/home-clusters.md)."""
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        if not norms or not self.cfg.vision.bn_batches:
+            return
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # a cumulative average: each minibatch weighs the same
+        minibatches = Minibatches(self.ds, self.cfg, self.batch_size)
+        try:
+            with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                 enabled=self.cfg.vision.bf16):
+                for j in range(self.cfg.vision.bn_batches):
+                    x, a = minibatches[self.updates + j]
+                    losses(self.model, self.cfg, x.to(self.device), a.to(self.device))
+        finally:
+            for m, momentum in zip(norms, momenta, strict=True):
+                m.momentum = momentum
 
 
 def train_vision(
