@@ -338,6 +338,27 @@ def test_the_rollout_term_is_imagines_error_and_training_on_it_lowers_it(tmp_pat
         parse_set(["vision.rollout_weight=-1"], DEBUG)
 
 
+def test_rollouts_from_a_reset_state_forget_the_codes_before_their_start():
+    """`open_loop` without the teacher-forced states (`vision.rollout_reset`): the rollout from start t reads
+    s_t, the actions from t and e_t only, so codes before t replaced by noise leave it as it was; with the
+    teacher-forced states they move it."""
+    torch.manual_seed(0)
+    m = VisionAPC(DEBUG, 16, 3).eval()
+    b, t, t0 = 3, 4, 2
+    e, s = torch.randn(b, t, DEBUG.model.embed_dim), torch.rand(b, t, DEBUG.vision.state_dim)
+    a = torch.randint(0, 3, (b, t))
+    noisy = s.clone()
+    noisy[:, :t0] = torch.rand(b, t0, s.shape[2])
+    with torch.no_grad():
+        reset = [m.open_loop(e, codes, a, None, (2,))[2] for codes in (s, noisy)]
+        forced = [m.open_loop(e, codes, a, m.hidden(e, m.lower_inputs(codes, a)), (2,))[2] for codes in (s, noisy)]
+    assert torch.equal(reset[0][:, t0:], reset[1][:, t0:]) and not torch.equal(reset[0][:, :t0], reset[1][:, :t0])
+    assert not torch.allclose(forced[0][:, t0:], forced[1][:, t0:])
+    cfg = parse_set(["vision.rollout_weight=1", "vision.rollout_steps=2", "vision.rollout_reset=true"], DEBUG)
+    x, acts = torch.rand(b, t + 1, 4, 16, 16), torch.randint(0, 3, (b, t))
+    assert "rollout" in losses(m, cfg, x, acts)
+
+
 def test_batchnorm_statistics_are_re_estimated_with_the_final_weights(tmp_path):
     """After the last update each BatchNorm's running mean and variance are the plain averages, over the
     `vision.bn_batches` minibatches drawn as updates past the last, of its inputs' batch mean and unbiased

@@ -176,6 +176,8 @@ class VisionConfig:
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
     """k of the open-loop term `rollout_weight` weighs (at most the episodes' transitions)"""
+    rollout_reset: bool = False
+    """the rollout term's rollouts start from h = 0: frames before t reach them only through s2_t"""
     bn_batches: int = 50
     """minibatches over which BatchNorm's statistics are re-estimated after the last update, weights fixed; 0: none"""
     bf16: bool = False

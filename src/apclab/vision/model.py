@@ -285,14 +285,18 @@ class VisionAPC(nn.Module):
         hs = self.hidden(e, self.lower_inputs(s, a))
         return {k: self.decode(c, e[:, : c.shape[1]]) for k, c in self.open_loop(e, s, a, hs, ks).items()}
 
-    def open_loop(self, e: torch.Tensor, s: torch.Tensor, a: torch.Tensor, hs: torch.Tensor,
+    def open_loop(self, e: torch.Tensor, s: torch.Tensor, a: torch.Tensor, hs: torch.Tensor | None,
                   ks: tuple[int, ...]) -> dict[int, torch.Tensor]:
         """The states of `imagine`'s rollouts: e_t of each start (B, T, E), the codes s_t (B, T, n), actions
-        (B, T) and the teacher-forced h_1..h_T (B, T, H) -> {k: s_hat_{t+k} (B, T-k+1, n)} for t = 0..T-k."""
+        (B, T) and the teacher-forced h_1..h_T (B, T, H) -> {k: s_hat_{t+k} (B, T-k+1, n)} for t = 0..T-k.
+        `hs` None: every rollout starts from h = 0, the frames before t forgotten but for what s2_t holds."""
         steps = a.shape[1]
         if not ks or min(ks) < 1 or max(ks) > steps:
             raise ValueError(f"rollout lengths {ks}: each must be 1..{steps}, the episodes' transitions")
-        h = torch.cat([hs.new_zeros(hs.shape[0], 1, hs.shape[2]), hs[:, :-1]], dim=1)  # h_{t-1} of start t
+        if hs is None:
+            h = s.new_zeros(s.shape[0], steps, self.rnn_hidden)
+        else:
+            h = torch.cat([hs.new_zeros(hs.shape[0], 1, hs.shape[2]), hs[:, :-1]], dim=1)  # h_{t-1} of start t
         top, cur, out = self.W3(e), s, {}
         for j in range(max(ks)):  # step j of every rollout takes action a_{t+j}; starts past the end pad
             act = a[:, (torch.arange(steps, device=a.device) + j).clamp(max=steps - 1)]

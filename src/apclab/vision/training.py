@@ -69,7 +69,7 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
         k = cfg.vision.rollout_steps
         e_t = e if e.dim() == 3 else e[:, None].expand(-1, a.shape[1], -1)
-        far = model.open_loop(e_t, s[:, : a.shape[1]], a, hs, (k,))[k]
+        far = model.open_loop(e_t, s[:, : a.shape[1]], a, None if cfg.vision.rollout_reset else hs, (k,))[k]
         far = model.decode(far, e_t[:, : far.shape[1]]).float()
         out["rollout"] = cfg.vision.rollout_weight * frame_sse(far, x[:, k:]).mean()
         out["loss"] = out["loss"] + out["rollout"]
