@@ -299,6 +299,19 @@ def test_loader_workers_read_the_same_minibatches_and_bf16_trains(tmp_path):
         parse_set(["vision.loader_workers=-1"], DEBUG)
 
 
+def _descended(cfg, x: torch.Tensor, a: torch.Tensor, steps: int = 40) -> VisionAPC:
+    """A 16x16 model of 3 actions from seed 0 after `steps` Adam steps (rate 3e-3) on `losses` of one batch."""
+    torch.manual_seed(0)
+    m = VisionAPC(cfg, 16, 3)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    for _ in range(steps):
+        terms = losses(m, cfg, x, a)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+    return m
+
+
 def test_the_rollout_term_is_imagines_error_and_training_on_it_lowers_it(tmp_path):
     """With vision.rollout_weight r the loss holds r x the error of x_{t+k} imagined open-loop (`imagine`'s, at
     k = vision.rollout_steps; at k = 1 the next-frame term itself), none without it; descending it lowers the
@@ -319,15 +332,7 @@ def test_the_rollout_term_is_imagines_error_and_training_on_it_lowers_it(tmp_pat
     x, a, _ = load_batch(ds, np.arange(16), DEBUG, torch.device("cpu"))
     errors = {}
     for r in (0.0, 1.0):
-        cfg = parse_set([f"vision.rollout_weight={r}", "vision.rollout_steps=4"], DEBUG)
-        torch.manual_seed(0)
-        m = VisionAPC(cfg, 16, 3)
-        opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-        for _ in range(40):
-            terms = losses(m, cfg, x, a)
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
+        m = _descended(parse_set([f"vision.rollout_weight={r}", "vision.rollout_steps=4"], DEBUG), x, a)
         with torch.no_grad():
             errors[r] = float(frame_sse(m.imagine(x, a, (4,))[4], x[:, 4:]).mean())
     assert errors[1.0] < 0.8 * errors[0.0], errors  # measured: 31.7 against 48.5
@@ -401,15 +406,7 @@ def test_the_latent_term_draws_predicted_codes_to_the_next_frames_code():
     assert "latent" not in losses(VisionAPC(DEBUG, 16, 3), DEBUG, x, a)
     gaps = {}
     for w in (0.0, 1.0):
-        cfg = parse_set([f"vision.latent_weight={w}"], DEBUG)
-        torch.manual_seed(0)
-        m = VisionAPC(cfg, 16, 3)
-        opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-        for _ in range(40):
-            terms = losses(m, cfg, x, a)
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
+        m = _descended(parse_set([f"vision.latent_weight={w}"], DEBUG), x, a)
         with torch.no_grad():
             s = m.encode(x)
             s_hat = m.unroll(m.top_down(m.infer_s2_causal(x[:, :-1])), m.lower_inputs(s[:, :-1], a))[0]
