@@ -127,6 +127,33 @@ def test_the_image_models_convolutions_run_channels_last():
     assert seen and all(seen)
 
 
+def test_the_shortcuts_strided_pointwise_convolution_is_conv2ds():
+    """The shortcut's 1x1 stride-2 convolution (`Pointwise`) gives nn.Conv2d's output and gradients bit for bit
+    where nn.Conv2d's kernels are sound (16 input channels), and the float64 gradient where they are not (4 input
+    channels on a channels-last batch: oneDNN's weight gradient hung or crashed there on an AVX2 CPU)."""
+    from apclab.vision.model import Pointwise
+
+    torch.manual_seed(0)
+    for c_in, size in ((16, 16), (4, 32)):
+        x = torch.randn(24, c_in, size, size).contiguous(memory_format=torch.channels_last)
+        g = torch.randn(24, 2 * c_in, size // 2, size // 2).contiguous(memory_format=torch.channels_last)
+        ours = Pointwise(c_in, 2 * c_in, 2)
+        xo = x.clone().requires_grad_()
+        y = ours(xo)
+        y.backward(g)
+        assert y.shape == g.shape and y.is_contiguous(memory_format=torch.channels_last)
+        want_w = torch.einsum("nohw,nihw->oi", g.double(), x[:, :, ::2, ::2].double())
+        torch.testing.assert_close(ours.weight.grad[:, :, 0, 0].double(), want_w, rtol=1e-5, atol=1e-4)
+        if c_in == 16:
+            conv = torch.nn.Conv2d(c_in, 2 * c_in, 1, 2, bias=False)
+            conv.weight.data.copy_(ours.weight.data)
+            xt = x.clone().requires_grad_()
+            yt = conv(xt)
+            yt.backward(g)
+            assert torch.equal(y, yt) and torch.equal(xo.grad, xt.grad)
+            assert torch.equal(ours.weight.grad, conv.weight.grad)
+
+
 def test_frames_to_input_scales_rgb_and_depth():
     rgb = torch.tensor([[[[0, 255, 51]]]], dtype=torch.uint8)  # (1, 1, 1, 3)
     depth = torch.tensor([[[5000]]], dtype=torch.int32)  # 5 m

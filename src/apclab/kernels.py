@@ -18,6 +18,9 @@ MATMULS = ("auto", "torch")
 PRECISIONS = ("fp32", "bf16")
 MIN_ROWS = 2
 HAVE_ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+# oneDNN's bfloat16 products need AVX512-BF16, AMX or (emulated) AVX-512; on an AVX2 CPU it cannot build them,
+# and bf16 products go to torch.matmul's own (fp32 sums as well)
+HAVE_ONEDNN_BF16 = HAVE_ONEDNN and bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
 
 
 def onednn(x: torch.Tensor, matmul: str, min_rows: int = MIN_ROWS) -> bool:
@@ -29,7 +32,7 @@ def onednn(x: torch.Tensor, matmul: str, min_rows: int = MIN_ROWS) -> bool:
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False,
            matmul: str = "auto", precision: str = "fp32", min_rows: int = MIN_ROWS) -> torch.Tensor:
     """ReLU?(x W^T + b) without autograd: x (B, in), W (out, in) (any strides), b (out,) -> (B, out) fp32."""
-    use_dnn = onednn(x, matmul, min_rows)
+    use_dnn = onednn(x, matmul, min_rows) and (precision == "fp32" or HAVE_ONEDNN_BF16)
     if precision == "bf16":
         x, weight = x.to(torch.bfloat16), weight.to(torch.bfloat16)
         bias = None if bias is None else bias.to(torch.bfloat16)

@@ -44,6 +44,27 @@ from apclab.vision.batchnorm import BatchNorm2d, channels_last
 CHANNELS = 4  # RGB + depth
 
 
+class Pointwise(nn.Conv2d):
+    """The shortcut's 1x1 convolution of stride s, run as a stride-1 one on every s-th row and column.
+
+    The same product (a 1x1 convolution of stride s reads exactly those pixels), but torch's CPU path sends a
+    strided 1x1 convolution on a channels-last batch with fewer input channels than oneDNN's block (8 with AVX2,
+    16 with AVX-512) to a weight-gradient kernel that writes past its workspace (oneDNN issue 6035): on an AVX2
+    CPU the `debug` preset's training hung or crashed. Stride 1 takes another path; where both paths run, the
+    outputs and gradients are the same bit for bit (tests/test_vision.py). Parameters and state dict are
+    nn.Conv2d's."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int):
+        super().__init__(c_in, c_out, 1, stride, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        s = self.stride[0]
+        if s > 1:
+            last = x.is_contiguous(memory_format=torch.channels_last)
+            x = x[:, :, ::s, ::s].contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
+        return F.conv2d(x, self.weight)
+
+
 class ResBlock(nn.Module):
     """ResNet's basic block: relu(bn(conv(relu(bn(conv(x))))) + shortcut(x))."""
 
@@ -54,7 +75,7 @@ class ResBlock(nn.Module):
         self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
         self.bn2 = BatchNorm2d(c_out)
         self.shortcut = nn.Identity() if stride == 1 and c_in == c_out else nn.Sequential(
-            nn.Conv2d(c_in, c_out, 1, stride, bias=False), BatchNorm2d(c_out))
+            Pointwise(c_in, c_out, stride), BatchNorm2d(c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x))))) + self.shortcut(x))
