@@ -5,7 +5,8 @@
    rounds; episodes/s of each and the ratio (median over rounds). Correctness first: both give the same s2.
 2. Arithmetic efficiency: FLOPs per trained episode from the model's shapes, achieved FLOP/s, and the share of
    the fp32 matmul peak measured in the same run (the faster of torch.matmul and oneDNN on a 2048^2 product),
-   for batch sizes 64 to 4096; the same with `model.precision = "bf16"`.
+   for batch sizes 64 to 4096; the same with `model.precision = "bf16"` where oneDNN has bfloat16 products
+   (AVX512-BF16, AMX or AVX-512; on an AVX2 CPU torch's fallback takes minutes, so the bf16 keys are null).
 3. Online inference latency: one `observe()` for one agent, one thread.
 4. Scaling: episodes/s and peak memory as tau, d and the number of (generated) rooms grow, each in a process
    of its own.
@@ -102,7 +103,9 @@ def matmul_peaks(size: int = 2048, reps: int = 10) -> dict[str, float]:
     """GFLOP/s of a size^2 x size^2 product: torch.matmul (MKL) and oneDNN in fp32, and bfloat16."""
     a, b = torch.randn(size, size), torch.randn(size, size)
     bt, a16, b16 = b.t().contiguous().t(), a.bfloat16(), b.bfloat16()
-    runs = {"mkl_fp32": lambda: torch.matmul(a, b), "bf16": lambda: torch.matmul(a16, b16)}
+    runs = {"mkl_fp32": lambda: torch.matmul(a, b)}
+    if kernels.HAVE_ONEDNN_BF16:
+        runs["bf16"] = lambda: torch.matmul(a16, b16)
     if kernels.HAVE_ONEDNN:
         runs["onednn_fp32"] = lambda: torch.ops.mkldnn._linear_pointwise(a, bt, None, "none", [], "")
     out = {}
@@ -219,6 +222,7 @@ def main() -> None:
         return
 
     load_start = load()
+    have_bf16 = kernels.HAVE_ONEDNN_BF16
     cfg = preset("paper")  # the paper's algorithm: one Adam step on s2 per transition
     tau = 15
     rooms = select_rooms(load_rooms(), INFERENCE_ROOMS, "<builtin>")
@@ -247,8 +251,10 @@ def main() -> None:
         naive_rates.append(args.naive_episodes / (time.perf_counter() - t0))
         idx = np.random.default_rng(r).choice(ds.n_episodes, args.batch, replace=False)
         batched_rates.append(rate_of_train_steps(bmodel, bopt, bcfg, obs[idx], act[idx], 3))
-        bf16_rates.append(rate_of_train_steps(hmodel, hopt, hcfg, obs[idx], act[idx], 3))
-    naive, batched, bf16 = (statistics.median(x) for x in (naive_rates, batched_rates, bf16_rates))
+        if have_bf16:
+            bf16_rates.append(rate_of_train_steps(hmodel, hopt, hcfg, obs[idx], act[idx], 3))
+    naive, batched = (statistics.median(x) for x in (naive_rates, batched_rates))
+    bf16 = statistics.median(bf16_rates) if have_bf16 else None
     load_train = load()
 
     marks.append(("training_ratio", time.perf_counter()))
@@ -260,7 +266,7 @@ def main() -> None:
     for b in (64, 256, 1024, 4096):
         row = {"batch": b}
         for name, c in (("fp32", replace(cfg, train=replace(cfg.train, batch_size=b))),
-                        ("bf16", replace(hcfg, train=replace(cfg.train, batch_size=b)))):
+                        ("bf16", replace(hcfg, train=replace(cfg.train, batch_size=b))))[:2 if have_bf16 else 1]:
             m, o = build(c, ds.obs_dim, 4)
             idx = np.arange(b) % ds.n_episodes
             train_step(m, o, c, obs[idx], act[idx])
@@ -279,7 +285,8 @@ def main() -> None:
     ladder["+ analytic s2 gradient (inference.gradient=analytic)"] = replace(
         bcfg, inference=replace(bcfg.inference, fused_adam=False))
     ladder["+ fused Adam (inference.fused_adam=true): the defaults"] = bcfg
-    ladder["+ bfloat16 products (model.precision=bf16)"] = hcfg
+    if have_bf16:
+        ladder["+ bfloat16 products (model.precision=bf16)"] = hcfg
     built = {name: build(c, ds.obs_dim, 4) for name, c in ladder.items()}
     idx = np.arange(args.batch)
     path_rates: dict[str, list[float]] = {name: [] for name in ladder}
@@ -317,7 +324,8 @@ def main() -> None:
         "section_seconds": seconds, "total_seconds": marks[-1][1] - marks[0][1],
         "load_1min": {"start": load_start, "after_training_rounds": load_train, "end": load()},
         "naive_episodes_per_s": naive, "batched_episodes_per_s": batched, "train_ratio": batched / naive,
-        "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": bf16 / naive, "batch": args.batch,
+        "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": bf16 and bf16 / naive, "batch": args.batch,
+        "bf16_measured": have_bf16,
         "rounds": {"naive": naive_rates, "batched": batched_rates, "bf16": bf16_rates},
         "s2_max_abs_diff": s2_gap, "s2_check": "batched (64 episodes) vs naive, episode 0, tol 1e-5",
         "flops_per_episode": fpe, "flops_per_episode_plain_order": flops_plain(bmodel, tau, 1),
@@ -340,14 +348,17 @@ def main() -> None:
     print(f"s2 batched vs one at a time: max |diff| {s2_gap:.1e} (tol 1e-5)")
     print(f"naive (one episode at a time) {naive:10.0f} episodes/s")
     print(f"batched (batch {args.batch})      {batched:10.0f} episodes/s   ratio {batched / naive:6.1f}x")
-    print(f"batched, bf16                {bf16:10.0f} episodes/s   ratio {bf16 / naive:6.1f}x")
+    if bf16 is not None:
+        print(f"batched, bf16                {bf16:10.0f} episodes/s   ratio {bf16 / naive:6.1f}x")
+    else:
+        print("batched, bf16: not measured (oneDNN has no bfloat16 products on this CPU)")
     print(f"matmul peak {peak:.0f} GFLOP/s fp32 (MKL {peaks['mkl_fp32']:.0f}, oneDNN "
-          f"{peaks.get('onednn_fp32', float('nan')):.0f}; bf16 {peaks['bf16']:.0f}); "
+          f"{peaks.get('onednn_fp32', float('nan')):.0f}; bf16 {peaks.get('bf16', float('nan')):.0f}); "
           f"{fpe / 1e6:.2f} MFLOP per trained episode (plain order {flops_plain(bmodel, tau, 1) / 1e6:.2f})")
     print("  batch   fp32 eps/s  GFLOP/s  of fp32 peak    bf16 eps/s  GFLOP/s")
     for r in by_batch:
         print(f"  {r['batch']:5d}  {r['fp32_episodes_per_s']:10.0f}  {r['fp32_gflops']:7.1f}  {r['peak_share']:11.0%}"
-              f"    {r['bf16_episodes_per_s']:10.0f}  {r['bf16_gflops']:7.1f}")
+              f"    {r.get('bf16_episodes_per_s', float('nan')):10.0f}  {r.get('bf16_gflops', float('nan')):7.1f}")
     print(f"  batch {args.batch}, fast paths one by one:")
     for r in paths:
         print(f"  {r['episodes_per_s']:10.0f} episodes/s  {r['episodes_per_s'] / paths[0]['episodes_per_s']:5.2f}x  "
