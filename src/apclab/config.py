@@ -39,7 +39,7 @@ class ModelConfig:
     rnn_hidden: int = 128
     """size of the RNN state h_t (rnn variant)"""
     matmul: str = "auto"
-    """kernels of the hypernet's fp32 products: `auto` (oneDNN's AVX-512 ones on CPU, kernels.py) or `torch` (MKL)"""
+    """kernels of the hypernet's fp32 products: `auto` (oneDNN's on CPU, kernels.py) or `torch` (MKL)"""
     precision: str = "fp32"
     """the hypernet's products in `fp32`, or in `bf16` (bfloat16 inputs, fp32 sums; docs/performance.md)"""
 

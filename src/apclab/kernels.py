@@ -1,13 +1,15 @@
 """Dense layers of the hypernet on the fastest matrix-product kernels torch has on this machine.
 
-torch.matmul runs fp32 products on MKL, which on AMD CPUs takes its AVX2 path; oneDNN's AVX-512 kernels (the
-ones torch.compile's CPU backend calls, `torch.ops.mkldnn._linear_pointwise`) compute the same fp32 products
-about twice as fast there (docs/performance.md). `linear` and `Linear` pick them for CPU batches of `MIN_ROWS`
+torch.matmul runs fp32 products on MKL, which on AMD CPUs takes its AVX2 path; oneDNN's kernels for the CPU's
+own vector width (the ones torch.compile's CPU backend calls, `torch.ops.mkldnn._linear_pointwise`) compute the
+same fp32 products about twice as fast on an AVX-512 AMD EPYC, and as fast as MKL on an AVX2 one
+(docs/performance.md). `linear` and `Linear` pick them for CPU batches of `MIN_ROWS`
 rows or more when `matmul = "auto"`; below that oneDNN's call overhead (about 10 us) costs more than it saves,
 and elsewhere (CUDA, other dtypes) torch.matmul is used. Results differ from torch.matmul's only in rounding.
 
 `precision = "bf16"` computes the products in bfloat16 (inputs rounded to bfloat16, sums in fp32, as
-`torch.autocast` does) and returns fp32: about 2x again on CPUs with AVX512-BF16 or AMX.
+`torch.autocast` does) and returns fp32: about 2x again on CPUs with AVX512-BF16 or AMX. Without AVX-512
+oneDNN has no bf16 products, and they go to torch.matmul (`HAVE_ONEDNN_BF16`), many times slower than fp32.
 """
 
 from __future__ import annotations
