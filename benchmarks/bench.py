@@ -104,7 +104,7 @@ def matmul_peaks(size: int = 2048, reps: int = 10) -> dict[str, float]:
     a, b = torch.randn(size, size), torch.randn(size, size)
     bt, a16, b16 = b.t().contiguous().t(), a.bfloat16(), b.bfloat16()
     runs = {"mkl_fp32": lambda: torch.matmul(a, b)}
-    if kernels.HAVE_ONEDNN_BF16:
+    if kernels.HAVE_ONEDNN_BF16:  # elsewhere torch's fallback takes minutes for one product
         runs["bf16"] = lambda: torch.matmul(a16, b16)
     if kernels.HAVE_ONEDNN:
         runs["onednn_fp32"] = lambda: torch.ops.mkldnn._linear_pointwise(a, bt, None, "none", [], "")
@@ -265,8 +265,8 @@ def main() -> None:
     by_batch = []
     for b in (64, 256, 1024, 4096):
         row = {"batch": b}
-        for name, c in (("fp32", replace(cfg, train=replace(cfg.train, batch_size=b))),
-                        ("bf16", replace(hcfg, train=replace(cfg.train, batch_size=b))))[:2 if have_bf16 else 1]:
+        for name, base in [("fp32", cfg)] + ([("bf16", hcfg)] if have_bf16 else []):
+            c = replace(base, train=replace(cfg.train, batch_size=b))
             m, o = build(c, ds.obs_dim, 4)
             idx = np.arange(b) % ds.n_episodes
             train_step(m, o, c, obs[idx], act[idx])
@@ -324,8 +324,8 @@ def main() -> None:
         "section_seconds": seconds, "total_seconds": marks[-1][1] - marks[0][1],
         "load_1min": {"start": load_start, "after_training_rounds": load_train, "end": load()},
         "naive_episodes_per_s": naive, "batched_episodes_per_s": batched, "train_ratio": batched / naive,
-        "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": bf16 and bf16 / naive, "batch": args.batch,
-        "bf16_measured": have_bf16,
+        "batched_bf16_episodes_per_s": bf16, "train_ratio_bf16": None if bf16 is None else bf16 / naive,
+        "batch": args.batch, "bf16_measured": have_bf16,
         "rounds": {"naive": naive_rates, "batched": batched_rates, "bf16": bf16_rates},
         "s2_max_abs_diff": s2_gap, "s2_check": "batched (64 episodes) vs naive, episode 0, tol 1e-5",
         "flops_per_episode": fpe, "flops_per_episode_plain_order": flops_plain(bmodel, tau, 1),

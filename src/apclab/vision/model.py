@@ -59,10 +59,7 @@ class Pointwise(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         s = self.stride[0]
-        if s > 1:
-            last = x.is_contiguous(memory_format=torch.channels_last)
-            x = x[:, :, ::s, ::s].contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
-        return F.conv2d(x, self.weight)
+        return F.conv2d(channels_last(x[:, :, ::s, ::s]) if s > 1 else x, self.weight)
 
 
 class ResBlock(nn.Module):
