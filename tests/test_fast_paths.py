@@ -4,10 +4,11 @@ and an episode's inferred s2 does not depend on the other episodes of its batch 
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
-from apclab import collect, kernels
+from apclab import collect, kernels, online_kernels
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.inference import S2Inference, infer
@@ -206,6 +207,29 @@ def test_one_hot_rows_are_read_in_place_to_the_gathered_inputs_gradient():
             wrong = a.clone()
             wrong[7] = action
             assert transition.one_hot_rows(s, wrong) is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_error_kernel_is_the_one_loop_reference_to_the_bit(dtype):
+    """`gathered_error_grads` (each cell's sum first, then the cells that are on, four a pass) adds the same
+    products in the same order as one loop over the cells that skips those off: equal to the bit, with ties
+    (w . u_j exactly 0, exactly the target) and every count of cells on (0 to n, not a multiple of four)."""
+    rng = np.random.default_rng(0)
+    a, n, k = 4, 25, 32
+    cells = rng.standard_normal((a * n, n, k)).astype(dtype)
+    cells[3] = 0  # a row whose every cell is off: w . u_j == 0
+    cells[5, :, 1:] = 0
+    cells[5, :, 0] = 1  # w . u_j == w_0 == 1 == the target where it is 1: a zero error on a cell that is on
+    for episodes, t in ((1, 1), (7, 5), (64, 15)):
+        w = rng.standard_normal((episodes, k)).astype(dtype)
+        w[0, 0] = 1
+        rows = rng.integers(0, a * n, (episodes, t))
+        rows[0, 0], rows[-1, -1] = 5, 3
+        target = (rng.random((episodes, t, n)) < 0.1).astype(dtype)
+        fast, slow = np.empty_like(w), np.empty_like(w)
+        online_kernels.gathered_error_grads(w, rows, cells, target, 0.5, fast)
+        online_kernels.one_loop_error_grads(w, rows, cells, target, 0.5, slow)
+        assert np.array_equal(fast, slow), (episodes, t)
 
 
 @pytest.mark.parametrize("window,final_steps", [("seen", 0), ("current", 4)])

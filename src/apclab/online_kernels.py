@@ -161,8 +161,9 @@ def through_relu(g: np.ndarray, acts: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True)
 def agents_error_grads(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
     """`_error_grad` for each of N agents' newest transition: w (N, K), u (N, n, K), target (N, n) -> g_w (N, K)."""
+    e, on = np.empty(u.shape[1], w.dtype), np.empty(u.shape[1], np.int64)
     for i in range(w.shape[0]):
-        _error_grad(w[i], u[i:i + 1], target[i:i + 1], g_w[i])
+        _error_grad(w[i], u[i:i + 1], target[i:i + 1], g_w[i], e, on)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -192,13 +193,17 @@ def gathered_error_grads(w: np.ndarray, rows: np.ndarray, cells: np.ndarray, tar
     """`_error_grad` for one-hot s_t, times `scale`: the inputs s_t^T M[:, a_t] of episode i's transition t are
     row rows[i, t] of M laid out as cells (A n, n, K) (the row of s_t's cell under a_t), read in place rather
     than gathered. w (B, K), rows (B, t), target (B, t, n) -> g_w (B, K), summed over the t transitions. Each
-    episode alone, so its result does not depend on the batch."""
+    episode alone, so its result does not depend on the batch. (The row is taken here, not in a function
+    between: passing `cells[rows[i, t]]` down as an argument cost a fifth of the time.)"""
+    e, on = np.empty(cells.shape[1], w.dtype), np.empty(cells.shape[1], np.int64)
     for i in range(w.shape[0]):
-        g_w[i] = 0
+        g, w_i = g_w[i], w[i]
+        g[:] = 0
         for t in range(rows.shape[1]):
-            _add_error_grad(w[i], cells[rows[i, t]], target[i, t], g_w[i])
-        for kk in range(g_w.shape[1]):
-            g_w[i, kk] *= scale
+            u = cells[rows[i, t]]
+            _add_rows(g, u, e, on, _cells_on(w_i, u, target[i, t], e, on))
+        for kk in range(g.shape[0]):
+            g[kk] *= scale
 
 
 @numba.njit(cache=True, nogil=True)
@@ -223,6 +228,7 @@ def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndar
     g_next = np.empty(acts.shape[1], s2.dtype)
     g_s2 = np.empty(d, s2.dtype)
     nonzero = np.empty(max(d, n_basis, acts.shape[1]), np.int64)
+    e, on = np.empty(u.shape[1], s2.dtype), np.empty(u.shape[1], np.int64)
     scale = 2.0 / t_len
     for _ in range(steps):
         # forward: acts[l] = ReLU(W_l acts[l-1] + b_l), w = W_out acts[L-1] + b_out (eq. 8)
@@ -237,7 +243,7 @@ def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndar
             np.maximum(y, 0, y)
         w[:] = b_out
         _rows_times(w, acts[layers - 1], w_out_t, nonzero)
-        _error_grad(w, u, target, g_w)
+        _error_grad(w, u, target, g_w, e, on)
         # back through the hypernet to s2, each layer's gradient through its inputs' ReLU
         _masked_dots(g, w_out_t, g_w, acts[layers - 1], nonzero)
         for layer in range(layers - 1, 0, -1):
@@ -249,25 +255,53 @@ def _steps(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, w_in_t: np.ndar
     return k
 
 
-@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
-def _error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
+@numba.njit(cache=True, nogil=True)
+def _error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray, e: np.ndarray,
+                on: np.ndarray) -> None:
     """The error's gradient in the mixture weights w (K,), up to eq. 1's factor 2/t: the sum over t of
     (ReLU(w u_t) - target_t) ReLU'(w u_t) u_t (eq. 9-10); u (t, n, K) (a row of K values per cell, so that the
-    sums over K vectorize), target (t, n). Its sums reassociated."""
+    sums over K vectorize), target (t, n); e (n,) and on (n,) scratch.
+
+    Each transition in two passes: every cell's w . u_j first, the cells whose ReLU is on and their errors
+    packed into `on` and `e` (`_cells_on`: independent sums with no branch between them, so they overlap); then
+    g_w += e_j u_j over those cells in their order, four a pass (`_add_rows`). Each g_w[k] gets the same
+    products added in the same order as one loop over the cells that skips the ones off, so the result is that
+    loop's to the bit, 1.6x faster (n = 25, K = 32, half the cells on: benchmarks/error_kernel.py)."""
     g_w[:] = 0
     for t in range(u.shape[0]):
-        _add_error_grad(w, u[t], target[t], g_w)
+        u_t = u[t]
+        _add_rows(g_w, u_t, e, on, _cells_on(w, u_t, target[t], e, on))
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
-def _add_error_grad(w: np.ndarray, u: np.ndarray, target: np.ndarray, g_w: np.ndarray) -> None:
-    """g_w += one transition's term of `_error_grad`: u (n, K), target (n,)."""
+def _cells_on(w: np.ndarray, u: np.ndarray, target: np.ndarray, e: np.ndarray, on: np.ndarray) -> int:
+    """How many cells j of u (n, K) have w . u_j > 0; their indices packed into on, their errors
+    w . u_j - target_j into e, in the cells' order."""
+    m = 0
     for j in range(u.shape[0]):
-        e = _dot(w, u[j])
-        if e > 0:
-            e -= target[j]
-            for kk in range(g_w.shape[0]):
-                g_w[kk] += e * u[j, kk]
+        p = _dot(w, u[j])
+        e[m] = p - target[j]
+        on[m] = j
+        m += p > 0
+    return m
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _add_rows(g: np.ndarray, u: np.ndarray, e: np.ndarray, on: np.ndarray, m: int) -> None:
+    """g += sum over q < m of e[q] u[on[q]], added in the order of q (not reassociated), four rows a pass over
+    g so that g[k] stays in a register between them."""
+    q = 0
+    while q + 4 <= m:
+        e0, e1, e2, e3 = e[q], e[q + 1], e[q + 2], e[q + 3]
+        u0, u1, u2, u3 = u[on[q]], u[on[q + 1]], u[on[q + 2]], u[on[q + 3]]
+        for k in range(g.shape[0]):
+            g[k] = (((g[k] + e0 * u0[k]) + e1 * u1[k]) + e2 * u2[k]) + e3 * u3[k]
+        q += 4
+    while q < m:
+        e0, u0 = e[q], u[on[q]]
+        for k in range(g.shape[0]):
+            g[k] += e0 * u0[k]
+        q += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -284,3 +318,23 @@ def _adam(s2: np.ndarray, m: np.ndarray, v: np.ndarray, k: int, g_s2: np.ndarray
         v[i] = beta2 * v[i] + (1.0 - beta2) * gi * gi
         s2[i] -= (eta / bias1) * m[i] / (np.sqrt(v[i]) / root2 + eps)
     return k
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def one_loop_error_grads(w: np.ndarray, rows: np.ndarray, cells: np.ndarray, target: np.ndarray, scale: float,
+                         g_w: np.ndarray) -> None:
+    """`gathered_error_grads` as one loop over the cells that skips those whose ReLU is off (how it was written
+    before `_cells_on` and `_add_rows` split it): the reference that kernel must equal to the bit
+    (tests/test_fast_paths.py) and the baseline it is timed against (benchmarks/error_kernel.py)."""
+    for i in range(w.shape[0]):
+        g_w[i] = 0
+        for t in range(rows.shape[1]):
+            u = cells[rows[i, t]]
+            for j in range(u.shape[0]):
+                e = _dot(w[i], u[j])
+                if e > 0:
+                    e -= target[i, t, j]
+                    for kk in range(g_w.shape[1]):
+                        g_w[i, kk] += e * u[j, kk]
+        for kk in range(g_w.shape[1]):
+            g_w[i, kk] *= scale
