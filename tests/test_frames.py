@@ -14,7 +14,7 @@ from apclab import collect
 from apclab.collect import home_episode as episode
 from apclab.envs.egocentric import make_home_env, render_available
 from apclab.errors import ApclabError
-from apclab.vision.frames import ARRAYS, FramesError, chunk_name, frames_hash, open_frames
+from apclab.vision.frames import ARRAYS, FramesDataset, FramesError, chunk_name, frames_hash, open_frames
 
 OK, WHY = render_available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"no headless OpenGL (EGL/Mesa): {WHY}")
@@ -43,6 +43,8 @@ def test_chunked_round_trip_equals_the_episodes(small):
     batch = ds.read(np.array([11, 0, 6, 0]))
     assert batch["rgb"].shape == (4, 4, 64, 64, 3) and batch["depth"].dtype == np.uint16
     np.testing.assert_array_equal(batch["rgb"][1], batch["rgb"][3])
+    again = FramesDataset(ds.path, ds.meta).read(np.array([11, 0, 6, 0]))  # offsets found on first read
+    assert all(np.array_equal(again[k], batch[k]) for k in batch)
     # labels: episode i starts in room i % n_rooms, and the recorded room at t = 0 agrees
     np.testing.assert_array_equal(ds.read(np.arange(12))["rooms"][:, 0], ds.labels)
     depth_m = ds.read(np.arange(12))["depth"] / 1000  # stored in mm
@@ -82,6 +84,18 @@ def test_damaged_datasets_are_refused(small, tmp_path):
     with pytest.raises(FramesError, match=r"chunk-00001.rgb.npy: uint8 \(5, 4, 64, 64\), expected uint8 "
                                           r"\(5, 4, 64, 64, 3\)"):
         open_frames(bad)
+    np.save(bad / chunk_name(1, "rgb"), np.asfortranarray(np.zeros((5, 4, 64, 64, 3), np.uint8)))
+    with pytest.raises(FramesError, match=r"chunk-00001.rgb.npy: an array in Fortran order"):
+        open_frames(bad)
+    shutil.copy(small / chunk_name(1, "rgb"), bad / chunk_name(1, "rgb"))
+    opened = open_frames(bad)  # then damaged under the reader: refused by the episode it cannot read
+    whole = (bad / chunk_name(1, "rgb")).read_bytes()
+    (bad / chunk_name(1, "rgb")).write_bytes(whole[:-1000])
+    assert opened.read(np.array([5, 8]), ("depth",))["depth"].shape == (2, 4, 64, 64)  # the other arrays read
+    with pytest.raises(FramesError, match=r"chunk-00001.rgb.npy: episode 9 ends after \d+ of its 49152 bytes "
+                                          r"\(the file was truncated\)"):
+        opened.read(np.array([5, 9]))
+    (bad / chunk_name(1, "rgb")).write_bytes(whole)
     meta = json.loads((small / "dataset.json").read_text())
     (bad / "dataset.json").write_text(json.dumps({**meta, "version": 9}))
     with pytest.raises(FramesError, match="version 9, this apclab reads version 1"):

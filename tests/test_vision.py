@@ -161,6 +161,14 @@ def test_frames_to_input_scales_rgb_and_depth():
     assert x.shape == (1, 4, 1, 1)
     np.testing.assert_allclose(x[0, :, 0, 0].numpy(), [0.0, 1.0, 0.2, 0.5], atol=1e-6)
     assert float(frames_to_input(rgb, depth * 3, 10.0)[0, 3, 0, 0]) == 1.0  # 15 m clipped
+    # a batch as load_batch passes it (uint16 millimetres): to the bit what converting each channel and
+    # concatenating gives
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (2, 3, 8, 8, 3), dtype=torch.uint8, generator=g)
+    depth = torch.randint(0, 20000, (2, 3, 8, 8), dtype=torch.int32, generator=g)
+    apart = torch.cat([rgb.float().div(255.0).movedim(-1, -3),
+                       (depth.float() / 10000.0).clamp(0.0, 1.0).unsqueeze(-3)], -3)
+    assert torch.equal(frames_to_input(rgb, depth.to(torch.uint16), 10.0), apart)
 
 
 def test_a_frames_code_does_not_depend_on_its_batch():

@@ -22,7 +22,7 @@ import errno
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,8 @@ class FramesDataset:
 
     path: Path
     meta: dict[str, Any]
+    # where each chunk file's array starts, (chunk index, array) -> byte offset, as `open_frames` found it
+    offsets: dict[tuple[int, str], int] = field(default_factory=dict, repr=False)
 
     @property
     def n_episodes(self) -> int:
@@ -98,7 +100,12 @@ class FramesDataset:
         return sum((self.path / chunk_name(c["index"], a)).stat().st_size for c in self.meta["chunks"] for a in ARRAYS)
 
     def read(self, idx: np.ndarray, arrays: tuple[str, ...] = ("rgb", "depth", "actions", "rooms")) -> dict:
-        """Episodes `idx` (in that order): {array: (len(idx), ...)}; only their chunks are touched."""
+        """Episodes `idx` (in that order): {array: (len(idx), ...)}; only their rows are read.
+
+        Each episode's rows are read from its chunk file straight into the batch (`os.preadv` at the offset
+        `open_frames` found): nothing is mapped, so no pages of the chunk stay in the process, and no .npy
+        header is parsed again: a minibatch of 16 episodes from 14 chunks in 2.4 ms against 16 ms when each
+        chunk was mapped with np.load (docs/experiments/home-clusters.md, "Collection and memory")."""
         idx = np.asarray(idx, dtype=np.int64)
         if idx.size and (idx.min() < 0 or idx.max() >= self.n_episodes):
             raise FramesError(f"{self.path}: episode index out of range [0, {self.n_episodes})")
@@ -107,13 +114,39 @@ class FramesDataset:
         for a in arrays:
             dtype, shape = ARRAYS[a]
             buf = np.empty((len(idx), *shape(self.tau, self.size)), dtype=dtype)
+            row_bytes = buf[0].nbytes if len(idx) else 0
             for c in np.unique(chunk):
                 sel = np.nonzero(chunk == c)[0]
-                mm = np.load(self.path / chunk_name(int(c), a), mmap_mode="r", allow_pickle=False)
-                buf[sel] = mm[row[sel]]
-                del mm  # unmapped: its pages leave this process
+                f = self.path / chunk_name(int(c), a)
+                start = self._offset(int(c), a, f)
+                fd = os.open(f, os.O_RDONLY)
+                try:
+                    for i in sel:
+                        got = os.preadv(fd, [buf[i]], start + int(row[i]) * row_bytes)
+                        if got != row_bytes:
+                            raise FramesError(f"{f}: episode {int(idx[i])} ends after {got} of its {row_bytes} "
+                                              f"bytes (the file was truncated)")
+                finally:
+                    os.close(fd)
             out[a] = buf
         return out
+
+    def _offset(self, c: int, a: str, f: Path) -> int:
+        if (c, a) not in self.offsets:  # a dataset not made by open_frames (which finds every chunk's)
+            self.offsets[c, a] = int(_chunk_array(f).offset)
+        return self.offsets[c, a]
+
+
+def _chunk_array(f: Path) -> np.memmap:
+    """The .npy array of chunk file f, mapped (the caller checks its shape and unmaps it); refused if it cannot
+    be read or is not in C order (an episode's rows not contiguous)."""
+    try:
+        mm = np.load(f, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError) as e:
+        raise FramesError(f"{f}: not a readable .npy array ({e})") from None
+    if not mm.flags.c_contiguous:
+        raise FramesError(f"{f}: an array in Fortran order; frames datasets store C order")
+    return mm
 
 
 def _fail(path: Path, msg: str) -> FramesError:
@@ -175,13 +208,11 @@ def open_frames(path: str | Path, verify: bool = False) -> FramesDataset:
             f = p / chunk_name(c["index"], a)
             if not f.is_file():
                 raise FramesError(f"{f}: missing (the dataset is incomplete)")
-            try:
-                mm = np.load(f, mmap_mode="r", allow_pickle=False)
-            except (ValueError, OSError) as e:
-                raise FramesError(f"{f}: not a readable .npy array ({e})") from None
+            mm = _chunk_array(f)
             want = (int(c["episodes"]), *shape(ds.tau, ds.size))
             if mm.shape != want or mm.dtype != np.dtype(dtype):
                 raise FramesError(f"{f}: {mm.dtype} {mm.shape}, expected {dtype} {want}")
+            ds.offsets[int(c["index"]), a] = int(mm.offset)
             del mm
             if verify and sha256_file(f) != c["sha256"][a]:
                 raise FramesError(f"{f}: sha256 differs from {META} (the file was changed or damaged)")

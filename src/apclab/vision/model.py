@@ -185,10 +185,12 @@ def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
 
 def frames_to_input(rgb: torch.Tensor, depth_mm: torch.Tensor, depth_max_m: float) -> torch.Tensor:
     """uint8 rgb (..., S, S, 3) and uint16 depth in mm (..., S, S) -> float (..., 4, S, S) in [0, 1];
-    depth scaled by `depth_max_m` and clipped."""
-    x = rgb.to(torch.float32).div_(255.0).movedim(-1, -3)
-    d = (depth_mm.to(torch.float32) / (1000.0 * depth_max_m)).clamp_(0.0, 1.0).unsqueeze(-3)
-    return torch.cat([x, d], dim=-3)
+    depth scaled by `depth_max_m` and clipped. Each channel converted in place into the one output (no
+    float copies of the inputs, no concatenation)."""
+    out = torch.empty((*rgb.shape[:-3], 4, *rgb.shape[-3:-1]), dtype=torch.float32, device=rgb.device)
+    out[..., :3, :, :].copy_(rgb.movedim(-1, -3)).div_(255.0)
+    out[..., 3, :, :].copy_(depth_mm).div_(1000.0 * depth_max_m).clamp_(0.0, 1.0)
+    return out
 
 
 class VisionAPC(nn.Module):

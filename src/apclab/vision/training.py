@@ -49,7 +49,7 @@ def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.de
                ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     """Episodes idx from disk: x (B, T+1, 4, S, S) float in [0, 1], actions (B, T) int64, rooms (B, T+1)."""
     b = ds.read(idx)
-    x = frames_to_input(torch.from_numpy(b["rgb"]), torch.from_numpy(b["depth"].astype(np.int32)),
+    x = frames_to_input(torch.from_numpy(b["rgb"]), torch.from_numpy(b["depth"]),
                         cfg.vision.depth_max)
     return x.to(device), torch.from_numpy(b["actions"]).to(device), b["rooms"]
 
