@@ -9,6 +9,9 @@ import pytest
 from apclab.config import preset
 from apclab.envs.egocentric import render_available
 from apclab.experiments import EXPERIMENTS, run_experiment
+from apclab.vision.evaluation import evaluate_vision
+from apclab.vision.frames import open_frames
+from apclab.vision.training import load_vision_run
 
 OK, WHY = render_available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"no headless OpenGL (EGL/Mesa): {WHY}")
@@ -46,6 +49,14 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     again = run_experiment("home-clusters", out, preset("debug"), "debug", {})
     assert "collect_train_seconds" not in again and again["ari"] == m["ari"]
     assert again["psnr_causal"] == m["psnr_causal"]
+    # the prediction-error pass skips the forecasts it does not report: the scores it keeps are the full pass's
+    model, cfg, _ = load_vision_run(out / "runs" / "model")
+    train, held = open_frames(out / "data" / "train.frames"), open_frames(out / "data" / "heldout.frames")
+    full = evaluate_vision(model, cfg, train, held, episodes=6, reference=6, prediction_errors=False)
+    few = evaluate_vision(model, cfg, train, held, episodes=6, reference=6, prediction_errors=False,
+                          forecasts=False)
+    assert few == {k: full[k] for k in few} and "psnr_in_sample" in few
+    assert not {"psnr_causal", "psnr_copy_last_frame", "rollout_psnr", "psnr_causal_other_room_s2"} & set(few)
 
 
 def test_seeds_in_a_reproduce_share_one_collection_linked_into_each(tmp_path):

@@ -207,8 +207,8 @@ def run(ctx: Context) -> dict:
                               prediction_errors=False, device=p.device, s2_out=s2)
     n_pe = min(p.pe_episodes, ev.n_episodes)
     s2_few: dict = {}
-    pe_metrics = evaluate_vision(model, cfg, train_ds, ev, episodes=n_pe, reference=p.pe_episodes, device=p.device,
-                                 s2_out=s2_few)
+    pe_metrics = evaluate_vision(model, cfg, train_ds, ev, episodes=n_pe, reference=p.pe_episodes, forecasts=False,
+                                 device=p.device, s2_out=s2_few)
     model.cpu()  # the figures run on the CPU
     metrics.update({"pe_n_episodes": n_pe,
                     # the amortized encoder on the same few episodes, for a like-for-like comparison

@@ -199,13 +199,33 @@ def predict_frames(model: VisionAPC, s2: torch.Tensor, x: torch.Tensor, a: torch
     return model.predict_frames(s2, x, a)
 
 
+def _add_forecasts(model: VisionAPC, x: torch.Tensor, a: torch.Tensor, z: torch.Tensor, ks: tuple[int, ...],
+                   pools: dict, rolled: dict, copied: dict) -> None:
+    """Pool one chunk's causal next-frame predictions, copying the last frame, predictions with another room's
+    s2 (causal and in-sample) and the open-loop rollouts of every k against copying frame t."""
+    with torch.no_grad():
+        causal, z_t = model.predict_frames_causal(x, a)
+        imagined = model.imagine(x, a, ks)
+    pools["causal"].add(causal, x[:, 1:])
+    pools["copy"].add(x[:, :-1], x[:, 1:])
+    windowed = _Windowed(x)
+    for k in ks:  # x_{t+k} imagined from frame t, t = 0..T-k, against frame t copied
+        later, earlier = slice(k, None), slice(0, x.shape[1] - k)
+        rolled[k].add(imagined[k], x[:, later], windowed.of(imagined[k], later))
+        copied[k].add(x[:, earlier], x[:, later], windowed.between(earlier, later))
+    if len(z) > 1:  # s2 of the next episode, which starts in another room (episode i starts in i % rooms)
+        pools["causal_other"].add(predict_frames(model, z_t.roll(-1, 0), x, a), x[:, 1:])
+        pools["in_sample_other"].add(predict_frames(model, z.roll(-1, 0), x, a), x[:, 1:])
+
+
 def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: FramesDataset, *,
                     episodes: int | None = None, reference: int | None = None, prediction_errors: bool = True,
-                    device: str = "cpu", s2_out: dict | None = None) -> dict:
+                    forecasts: bool = True, device: str = "cpu", s2_out: dict | None = None) -> dict:
     """The metrics of docs/experiments/home-clusters.md on the first `episodes` episodes of `ds`, with the kNN
     room classifier fit on the first `reference` episodes of `train_ds`. `s2_out`, if given, receives the
     held-out episodes' s2 (`amortized`; with `prediction_errors`, `pe` from 0 and `pe_refined` from the
-    amortized guess)."""
+    amortized guess). Without `forecasts`, only the scores of s2 and `psnr_in_sample` (and the `*_pe*` ones):
+    none of the causal predictions, copying, another room's s2 or rollouts."""
     if ds.size != model.size or ds.n_actions != model.n_actions:
         raise ApclabError(f"{ds.path}: frames of {ds.size}x{ds.size} and {ds.n_actions} actions; the model was "
                           f"trained on {model.size}x{model.size} and {model.n_actions}")
@@ -228,20 +248,9 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
         x, a, rooms = load_batch(ds, idx[i : i + CHUNK], cfg, dev)
         left += int((rooms != rooms[:, :1]).any(1).sum())
         z = torch.as_tensor(s2[i : i + CHUNK], device=dev)
-        with torch.no_grad():
-            causal, z_t = model.predict_frames_causal(x, a)
-            imagined = model.imagine(x, a, ks)
-        pools["causal"].add(causal, x[:, 1:])
         pools["in_sample"].add(predict_frames(model, z, x, a), x[:, 1:])
-        pools["copy"].add(x[:, :-1], x[:, 1:])
-        windowed = _Windowed(x)
-        for k in ks:  # x_{t+k} imagined from frame t, t = 0..T-k, against frame t copied
-            later, earlier = slice(k, None), slice(0, x.shape[1] - k)
-            rolled[k].add(imagined[k], x[:, later], windowed.of(imagined[k], later))
-            copied[k].add(x[:, earlier], x[:, later], windowed.between(earlier, later))
-        if len(z) > 1:  # s2 of the next episode, which starts in another room (episode i starts in i % rooms)
-            pools["causal_other"].add(predict_frames(model, z_t.roll(-1, 0), x, a), x[:, 1:])
-            pools["in_sample_other"].add(predict_frames(model, z.roll(-1, 0), x, a), x[:, 1:])
+        if forecasts:
+            _add_forecasts(model, x, a, z, ks, pools, rolled, copied)
         if prediction_errors:
             zp = infer_s2_by_errors(model, cfg, x, a)
             s2_pe.append(zp.cpu().numpy())
@@ -254,20 +263,23 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
     m: dict = {"n_episodes": n, "n_reference_episodes": r,
                "room_accuracy": knn_accuracy(ref_s2, ref_labels, s2, labels, k_nn), "s2_dims_95": dims_for(s2)}
     m.update(cluster_scores(s2, labels))
-    m.update({"psnr_causal": pools["causal"].psnr("rgb"), "psnr_in_sample": pools["in_sample"].psnr("rgb"),
-              "psnr_copy_last_frame": pools["copy"].psnr("rgb"),
-              "psnr_causal_depth": pools["causal"].psnr("depth"),
-              "psnr_in_sample_depth": pools["in_sample"].psnr("depth"),
-              "psnr_copy_last_frame_depth": pools["copy"].psnr("depth"),
-              "psnr_causal_other_room_s2": pools["causal_other"].psnr("rgb"),
-              "psnr_in_sample_other_room_s2": pools["in_sample_other"].psnr("rgb"),
-              "rollout_psnr": {str(k): rolled[k].psnr("rgb") for k in ks},
-              "rollout_psnr_copy": {str(k): copied[k].psnr("rgb") for k in ks},
-              "rollout_ssim": {str(k): rolled[k].mean_ssim() for k in ks},
-              "rollout_ssim_copy": {str(k): copied[k].mean_ssim() for k in ks},
-              "rollout_psnr_depth": {str(k): rolled[k].psnr("depth") for k in ks},
-              "rollout_starts": {str(k): n * (ds.tau - k + 1) for k in ks},
-              "share_episodes_leaving_start_room": left / n})
+    if forecasts:
+        m.update({"psnr_causal": pools["causal"].psnr("rgb"), "psnr_in_sample": pools["in_sample"].psnr("rgb"),
+                  "psnr_copy_last_frame": pools["copy"].psnr("rgb"),
+                  "psnr_causal_depth": pools["causal"].psnr("depth"),
+                  "psnr_in_sample_depth": pools["in_sample"].psnr("depth"),
+                  "psnr_copy_last_frame_depth": pools["copy"].psnr("depth"),
+                  "psnr_causal_other_room_s2": pools["causal_other"].psnr("rgb"),
+                  "psnr_in_sample_other_room_s2": pools["in_sample_other"].psnr("rgb"),
+                  "rollout_psnr": {str(k): rolled[k].psnr("rgb") for k in ks},
+                  "rollout_psnr_copy": {str(k): copied[k].psnr("rgb") for k in ks},
+                  "rollout_ssim": {str(k): rolled[k].mean_ssim() for k in ks},
+                  "rollout_ssim_copy": {str(k): copied[k].mean_ssim() for k in ks},
+                  "rollout_psnr_depth": {str(k): rolled[k].psnr("depth") for k in ks},
+                  "rollout_starts": {str(k): n * (ds.tau - k + 1) for k in ks}})
+    else:
+        m["psnr_in_sample"] = pools["in_sample"].psnr("rgb")
+    m["share_episodes_leaving_start_room"] = left / n
     if s2_out is not None:
         s2_out["amortized"] = s2
     if prediction_errors:
