@@ -3,12 +3,13 @@ matches the geometry while walking into a wall, the room label, same seed -> sam
 equal to torch's area pooling. Skipped, with the reason, where no headless OpenGL context can be made."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from apclab.envs.egocentric import ACTION_NAMES, downsample, make_home_env, render_available
+from apclab.envs.egocentric import ACTION_NAMES, downsample, make_home_env, render_available, texture_rgba
 from apclab.envs.homes import load_home
 from apclab.errors import ApclabError
 
@@ -113,3 +114,25 @@ def test_low_res_equals_area_pooling():
     np.testing.assert_allclose(ours, ref.numpy(), rtol=0, atol=1e-9)
     # closed form: a 2x2 block average when the size divides
     np.testing.assert_allclose(downsample(img, 32), img.reshape(3, 32, 2, 32, 2, 3).mean((2, 4)), atol=1e-9)
+
+
+@needs_render
+def test_textures_are_converted_to_the_bytes_pyglet_gives(env):
+    """`texture_rgba` (numpy) against pyglet's own per-pixel conversion, which MiniWorld's Texture.load calls:
+    every source format and row order a decoder gives (a missing channel filled from the first one, as pyglet
+    does), padded rows through pyglet itself, and a texture of the package."""
+    import miniworld
+    from pyglet import image
+
+    rng = np.random.default_rng(0)
+    w, h = 7, 5
+    for fmt in ("RGB", "RGBA", "BGR", "BGRA", "L", "LA"):
+        for sign in (1, -1):
+            for pad in (0, 3):
+                pitch = sign * (w * len(fmt) + pad)
+                img = image.ImageData(w, h, fmt, rng.integers(0, 256, h * abs(pitch), dtype=np.uint8).tobytes(),
+                                      pitch)
+                want = image.ImageData(w, h, fmt, img.get_data(fmt, pitch), pitch).get_data("RGBA", w * 4)
+                assert texture_rgba(img) == want, (fmt, pitch)
+    path = Path(miniworld.__file__).parent / "textures" / "cardboard_4.png"  # 256 x 256 RGB, rows top-down
+    assert texture_rgba(image.load(str(path))) == image.load(str(path)).get_image_data().get_data("RGBA", 256 * 4)

@@ -83,10 +83,54 @@ def downsample(img: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
+def texture_rgba(img) -> bytes:
+    """What MiniWorld's `Texture.load` uploads for a pyglet image: `img.get_image_data().get_data("RGBA",
+    img.width * 4)`, the same bytes, computed with numpy.
+
+    pyglet converts the pixels with a regular expression, one match per pixel: about 0.7 s for a 512 x 512
+    texture, 10 s for the built-in home's fourteen, paid by every process that makes a home env. A channel the
+    image lacks takes its first channel's value (pyglet's rule: alpha = red for an RGB image; the texture is
+    stored as RGB, so alpha is dropped anyway); rows top-to-bottom (a negative pitch) are reversed. Images whose
+    rows are padded go to pyglet's own conversion."""
+    data = img.get_image_data()
+    fmt, pitch, w, h = data.format, data.pitch, data.width, data.height
+    if abs(pitch) != w * len(fmt):
+        return data.get_data("RGBA", w * 4)
+    px = np.frombuffer(data.get_data(fmt, pitch), np.uint8).reshape(h, w, len(fmt))
+    if pitch < 0:
+        px = px[::-1]
+    return np.ascontiguousarray(px[..., [fmt.index(c) if c in fmt else 0 for c in "RGBA"]]).tobytes()
+
+
+def _fast_texture_loads(opengl) -> None:
+    """MiniWorld's `Texture.load` (miniworld/opengl.py, the same GL calls in the same order) with the pixels
+    converted by `texture_rgba`: a home env is made in under a second instead of about 10."""
+    from pyglet import gl, image
+
+    def load(cls, tex_path):
+        img = image.load(tex_path)
+        tex = img.get_texture()
+        gl.glEnable(tex.target)
+        gl.glBindTexture(tex.target, tex.id)
+        gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_RGB, img.width, img.height, 0, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
+                        texture_rgba(img))
+        gl.glHint(gl.GL_GENERATE_MIPMAP_HINT, gl.GL_NICEST)  # mipmaps, trilinear filtering: as MiniWorld's
+        gl.glGenerateMipmap(gl.GL_TEXTURE_2D)
+        gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MAG_FILTER, gl.GL_LINEAR)
+        gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MIN_FILTER, gl.GL_LINEAR_MIPMAP_LINEAR)
+        gl.glBindTexture(gl.GL_TEXTURE_2D, 0)
+        return tex
+
+    opengl.Texture.load = classmethod(load)
+
+
 def make_env_class():
     """The env class, made on first use so that importing apclab never loads OpenGL."""
     mw = _import_miniworld()
     from gymnasium import spaces
+    from miniworld import opengl
+
+    _fast_texture_loads(opengl)
 
     class EgoHome(mw.MiniWorldEnv):
         __doc__ = __doc__
