@@ -98,6 +98,28 @@ def test_same_seed_same_frames(env):
         other.close()
 
 
+
+@needs_render
+def test_the_home_kept_from_the_first_reset_gives_the_frames_of_one_rebuilt_each_reset(env):
+    """The rooms, polygons and wall segments made at the first reset and kept (`_static`) against MiniWorld's
+    way, the home rebuilt at every reset: the same frames, depths, rooms and poses, the start room given or
+    drawn by area, walking into walls and through doors."""
+    def episodes(rebuild: bool) -> list[np.ndarray]:
+        out = []
+        for i in range(12):
+            if rebuild:
+                env._static = None
+            options = {"room": i % len(env.home.rooms)} if i % 2 else None
+            obs, info = env.reset(seed=50 + i, options=options)
+            for a in [2] * 8 + [0] * 4 + [2] * 8 + [1] * 6 + [2] * 8:
+                out += [obs["rgb"], obs["depth"], info["pos"], np.array([info["room"], info["dir"]])]
+                obs, *_, info = env.step(a)
+        return out + [env.wall_segs, env.room_probs]
+
+    kept, rebuilt = episodes(False), episodes(True)
+    assert env._static is not None
+    assert all(np.array_equal(k, r) for k, r in zip(kept, rebuilt, strict=True))
+
 @needs_render
 def test_bad_actions_and_rooms_are_refused(env):
     with pytest.raises(ApclabError, match="action 3 is not one of 0..2"):

@@ -138,6 +138,7 @@ def make_env_class():
         def __init__(self, home: Home, size: int = 64, low_res: int = 24, max_episode_steps: int = 1000):
             self.home, self.size, self.low_res = home, size, low_res
             self._start_room: int | None = None
+            self._static: tuple | None = None  # (rooms, wall segments, room probabilities), made once
             try:
                 with contextlib.redirect_stdout(io.StringIO()):  # MiniWorld prints its MSAA fallback
                     super().__init__(max_episode_steps=max_episode_steps, obs_width=size, obs_height=size,
@@ -154,12 +155,22 @@ def make_env_class():
             })
 
         def _gen_world(self):
-            rooms = [self.add_rect_room(min_x=r.x[0], max_x=r.x[1], min_z=r.z[0], max_z=r.z[1], wall_tex=r.wall,
-                                        floor_tex=r.floor, ceil_tex=r.ceiling) for r in self.home.rooms]
-            for d in self.home.doors:
-                span = {"min_z": d.lo, "max_z": d.hi} if d.axis == "x" else {"min_x": d.lo, "max_x": d.hi}
-                self.connect_rooms(rooms[d.a], rooms[d.b], max_y=DOOR_HEIGHT, **span)
-            room = None if self._start_room is None else rooms[self._start_room]
+            if self._static is not None:
+                # the home is the same every episode: its rooms, their polygons and wall segments as the first
+                # reset made them (MiniWorld rebuilds them each reset, ~7 ms; no random draw goes into them
+                # without domain randomization, so the episode's draws and frames are the same)
+                self.rooms, self.wall_segs, self.room_probs = self._static
+            else:
+                for r in self.home.rooms:
+                    self.add_rect_room(min_x=r.x[0], max_x=r.x[1], min_z=r.z[0], max_z=r.z[1], wall_tex=r.wall,
+                                       floor_tex=r.floor, ceil_tex=r.ceiling)
+                for d in self.home.doors:
+                    span = {"min_z": d.lo, "max_z": d.hi} if d.axis == "x" else {"min_x": d.lo, "max_x": d.hi}
+                    self.connect_rooms(self.rooms[d.a], self.rooms[d.b], max_y=DOOR_HEIGHT, **span)
+                self._gen_static_data()  # what place_agent would do first, rooms and collision segments
+                if not self.domain_rand:
+                    self._static = (self.rooms, self.wall_segs, self.room_probs)
+            room = None if self._start_room is None else self.rooms[self._start_room]
             self.place_agent(room=room)
 
         def _observe(self, rgb: np.ndarray) -> tuple[dict, dict]:
