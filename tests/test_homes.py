@@ -80,6 +80,14 @@ def test_example_townhouse_has_two_look_alike_pairs_of_other_sizes():
         assert rooms[a].area > 1.2 * rooms[b].area
 
 
+def test_example_annex_pairs_share_no_texture_and_have_about_the_same_size():
+    home = load_home(ROOT / "examples" / "annex.home.toml")
+    rooms = {r.name: r for r in home.rooms}
+    for a, b in (("office", "server"), ("salon", "porch")):
+        assert rooms[a].wall != rooms[b].wall and rooms[a].floor != rooms[b].floor
+        assert rooms[a].area == rooms[b].area
+
+
 def test_door_geometry_and_room_lookup():
     home = parse_home(TWO_ROOMS, "t.toml")
     (door,) = home.doors
