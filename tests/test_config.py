@@ -40,6 +40,7 @@ def test_set_overrides_with_types():
     ("train.bogus=1", "unknown key train.bogus"),
     ("nosection.d=1", "unknown section [nosection]"),
     ("inference.lam=-0.1", "inference.lam: must be >= 0"),
+    ("vision.decoder_width=-8", "vision.decoder_width: must be >= 0, got -8"),
     ("inference.adam_beta1=1.0", "inference.adam_beta1: must be in [0, 1)"),
     ("model.d", "expected section.key=value"),
 ])

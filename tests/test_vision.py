@@ -61,6 +61,21 @@ def test_shapes_through_the_model():
     assert pred.shape == (2, 4, DEBUG.vision.state_dim) and (pred >= 0).all()  # eq. 7's ReLU
 
 
+def test_decoder_width_widens_the_decoder_only():
+    """`vision.decoder_width` sets the frame decoder's stages (4w, 2w, w) and leaves the encoder at
+    `vision.width`; 0 (the default) is the encoder's width, the same model as before the key existed."""
+    torch.manual_seed(0)
+    same = VisionAPC(DEBUG, 64, 3)
+    torch.manual_seed(0)
+    zero = VisionAPC(parse_set(["vision.decoder_width=0"], DEBUG), 64, 3)
+    assert all(torch.equal(p, q) for p, q in zip(same.state_dict().values(), zero.state_dict().values(), strict=True))
+    wide = VisionAPC(parse_set(["vision.decoder_width=12"], DEBUG), 64, 3)
+    assert wide.decoder.out.in_channels == 12 and wide.decoder.head.out_features == 8 * 12 * 4 * 4
+    assert wide.encoder.head.in_features == same.encoder.head.in_features  # 8 * width * 4 * 4, width 4
+    x, a = torch.rand(2, 4, 4, 64, 64), torch.randint(0, 3, (2, 3))
+    assert wide.predict_frames(wide.infer_s2(x), x, a).shape == (2, 3, 4, 64, 64)
+
+
 @pytest.mark.parametrize("shape", [(16, 8, 32, 32), (3, 5, 7, 3), (2, 6, 2, 3), (2, 6, 1, 1)])
 def test_channels_last_batchnorm_is_torchs_batchnorm(shape):
     """BatchNorm2d on a channels-last batch (rows of C values, 16, 4 or 1 side by side as they divide M; a 1 x 1

@@ -142,6 +142,8 @@ class VisionConfig:
     """channels of the first residual stage of the frame encoder/decoder; stages have w, 2w, 4w, 8w (ResNet-18: 64)"""
     blocks: int = 2
     """residual blocks per stage of the frame encoder and decoder (ResNet-18: 2)"""
+    decoder_width: int = 0
+    """channels of the frame decoder's last stage, w (its stages 4w, 2w, w); 0: the encoder's `vision.width`"""
     state_dim: int = 256
     """size of the lower-level state s_t, the frame encoder's code (image model)"""
     rnn_hidden: int = 256
@@ -192,6 +194,7 @@ class VisionConfig:
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
         _nonnegative("vision.loader_workers", self.loader_workers)
+        _nonnegative("vision.decoder_width", self.decoder_width)
         _nonnegative("vision.latent_weight", self.latent_weight)
         _nonnegative("vision.rollout_weight", self.rollout_weight)
         _nonnegative("vision.bn_batches", self.bn_batches)

@@ -206,7 +206,8 @@ class VisionAPC(nn.Module):
         self.lower_channels = slice(0, 4) if v.lower_input == "rgbd" else slice(3, 4)
         self.encoder = FrameEncoder(size, v.width, v.blocks, v.state_dim, 4 if v.lower_input == "rgbd" else 1)
         self.top_down_decoder = v.decoder_top_down
-        self.decoder = FrameDecoder(size, v.width, v.blocks, v.state_dim, m.embed_dim if v.decoder_top_down else 0)
+        self.decoder = FrameDecoder(size, v.decoder_width or v.width, v.blocks, v.state_dim,
+                                    m.embed_dim if v.decoder_top_down else 0)
         context_channels = len(v.context_input)  # rgb: 3, rgbd: 4
         self.context_channels = slice(0, context_channels)
         self.context = ContextEncoder(v.low_res, v.context_width, v.context_hidden, m.d, v.context_pool,
