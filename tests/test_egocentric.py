@@ -3,6 +3,8 @@ matches the geometry while walking into a wall, the room label, same seed -> sam
 equal to torch's area pooling. Skipped, with the reason, where no headless OpenGL context can be made."""
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -99,11 +101,13 @@ def test_same_seed_same_frames(env):
 
 
 
-@needs_render
-def test_the_home_kept_from_the_first_reset_gives_the_frames_of_one_rebuilt_each_reset(env):
-    """The rooms, polygons and wall segments made at the first reset and kept (`_static`) against MiniWorld's
-    way, the home rebuilt at every reset: the same frames, depths, rooms and poses, the start room given or
-    drawn by area, walking into walls and through doors."""
+def kept_equals_rebuilt(env) -> bool:
+    """Episodes of `env` as apclab runs them (the home kept from the first reset, `_static`; the static scene
+    compiled once into a display list of the env's own) against MiniWorld's way (the home rebuilt and its
+    scene compiled into list 1 at every reset): the same frames, depths, rooms and poses, the start room given
+    or drawn by area, walking into walls and through doors."""
+    miniworld_env = next(c for c in type(env).__mro__ if c.__name__ == "MiniWorldEnv")
+
     def episodes(rebuild: bool) -> list[np.ndarray]:
         out = []
         for i in range(12):
@@ -116,9 +120,34 @@ def test_the_home_kept_from_the_first_reset_gives_the_frames_of_one_rebuilt_each
                 obs, *_, info = env.step(a)
         return out + [env.wall_segs, env.room_probs]
 
-    kept, rebuilt = episodes(False), episodes(True)
-    assert env._static is not None
-    assert all(np.array_equal(k, r) for k, r in zip(kept, rebuilt, strict=True))
+    kept = episodes(False)
+    assert env._static is not None and env._static_list not in (None, 1)
+    env._render_static = lambda: miniworld_env._render_static(env)
+    try:
+        rebuilt = episodes(True)
+    finally:
+        del env._render_static
+    return all(np.array_equal(k, r) for k, r in zip(kept, rebuilt, strict=True))
+
+
+@needs_render
+def test_the_home_kept_from_the_first_reset_gives_the_frames_of_one_rebuilt_each_reset(env):
+    assert kept_equals_rebuilt(env)
+
+
+@needs_render
+def test_the_first_env_of_a_process_keeps_its_scene_apart_from_list_1():
+    """In a fresh process no display list exists yet, and the env's own list must not be list 1, which
+    MiniWorld's frames call (it was once: every frame came out empty, only in the collection's workers)."""
+    code = ("from apclab.envs.egocentric import make_home_env\n"
+            "env = make_home_env(None)\n"  # before anything else makes a GL list
+            f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+            "from test_egocentric import kept_equals_rebuilt\n"
+            "print(kept_equals_rebuilt(env))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "True"
+
 
 @needs_render
 def test_bad_actions_and_rooms_are_refused(env):

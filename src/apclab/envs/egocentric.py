@@ -129,6 +129,7 @@ def make_env_class():
     mw = _import_miniworld()
     from gymnasium import spaces
     from miniworld import opengl
+    from pyglet import gl
 
     _fast_texture_loads(opengl)
 
@@ -139,6 +140,7 @@ def make_env_class():
             self.home, self.size, self.low_res = home, size, low_res
             self._start_room: int | None = None
             self._static: tuple | None = None  # (rooms, wall segments, room probabilities), made once
+            self._static_list: int | None = None  # a display list of the env's own holding the static scene
             try:
                 with contextlib.redirect_stdout(io.StringIO()):  # MiniWorld prints its MSAA fallback
                     super().__init__(max_episode_steps=max_episode_steps, obs_width=size, obs_height=size,
@@ -168,10 +170,43 @@ def make_env_class():
                     span = {"min_z": d.lo, "max_z": d.hi} if d.axis == "x" else {"min_x": d.lo, "max_x": d.hi}
                     self.connect_rooms(self.rooms[d.a], self.rooms[d.b], max_y=DOOR_HEIGHT, **span)
                 self._gen_static_data()  # what place_agent would do first, rooms and collision segments
+                if self._static_list is not None:  # compiled from other rooms
+                    gl.glDeleteLists(self._static_list, 1)
+                    self._static_list = None
                 if not self.domain_rand:
                     self._static = (self.rooms, self.wall_segs, self.room_probs)
             room = None if self._start_room is None else self.rooms[self._start_room]
             self.place_agent(room=room)
+
+        def _render_static(self):
+            """MiniWorld compiles the static scene (lights, rooms) into display list 1 at every reset, ~2.4 ms.
+            With the home kept (`_static`), its calls are compiled once into a list of the env's own, the same
+            calls in the same order as MiniWorld's `_render_static`, and list 1 (which `_render_world` calls) is
+            made to call it: the same commands run at every frame. List 1 is still set at every reset, so that
+            another env sharing the GL objects (every pyglet context does) cannot leave its scene in it."""
+            if self._static is None or any(e.is_static for e in self.entities):
+                return super()._render_static()
+            if self._static_list is None:
+                self._static_list = gl.glGenLists(1)
+                if self._static_list == 1:  # the first list of these GL objects: 1 is MiniWorld's, take another
+                    self._static_list = gl.glGenLists(1)
+                gl.glNewList(self._static_list, gl.GL_COMPILE)
+                gl.glLightfv(gl.GL_LIGHT0, gl.GL_POSITION, (gl.GLfloat * 4)(*self.light_pos + [1]))
+                gl.glLightfv(gl.GL_LIGHT0, gl.GL_AMBIENT, (gl.GLfloat * 4)(*self.light_ambient))
+                gl.glLightfv(gl.GL_LIGHT0, gl.GL_DIFFUSE, (gl.GLfloat * 4)(*self.light_color))
+                gl.glEnable(gl.GL_LIGHTING)
+                gl.glEnable(gl.GL_LIGHT0)
+                gl.glShadeModel(gl.GL_SMOOTH)
+                gl.glEnable(gl.GL_COLOR_MATERIAL)
+                gl.glColorMaterial(gl.GL_FRONT_AND_BACK, gl.GL_AMBIENT_AND_DIFFUSE)
+                gl.glEnable(gl.GL_TEXTURE_2D)
+                for room in self.rooms:
+                    room._render()
+                gl.glEndList()
+            gl.glDeleteLists(1, 1)
+            gl.glNewList(1, gl.GL_COMPILE)
+            gl.glCallList(self._static_list)
+            gl.glEndList()
 
         def _observe(self, rgb: np.ndarray) -> tuple[dict, dict]:
             depth = self.obs_fb.get_depth_map(Z_NEAR, Z_FAR)  # (S, S, 1) metres, after the render of this step
