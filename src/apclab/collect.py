@@ -421,7 +421,7 @@ def home_chunk(job: HomeJob, c: int) -> tuple[int, dict[str, str]]:
 
     home = parse_home(job.home_text, job.home_source, job.home_fmt)
     if _ENV is None:
-        _ENV = make_home_env(home, size=job.size, max_episode_steps=job.tau + 1)
+        _ENV = make_home_env(home, size=job.size, low_res=None, max_episode_steps=job.tau + 1)  # frames only
     lo, hi = c * job.chunk_size, min((c + 1) * job.chunk_size, job.episodes)
     eps = [home_episode(_ENV, i, len(home.rooms), job.tau, job.seed) for i in range(lo, hi)]
     arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}

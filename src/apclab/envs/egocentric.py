@@ -14,7 +14,7 @@ room drawn in proportion to area).
 A dict: `rgb` (S, S, 3) uint8 and `depth` (S, S, 1) float32, metres from the camera plane (the z-distance
 of `obs_fb.get_depth_map(0.04, 100.0)`, read after each step). `info` carries `room` (index of the room the
 agent stands in), `low_res` ((L, L, 3) uint8: the area-averaged frame that feeds the higher level, paper
-Fig. 3), `pos` (x, z) and `dir` (radians).
+Fig. 3; absent when the env is made with `low_res=None`), `pos` (x, z) and `dir` (radians).
 
 ## Action
 Discrete(3): 0 turn left, 1 turn right (15 degrees), 2 move forward (0.15 m; blocked by walls).
@@ -136,7 +136,7 @@ def make_env_class():
     class EgoHome(mw.MiniWorldEnv):
         __doc__ = __doc__
 
-        def __init__(self, home: Home, size: int = 64, low_res: int = 24, max_episode_steps: int = 1000):
+        def __init__(self, home: Home, size: int = 64, low_res: int | None = 24, max_episode_steps: int = 1000):
             self.home, self.size, self.low_res = home, size, low_res
             self._start_room: int | None = None
             self._static: tuple | None = None  # (rooms, wall segments, room probabilities), made once
@@ -212,8 +212,9 @@ def make_env_class():
             depth = self.obs_fb.get_depth_map(Z_NEAR, Z_FAR)  # (S, S, 1) metres, after the render of this step
             pos = self.agent.pos
             info = {"room": self.home.room_at(float(pos[0]), float(pos[2])),
-                    "low_res": np.rint(downsample(rgb, self.low_res)).astype(np.uint8),
                     "pos": np.array([pos[0], pos[2]], dtype=np.float32), "dir": float(self.agent.dir % (2 * math.pi))}
+            if self.low_res is not None:
+                info["low_res"] = np.rint(downsample(rgb, self.low_res)).astype(np.uint8)
             return {"rgb": rgb.copy(), "depth": depth.astype(np.float32)}, info
 
         def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -238,8 +239,11 @@ def make_env_class():
 _CLASS = None
 
 
-def make_home_env(home: Home | str | None = None, size: int = 64, low_res: int = 24, max_episode_steps: int = 1000):
-    """The egocentric home env for a Home, a home file path, or None (the built-in home)."""
+def make_home_env(home: Home | str | None = None, size: int = 64, low_res: int | None = 24,
+                  max_episode_steps: int = 1000):
+    """The egocentric home env for a Home, a home file path, or None (the built-in home). `low_res`: the side of
+    `info["low_res"]`, or None for no such frame (the collection, which stores the full frames only, saves its
+    pooling: 0.23 ms a frame)."""
     global _CLASS
     if not isinstance(home, Home):
         home = load_home(home)
