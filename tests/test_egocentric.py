@@ -151,18 +151,22 @@ def test_the_first_env_of_a_process_keeps_its_scene_apart_from_list_1():
 
 @needs_render
 def test_an_env_without_low_res_frames_gives_the_same_episodes(env):
-    """`low_res=None` (the collection's workers) leaves out info["low_res"] and nothing else."""
+    """`low_res=None` (the collection's workers) leaves out info["low_res"] and nothing else. Each env's episode
+    runs whole after its own reset (the envs share GL objects, and a reset sets the scene the next frames use)."""
+    def episode(e) -> list:
+        obs, info = e.reset(seed=11, options={"room": 3})
+        steps = [(obs, info)] + [(o, i) for o, *_, i in (e.step(a) for a in [2, 2, 0, 2, 1])]
+        return [(o["rgb"], o["depth"], i) for o, i in steps]
+
     bare = make_home_env(None, low_res=None)
     try:
-        for e in (env, bare):
-            e.reset(seed=11, options={"room": 3})
-        for a in [2, 2, 0, 2, 1]:
-            (o1, *_, i1), (o2, *_, i2) = env.step(a), bare.step(a)
-            assert np.array_equal(o1["rgb"], o2["rgb"]) and np.array_equal(o1["depth"], o2["depth"])
-            assert "low_res" not in i2 and set(i1) == set(i2) | {"low_res"}
-            assert i1["room"] == i2["room"] and np.array_equal(i1["pos"], i2["pos"]) and i1["dir"] == i2["dir"]
+        full, lean = episode(env), episode(bare)
     finally:
         bare.close()
+    for (rgb1, depth1, i1), (rgb2, depth2, i2) in zip(full, lean, strict=True):
+        assert np.array_equal(rgb1, rgb2) and np.array_equal(depth1, depth2)
+        assert "low_res" not in i2 and set(i1) == set(i2) | {"low_res"}
+        assert i1["room"] == i2["room"] and np.array_equal(i1["pos"], i2["pos"]) and i1["dir"] == i2["dir"]
 
 
 @needs_render
