@@ -16,7 +16,7 @@ from apclab.config import parse_set, preset
 from apclab.vision.batchnorm import BatchNorm2d, channels_last
 from apclab.vision.evaluation import _Windowed, dims_for, infer_s2_by_errors, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
-from apclab.vision.model import VisionAPC, frames_to_input, low_res
+from apclab.vision.model import VisionAPC, frames_to_input, grain, low_res
 from apclab.vision.training import frame_sse, load_batch, losses, train_vision
 
 DEBUG = preset("debug")
@@ -462,6 +462,58 @@ def test_the_latent_term_draws_predicted_codes_to_the_next_frames_code():
             s_hat = m.unroll(m.top_down(m.infer_s2_causal(x[:, :-1])), m.lower_inputs(s[:, :-1], a))[0]
             gaps[w] = float(((s_hat - s[:, 1:]) ** 2).sum(-1).mean())
     assert gaps[1.0] < 0.5 * gaps[0.0], gaps
+
+
+def test_grain_is_the_rms_of_rgb_gradients_per_cell():
+    """`grain` against a loop over cells on random frames; a uniform frame has none, and a checkerboard of 0 and
+    1 has a gradient of 1 across and down at every pixel but the last row and column (an 8 x 8 cell: 64 + 64
+    squared differences inside the frame, 56 + 64 at its right edge, 56 + 56 in its corner)."""
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 4, 16, 16)
+    g = grain(x, 4)
+    assert g.shape == (2, 3, 3, 4, 4)
+    rgb = x[..., :3, :, :].double()
+    for i in range(4):
+        for j in range(4):
+            block = rgb[..., 4 * i: 4 * i + 5, 4 * j: 4 * j + 5]  # the cell and the pixels past its edge
+            dx = block[..., :4, 1:] - block[..., :4, :-1]
+            dy = block[..., 1:, :4] - block[..., :-1, :4]
+            if j == 3:
+                dx = dx[..., :, :3]  # no pixel past the frame's edge: no difference there
+            if i == 3:
+                dy = dy[..., :3, :]
+            want = ((dx**2).sum((-2, -1)) + (dy**2).sum((-2, -1))) / 16
+            assert torch.allclose(g[..., i, j].double(), want.sqrt(), atol=1e-6)
+    assert float(grain(torch.full((1, 4, 16, 16), 0.3), 8).abs().max()) == 0.0
+    board = (torch.arange(16)[:, None] + torch.arange(16)[None, :]) % 2
+    cb = grain(board.float().expand(1, 4, 16, 16), 8)[0, 0]
+    assert torch.allclose(cb, torch.tensor([[128, 120], [120, 112]]).div(64).sqrt())
+
+
+def test_the_grain_term_is_predicted_grains_error_and_training_on_it_lowers_it(tmp_path):
+    """With vision.grain_weight g the loss holds g c^2 ||grain_hat - grain(x_{t+1})||^2 (none, and no grain
+    head, without it: the model is the one before); descending it brings the predicted grain near the frames'."""
+    torch.manual_seed(0)
+    x, a = torch.rand(4, 4, 4, 16, 16), torch.randint(0, 3, (4, 3))
+    plain = VisionAPC(DEBUG, 16, 3)
+    assert "grain" not in losses(plain, DEBUG, x, a) and not hasattr(plain, "grain_head")
+    cfg = parse_set(["vision.grain_weight=0.5", "vision.grain_cell=4"], DEBUG)
+    m = VisionAPC(cfg, 16, 3)
+    terms = losses(m, cfg, x, a)
+    with torch.no_grad():
+        s = m.encode(x[:, :-1])  # as `losses` encodes them: BatchNorm in training mode reads the batch
+        e = m.top_down(m.infer_s2_causal(x[:, :-1]))
+        s_hat = m.unroll(e, m.lower_inputs(s, a))[0]
+        want = 0.5 * 16 * ((m.predict_grain(s_hat, e) - grain(x[:, 1:], 4)) ** 2).sum((-3, -2, -1)).mean()
+    assert torch.allclose(terms["grain"], want, rtol=1e-5)
+    before = float(terms["grain"])
+    after = float(losses(_descended(cfg, x, a), cfg, x, a)["grain"])
+    assert after < 0.2 * before, (before, after)
+    ds = synthetic(tmp_path / "tiny.frames", episodes=4, tau=3)
+    with pytest.raises(Exception, match=r"vision.grain_cell: 5 does not divide the dataset's frame size 16"):
+        train_vision(ds, parse_set(["vision.grain_weight=1", "vision.grain_cell=5"], DEBUG), tmp_path / "run")
+    with pytest.raises(Exception, match=r"vision.grain_weight: must be >= 0, got -1"):
+        parse_set(["vision.grain_weight=-1"], DEBUG)
 
 
 def test_learns_rendered_frames_past_the_mean_frame(tmp_path):

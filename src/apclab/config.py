@@ -174,6 +174,10 @@ class VisionConfig:
     """Adam steps of prediction-error inference of s2 (eq. 1-2, all transitions of an episode) in evaluation"""
     latent_weight: float = 0.0
     """weight of ||s_hat_{t+1} - s_{t+1}||^2 (the target's gradient stopped) in the image model's loss; 0: none"""
+    grain_weight: float = 0.0
+    """weight of the error of the next frame's texture grain (its RGB gradients' RMS per cell) in the loss; 0: none"""
+    grain_cell: int = 8
+    """side in pixels of the cells over which `grain_weight`'s texture grain is pooled (a divisor of the frame)"""
     rollout_weight: float = 0.0
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
@@ -189,7 +193,7 @@ class VisionConfig:
 
     def __post_init__(self) -> None:
         for name in ("width", "blocks", "state_dim", "rnn_hidden", "context_width", "context_hidden", "low_res",
-                     "batch_size", "pe_steps", "rollout_steps"):
+                     "batch_size", "pe_steps", "rollout_steps", "grain_cell"):
             _positive(f"vision.{name}", getattr(self, name))
         _positive("vision.depth_max", self.depth_max)
         _positive("vision.epochs", self.epochs)
@@ -197,6 +201,7 @@ class VisionConfig:
         _nonnegative("vision.decoder_width", self.decoder_width)
         _nonnegative("vision.latent_weight", self.latent_weight)
         _nonnegative("vision.rollout_weight", self.rollout_weight)
+        _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.bn_batches", self.bn_batches)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max"))

@@ -23,7 +23,7 @@ from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.vision.frames import FramesDataset
 from apclab.vision.model import VisionAPC
-from apclab.vision.training import frame_sse, load_batch
+from apclab.vision.training import frame_sse, grain_error, load_batch
 
 CHUNK = 32  # episodes evaluated at once: bounds memory
 
@@ -53,8 +53,11 @@ def infer_s2_by_errors(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.
         for _ in range(steps):
             with torch.enable_grad():
                 e = model.top_down(s2)
-                pred = model.decode(model.unroll(e, u)[0], e)
-                err = frame_sse(pred, x[:, 1:]).mean(1)  # (B,): eq. 1 over the episode's transitions
+                s_hat = model.unroll(e, u)[0]
+                err = frame_sse(model.decode(s_hat, e), x[:, 1:])  # eq. 1 over the episode's transitions
+                if cfg.vision.grain_weight:
+                    err = err + grain_error(model, cfg, s_hat, e, x[:, 1:])
+                err = err.mean(1)  # (B,)
                 loss = (err + ic.lam * (s2**2).sum(-1)).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -183,6 +183,19 @@ def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.adaptive_avg_pool2d(x.flatten(0, len(lead) - 1) if lead else x, size).view(*lead, x.shape[-3], size, size)
 
 
+def grain(x: torch.Tensor, cell: int) -> torch.Tensor:
+    """A frame's texture grain: the root mean square of its RGB gradients (the differences between neighbouring
+    pixels, across and down) over each cell of cell x cell pixels, (..., 4, S, S) -> (..., 3, S/cell, S/cell).
+    Where a frame is predicted as a blur, this says how fine and how strong the texture there is, which two
+    rooms of the same mean colour need not share."""
+    rgb = x[..., :3, :, :]
+    dx, dy = rgb.diff(dim=-1), rgb.diff(dim=-2)
+    energy = F.pad(dx * dx, (0, 1)) + F.pad(dy * dy, (0, 0, 0, 1))
+    lead = energy.shape[:-3]
+    pooled = F.avg_pool2d(energy.reshape(-1, *energy.shape[-3:]), cell)
+    return pooled.sqrt().view(*lead, *pooled.shape[-3:])
+
+
 def frames_to_input(rgb: torch.Tensor, depth_mm: torch.Tensor, depth_max_m: float) -> torch.Tensor:
     """uint8 rgb (..., S, S, 3) and uint16 depth in mm (..., S, S) -> float (..., 4, S, S) in [0, 1];
     depth scaled by `depth_max_m` and clipped. Each channel converted in place into the one output (no
@@ -218,6 +231,14 @@ class VisionAPC(nn.Module):
         self.W3 = nn.Linear(m.embed_dim, v.rnn_hidden)  # e_T W3 + b3
         self.W4 = nn.Linear(v.rnn_hidden, v.state_dim)  # h_t W4 + b4
         self.rnn_hidden = v.rnn_hidden
+        self.grain_cell = v.grain_cell
+        if v.grain_weight:  # a head that predicts the next frame's grain from what the decoder reads
+            if size % v.grain_cell:
+                raise ValueError(f"vision.grain_cell {v.grain_cell} does not divide the frame size {size}")
+            cells = 3 * (size // v.grain_cell) ** 2
+            self.grain_head = nn.Sequential(
+                nn.Linear(v.state_dim + (m.embed_dim if v.decoder_top_down else 0), v.context_hidden),
+                nn.ReLU(), nn.Linear(v.context_hidden, cells))
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """s_t: frames (..., 4, S, S) -> (..., n); from the depth channel alone with `vision.lower_input`
@@ -236,6 +257,14 @@ class VisionAPC(nn.Module):
             s = torch.cat([s, e], dim=-1)
         lead = s.shape[:-1]
         return self.decoder(s.reshape(-1, s.shape[-1])).view(*lead, CHANNELS, self.size, self.size)
+
+    def predict_grain(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
+        """The next frames' grain (`grain`) from what the decoder reads: (B, T, n) [, e] -> (B, T, 3, C, C)."""
+        if self.top_down_decoder:
+            e = e[:, None].expand(-1, s.shape[1], -1) if e.dim() == 2 else e
+            s = torch.cat([s, e], dim=-1)
+        c = self.size // self.grain_cell
+        return self.grain_head(s).view(*s.shape[:-1], 3, c, c)
 
     def infer_s2(self, x: torch.Tensor) -> torch.Tensor:
         """Amortized inference: the episode's frames (B, T+1, 4, S, S) -> s2 (B, d), from their 24x24 RGB

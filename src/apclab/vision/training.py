@@ -6,6 +6,9 @@ x_{t+1}), and descends
 
     L = mean_t ||x_hat_{t+1} - x_{t+1}||^2  +  lam ||s2||^2       (online: lam mean_t ||s2_t||^2)
         [+ w mean_t ||s_hat_{t+1} - sg(s_{t+1})||^2  with vision.latent_weight w > 0]
+        [+ g c^2 mean_t ||grain_hat_{t+1} - grain(x_{t+1})||^2  with vision.grain_weight g > 0: the next frame's
+           texture grain (`model.grain`, per cell of c x c pixels, c = vision.grain_cell) from [s_hat_{t+1}, e],
+           c^2 so that each cell's error counts as the pixels it covers]
         [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
            open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
@@ -32,7 +35,7 @@ from apclab.config import Config, ConfigError, to_dict
 from apclab.errors import ApclabError
 from apclab.runloop import RunResult, StepResult, Trainer, batch_indices, load_model, run, run_kind
 from apclab.vision.frames import FramesDataset
-from apclab.vision.model import VisionAPC, frames_to_input
+from apclab.vision.model import VisionAPC, frames_to_input, grain
 
 KIND = "frames"  # run.json's dataset kind: `apclab evaluate` dispatches on it
 
@@ -66,6 +69,9 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     pred, s2 = model.decode(s_hat, e).float(), s2.float()  # (B, T, 4, S, S)
     out = {"pred": frame_sse(pred, x[:, 1:]).mean(), "prior": cfg.inference.lam * (s2**2).sum(-1).mean()}
     out["loss"] = out["pred"] + out["prior"]
+    if cfg.vision.grain_weight:
+        out["grain"] = grain_error(model, cfg, s_hat, e, x[:, 1:]).mean()
+        out["loss"] = out["loss"] + out["grain"]
     if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
         k = cfg.vision.rollout_steps
         e_t = e if e.dim() == 3 else e[:, None].expand(-1, a.shape[1], -1)
@@ -77,6 +83,15 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
         out["latent"] = w * ((s_hat.float() - s[:, 1:].detach().float()) ** 2).sum(-1).mean()
         out["loss"] = out["loss"] + out["latent"]
     return out
+
+
+def grain_error(model: VisionAPC, cfg: Config, s_hat: torch.Tensor, e: torch.Tensor, x_next: torch.Tensor
+                ) -> torch.Tensor:
+    """g c^2 ||grain_hat - grain(x)||^2 of each predicted frame (B, T): the grain term of the loss and of eq. 1's
+    error in prediction-error inference."""
+    c = cfg.vision.grain_cell
+    d = model.predict_grain(s_hat, e).float() - grain(x_next, c)
+    return cfg.vision.grain_weight * c * c * (d * d).sum((-3, -2, -1))
 
 
 class _FrameSSE(torch.autograd.Function):
@@ -142,6 +157,9 @@ class VisionTrainer(Trainer):
         if cfg.vision.rollout_weight and cfg.vision.rollout_steps > ds.tau:
             raise ConfigError(f"vision.rollout_steps: {cfg.vision.rollout_steps} is longer than the dataset's "
                               f"episodes ({ds.tau} transitions)")
+        if cfg.vision.grain_weight and ds.size % cfg.vision.grain_cell:
+            raise ConfigError(f"vision.grain_cell: {cfg.vision.grain_cell} does not divide the dataset's frame "
+                              f"size {ds.size}")
         self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
         self.device = device or torch.device("cpu")
         self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
