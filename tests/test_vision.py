@@ -195,11 +195,11 @@ def test_a_frames_code_does_not_depend_on_its_batch():
     torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("pool", ["mean", "max"])
+@pytest.mark.parametrize("pool", ["mean", "max", "both"])
 def test_amortized_s2_by_pool(pool):
-    """Both pools ignore the order of the frames; max pooling also ignores how often a view recurs (how much of
-    the episode a wall fills), which mean pooling does not: the s2 of an episode stays put when one of its
-    frames is shown again."""
+    """Every pool ignores the order of the frames; max pooling also ignores how often a view recurs (how much of
+    the episode a wall fills), which mean pooling (alone or beside the max) does not: the s2 of an episode stays
+    put when one of its frames is shown again."""
     torch.manual_seed(0)
     m = VisionAPC(parse_set([f"vision.context_pool={pool}"], DEBUG), 64, 3).eval()
     x = torch.rand(1, 5, 4, 64, 64)
@@ -210,7 +210,7 @@ def test_amortized_s2_by_pool(pool):
     if pool == "max":
         torch.testing.assert_close(repeated, s2, rtol=0, atol=0)
     else:
-        assert float((repeated - s2).abs().max()) > 1e-4
+        assert float((repeated - s2).abs().max()) > 1e-5  # measured: mean 1e-4 and more, both 2.6e-5
 
 
 def test_amortized_s2_reads_depth_only_when_told():
@@ -228,7 +228,7 @@ def test_amortized_s2_reads_depth_only_when_told():
         assert (moved > 1e-5, moved_online > 1e-5) == (reads_depth, reads_depth)
 
 
-@pytest.mark.parametrize("pool,context_input", [("mean", "rgb"), ("max", "rgb"), ("max", "rgbd")])
+@pytest.mark.parametrize("pool,context_input", [("mean", "rgb"), ("max", "rgb"), ("max", "rgbd"), ("both", "rgb")])
 def test_online_s2_and_causal_predictions_never_see_the_frame_they_predict(pool, context_input):
     """s2_t reads frames 0..t only (its last row is the whole-sequence s2), so the prediction of x_{t+1} and
     every rollout from frame t are unchanged when frames after t are replaced; a rollout of one step is the

@@ -161,7 +161,7 @@ class VisionConfig:
     lower_input: str = "rgbd"
     """what the frame encoder reads into s_t: `rgbd` (the paper's) or `depth` (colour then comes only from s2)"""
     context_pool: str = "mean"
-    """how the amortized s2 encoder pools its feature maps over positions and frames: `mean` or `max`"""
+    """how the amortized s2 encoder pools its feature maps over positions and frames: `mean`, `max` or `both`"""
     context_input: str = "rgb"
     """what the amortized s2 encoder reads of each 24x24 frame: `rgb` (the paper's resized images) or `rgbd`"""
     causal_s2: bool = True
@@ -204,7 +204,7 @@ class VisionConfig:
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.bn_batches", self.bn_batches)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
-        _choice("vision.context_pool", self.context_pool, ("mean", "max"))
+        _choice("vision.context_pool", self.context_pool, ("mean", "max", "both"))
         _choice("vision.context_input", self.context_input, ("rgb", "rgbd"))
 
 

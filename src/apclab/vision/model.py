@@ -145,7 +145,8 @@ class ContextEncoder(nn.Module):
     `pool` "mean" averages; "max" keeps each feature's largest response, so s2 says which textures the episode
     saw and not how much of the view they filled. With the mean, each room's s2 lay along a line and KMeans cut
     the lines across rooms (docs/experiments/home-clusters.md: ARI 0.62 with the mean against 0.87 with max,
-    the same home and training)."""
+    the same home and training). "both" keeps the two side by side (each pooled over the frames as over the
+    positions), so that s2 can also carry a texture's average strength, its grain, which a max does not see."""
 
     def __init__(self, low_res: int, width: int, hidden: int, d: int, pool: str = "mean", channels: int = 3):
         super().__init__()
@@ -153,18 +154,25 @@ class ContextEncoder(nn.Module):
         self.frame = nn.Sequential(
             nn.Conv2d(channels, c, 3, 2, 1), nn.ReLU(), nn.Conv2d(c, 2 * c, 3, 2, 1), nn.ReLU(),
             nn.Conv2d(2 * c, 4 * c, 3, 2, 1), nn.ReLU())
-        self.mix = nn.Sequential(nn.Linear(4 * c, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        features = (8 if pool == "both" else 4) * c
+        self.mix = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, d))
 
     def features(self, low: torch.Tensor) -> torch.Tensor:
         """Each frame's feature maps pooled over its positions: (B, T, C, L, L) -> (B, T, 4c)."""
         b, t = low.shape[:2]
         maps = self.frame(channels_last(low.flatten(0, 1)))  # (B*T, 4c, 3, 3) for 24x24 frames
-        pooled = maps.amax((-2, -1)) if self.pool == "max" else maps.mean((-2, -1))
+        if self.pool == "both":
+            pooled = torch.cat([maps.amax((-2, -1)), maps.mean((-2, -1))], dim=1)
+        else:
+            pooled = maps.amax((-2, -1)) if self.pool == "max" else maps.mean((-2, -1))
         return pooled.reshape(b, t, -1)
 
     def forward(self, low: torch.Tensor) -> torch.Tensor:
         f = self.features(low)
+        if self.pool == "both":  # the max half over frames by max, the mean half by mean
+            half = f.shape[-1] // 2
+            return self.mix(torch.cat([f[..., :half].amax(1), f[..., half:].mean(1)], dim=-1))
         return self.mix(f.amax(1) if self.pool == "max" else f.mean(1))  # positions, then frames
 
     def prefixes(self, low: torch.Tensor) -> torch.Tensor:
@@ -173,7 +181,11 @@ class ContextEncoder(nn.Module):
         f = self.features(low)
         if self.pool == "max":
             return self.mix(f.cummax(1).values)
-        return self.mix(f.cumsum(1) / torch.arange(1, f.shape[1] + 1, dtype=f.dtype, device=f.device)[:, None])
+        mean = f.cumsum(1) / torch.arange(1, f.shape[1] + 1, dtype=f.dtype, device=f.device)[:, None]
+        if self.pool == "both":
+            half = f.shape[-1] // 2
+            return self.mix(torch.cat([f[..., :half].cummax(1).values, mean[..., half:]], dim=-1))
+        return self.mix(mean)
 
 
 def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
