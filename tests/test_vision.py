@@ -305,15 +305,22 @@ def test_prediction_errors_refine_the_amortized_guess():
     assert err(refined) < err(guess)
 
 
-def test_prediction_error_inference_batched_equals_one_at_a_time():
+@pytest.mark.parametrize("grain_weight", [0.0, 4.0])
+def test_prediction_error_inference_batched_equals_one_at_a_time(grain_weight):
+    """Batched == one episode at a time; with `vision.grain_weight` the grain's error is part of eq. 1's error,
+    so the same model and episodes give another s2 than with the frames' error alone."""
+    cfg = parse_set([f"vision.grain_weight={grain_weight}", "vision.grain_cell=4"], DEBUG)
     torch.manual_seed(0)
-    m = VisionAPC(DEBUG, 16, 3)
+    m = VisionAPC(cfg, 16, 3)
     x, a = torch.rand(3, 4, 4, 16, 16), torch.randint(0, 3, (3, 3))
-    batch = infer_s2_by_errors(m, DEBUG, x, a, steps=6)
-    one = torch.cat([infer_s2_by_errors(m, DEBUG, x[i : i + 1], a[i : i + 1], steps=6) for i in range(3)])
+    batch = infer_s2_by_errors(m, cfg, x, a, steps=6)
+    one = torch.cat([infer_s2_by_errors(m, cfg, x[i : i + 1], a[i : i + 1], steps=6) for i in range(3)])
     torch.testing.assert_close(batch, one, rtol=1e-4, atol=1e-6)
     assert float(batch.abs().max()) > 0  # it moved from the prior
     assert all(p.requires_grad for p in m.parameters())  # the model is unfrozen again
+    if grain_weight:
+        frames_only = infer_s2_by_errors(m, replace(cfg, vision=replace(cfg.vision, grain_weight=0.0)), x, a, steps=6)
+        assert float((frames_only - batch).abs().max()) > 1e-4
 
 
 def test_resume_equals_uninterrupted(tmp_path):
