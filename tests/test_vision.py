@@ -517,7 +517,7 @@ def test_the_grain_term_is_predicted_grains_error_and_training_on_it_lowers_it(t
     after = float(losses(_descended(cfg, x, a), cfg, x, a)["grain"])
     assert after < 0.2 * before, (before, after)
     ds = synthetic(tmp_path / "tiny.frames", episodes=4, tau=3)
-    with pytest.raises(Exception, match=r"vision.grain_cell: 5 does not divide the dataset's frame size 16"):
+    with pytest.raises(Exception, match=r"vision.grain_cell: 5 does not divide the frame size 16"):
         train_vision(ds, parse_set(["vision.grain_weight=1", "vision.grain_cell=5"], DEBUG), tmp_path / "run")
     with pytest.raises(Exception, match=r"vision.grain_weight: must be >= 0, got -1"):
         parse_set(["vision.grain_weight=-1"], DEBUG)

@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from apclab.config import Config
+from apclab.config import Config, ConfigError
 from apclab.models.hypernet import Hypernet
 from apclab.vision.batchnorm import BatchNorm2d, channels_last
 
@@ -246,7 +246,7 @@ class VisionAPC(nn.Module):
         self.grain_cell = v.grain_cell
         if v.grain_weight:  # a head that predicts the next frame's grain from what the decoder reads
             if size % v.grain_cell:
-                raise ValueError(f"vision.grain_cell {v.grain_cell} does not divide the frame size {size}")
+                raise ConfigError(f"vision.grain_cell: {v.grain_cell} does not divide the frame size {size}")
             cells = 3 * (size // v.grain_cell) ** 2
             self.grain_head = nn.Sequential(
                 nn.Linear(v.state_dim + (m.embed_dim if v.decoder_top_down else 0), v.context_hidden),
@@ -259,22 +259,26 @@ class VisionAPC(nn.Module):
         x = x[..., self.lower_channels, :, :]
         return self.encoder(x.reshape(-1, *x.shape[-3:])).view(*lead, -1)
 
+    def _decoder_input(self, s: torch.Tensor, e: torch.Tensor | None) -> torch.Tensor:
+        """What the decoder (and the grain head) read: s (B, T, n), or [s, e] when the decoder reads e_T, given
+        as (B, E) or as e_t of each step (B, T, E)."""
+        if not self.top_down_decoder:
+            return s
+        if e is None:
+            raise ValueError("this decoder reads the top-down embedding e_T: pass e")
+        e = e[:, None].expand(-1, s.shape[1], -1) if e.dim() == 2 else e
+        return torch.cat([s, e], dim=-1)
+
     def decode(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
         """x_hat: states (B, T, n) and, if the decoder reads it, e_T (B, E), or e_t of each step (B, T, E)
         -> frames (B, T, 4, S, S)."""
-        if self.top_down_decoder:
-            if e is None:
-                raise ValueError("this decoder reads the top-down embedding e_T: pass e")
-            e = e[:, None].expand(-1, s.shape[1], -1) if e.dim() == 2 else e
-            s = torch.cat([s, e], dim=-1)
+        s = self._decoder_input(s, e)
         lead = s.shape[:-1]
         return self.decoder(s.reshape(-1, s.shape[-1])).view(*lead, CHANNELS, self.size, self.size)
 
     def predict_grain(self, s: torch.Tensor, e: torch.Tensor | None = None) -> torch.Tensor:
         """The next frames' grain (`grain`) from what the decoder reads: (B, T, n) [, e] -> (B, T, 3, C, C)."""
-        if self.top_down_decoder:
-            e = e[:, None].expand(-1, s.shape[1], -1) if e.dim() == 2 else e
-            s = torch.cat([s, e], dim=-1)
+        s = self._decoder_input(s, e)
         c = self.size // self.grain_cell
         return self.grain_head(s).view(*s.shape[:-1], 3, c, c)
 

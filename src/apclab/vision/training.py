@@ -157,9 +157,6 @@ class VisionTrainer(Trainer):
         if cfg.vision.rollout_weight and cfg.vision.rollout_steps > ds.tau:
             raise ConfigError(f"vision.rollout_steps: {cfg.vision.rollout_steps} is longer than the dataset's "
                               f"episodes ({ds.tau} transitions)")
-        if cfg.vision.grain_weight and ds.size % cfg.vision.grain_cell:
-            raise ConfigError(f"vision.grain_cell: {cfg.vision.grain_cell} does not divide the dataset's frame "
-                              f"size {ds.size}")
         self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
         self.device = device or torch.device("cpu")
         self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
