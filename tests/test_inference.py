@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from apclab import collect
+from apclab import collect, kernels
 from apclab.config import preset
 from apclab.envs.layouts import INFERENCE_ROOMS, load_rooms, select_rooms
 from apclab.inference import OneAgentS2Inference, OnlineInference, S2Inference, infer
@@ -178,19 +178,33 @@ def test_online_for_many_agents_equals_each_alone_when_they_restart_at_different
     assert not np.allclose(got[1], got[3])
 
 
-@pytest.mark.parametrize("gemm", [False, True])
-def test_compiled_agents_are_each_agent_alone_and_the_torch_batch_to_rounding(monkeypatch, gemm):
-    """N agents of the basis variant run on `AgentsS2Inference`: below GEMM_AGENTS one agent after the other,
-    each agent's s2 bitwise what the one-agent kernel gives it alone, restarted at the same steps (a bool mask
-    and indices alike); from GEMM_AGENTS on one product of all agents' rows a layer, the same s2 to rounding.
-    Both are the torch batch's to rounding."""
+def _agents_products(monkeypatch, products: str) -> None:
+    """Make `AgentsS2Inference` take one of its three ways from 2 agents on: "one at a time" (no products),
+    "mm" (torch.mm) or "onednn" (oneDNN's, whatever this CPU and the number of threads would choose)."""
     import apclab.inference as inference
 
-    monkeypatch.setattr(inference, "GEMM_AGENTS", 2 if gemm else 10**6)
+    if products == "onednn" and not kernels.HAVE_ONEDNN:
+        pytest.skip("torch has no oneDNN products here")
+    monkeypatch.setattr(inference, "GEMM_AGENTS", 10**6 if products == "one at a time" else 2)
+    monkeypatch.setattr(inference, "ONEDNN_AGENTS", 1 if products == "onednn" else 10**6)
+    monkeypatch.setattr(kernels, "ONEDNN_OVER_MKL", products == "onednn")
+
+
+@pytest.mark.parametrize("products", ["one at a time", "mm", "onednn"])
+def test_compiled_agents_are_each_agent_alone_and_the_torch_batch_to_rounding(monkeypatch, products):
+    """N agents of the basis variant run on `AgentsS2Inference`: below GEMM_AGENTS one agent after the other,
+    each agent's s2 bitwise what the one-agent kernel gives it alone, restarted at the same steps (a bool mask
+    and indices alike); from GEMM_AGENTS on one product of all agents' rows a layer (torch.mm's, or oneDNN's
+    where it is the faster), the same s2 to rounding. All are the torch batch's to rounding."""
+    import apclab.inference as inference
+
+    _agents_products(monkeypatch, products)
+    gemm = products != "one at a time"
     cfg, ds, model = _setup("basis", steps=2, episodes=5, tau=10)
     restarts = {1: {4}, 3: {2, 7}}
     many = OnlineInference(model, cfg.inference, agents=5)
     assert isinstance(many._state, inference.AgentsS2Inference) and many._state.gemm == gemm
+    assert many._state.onednn == (products == "onednn")
     batch = S2Inference(model, cfg.inference, 5)
     alone = [OnlineInference(model, cfg.inference) for _ in range(5)]
     for t in range(ds.tau):
@@ -239,11 +253,10 @@ def test_agents_products_read_one_hot_rows_as_the_inputs_built_and_other_observa
     assert np.abs(got).max() > 0.01
 
 
-def test_agents_in_one_product_read_weights_changed_between_transitions(monkeypatch):
+@pytest.mark.parametrize("products", ["mm", "onednn"])
+def test_agents_in_one_product_read_weights_changed_between_transitions(monkeypatch, products):
     """The agents' products read the model as it is now, like the one-agent kernel (torch version counters)."""
-    import apclab.inference as inference
-
-    monkeypatch.setattr(inference, "GEMM_AGENTS", 2)
+    _agents_products(monkeypatch, products)
     cfg, ds, model = _setup("basis", episodes=4)
     many, batch = OnlineInference(model, cfg.inference, agents=4), S2Inference(model, cfg.inference, 4)
     for t in range(ds.tau):
@@ -254,6 +267,41 @@ def test_agents_in_one_product_read_weights_changed_between_transitions(monkeypa
         with torch.no_grad():
             model.hypernet.linears[t % 3].weight.mul_(-1.5)
             model.transition.M.add_(0.01)
+
+
+def test_agents_on_onednn_products_each_get_the_same_s2_whatever_the_number_of_agents(monkeypatch):
+    """With oneDNN's products an agent's s2 is bitwise the same whatever other agents share the products (oneDNN
+    rounds a row the same whatever rows are beside it), on one thread and on two; torch.mm's is not always."""
+    _agents_products(monkeypatch, "onednn")
+    cfg, ds, model = _setup("basis", steps=2, episodes=7, tau=10)
+    before = torch.get_num_threads()
+    try:
+        got = {}
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for agents in (2, 7):
+                many = OnlineInference(model, cfg.inference, agents=agents)
+                assert many._state.onednn
+                for t in range(ds.tau):
+                    s2 = many.observe(ds.obs[:agents, t], ds.actions[:agents, t], ds.obs[:agents, t + 1])
+                got[threads, agents] = s2[:2]
+    finally:
+        torch.set_num_threads(before)
+    for s2 in got.values():
+        np.testing.assert_array_equal(s2, got[1, 2])
+    assert np.abs(got[1, 2]).max() > 0.01
+
+
+def test_onednn_takes_the_agents_products_only_off_intel_cpus_with_avx512():
+    """The rule behind `kernels.ONEDNN_OVER_MKL`, read from /proc/cpuinfo's text: MKL's own AVX-512 code runs on
+    Intel CPUs only."""
+    text = "processor\t: 0\nvendor_id\t: AuthenticAMD\nflags\t\t: fpu avx2 avx512f avx512bw\n\nprocessor\t: 1\n"
+    vendor, flags = kernels.cpu_vendor_and_flags(text)
+    assert vendor == "AuthenticAMD" and {"avx2", "avx512f"} <= flags
+    assert kernels.onednn_over_mkl(vendor, flags)
+    assert not kernels.onednn_over_mkl("AuthenticAMD", frozenset({"avx2", "fma"}))
+    assert not kernels.onednn_over_mkl("GenuineIntel", flags)
+    assert not kernels.onednn_over_mkl(*kernels.cpu_vendor_and_flags(""))
 
 
 @pytest.mark.parametrize("gemm", [False, True])

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from apclab import kernels
 from apclab.config import InferenceConfig
 from apclab.errors import ApclabError
 from apclab.kernels import linear
@@ -171,6 +172,11 @@ _VERSION = torch.Tensor._version.__get__  # a tensor's in-place version count
 GEMM_AGENTS = 4
 """From this many agents on, `AgentsS2Inference` runs each hypernet layer as one product of all agents' rows
 rather than agent after agent (faster from about there on, docs/performance.md)."""
+ONEDNN_AGENTS = 48
+"""From this many agents per torch thread on, where oneDNN's products beat MKL's (`kernels.ONEDNN_OVER_MKL`) and
+the model's `matmul` is "auto", those products are oneDNN's, with the bias and ReLU in the same call (below it
+oneDNN's fixed cost of about 25 us a call, and on two threads its split of few rows, lose to MKL,
+docs/performance.md)."""
 
 
 class _CompiledWeights:
@@ -279,7 +285,10 @@ class AgentsS2Inference(_CompiledWeights):
     all N agents' rows (`torch.mm` into buffers held here: N rows share each weight read, on torch's threads),
     and the compiled kernels do what lies between (biases and ReLUs, the basis inputs and error gradients, Adam;
     one-hot observations read their rows of M in place, `online_kernels.gathered_error_grads`, bit for bit the
-    inputs built): the same s2 to rounding. Against `S2Inference` both agree to rounding (tests/test_inference.py)."""
+    inputs built): the same s2 to rounding. From `ONEDNN_AGENTS` agents a thread on, on CPUs where oneDNN's
+    products are the faster, the products are oneDNN's, biases and ReLUs inside them; oneDNN rounds a row the
+    same whatever rows share its product, so an agent's s2 is then bitwise the same whatever the number of
+    agents or threads (MKL's differs in the last bit). Against `S2Inference` all agree to rounding (tests/test_inference.py)."""
 
     def __init__(self, model: APC, cfg: InferenceConfig, agents: int):
         super().__init__(model, cfg, "AgentsS2Inference")
@@ -290,6 +299,9 @@ class AgentsS2Inference(_CompiledWeights):
         self._m, self._v = np.zeros_like(self.s2), np.zeros_like(self.s2)  # Adam's moments
         self._k = np.zeros(agents, dtype=np.int64)  # each agent's Adam step count
         self.gemm = agents >= GEMM_AGENTS
+        # whether oneDNN may take the products (it does from ONEDNN_AGENTS agents a thread on)
+        self.onednn = (self.gemm and model.cfg.matmul == "auto" and self.dtype == np.float32
+                       and kernels.ONEDNN_OVER_MKL)
         if not self.gemm:
             self._u = np.empty((1, obs_dim, n_basis), dtype=self.dtype)
             return
@@ -330,10 +342,12 @@ class AgentsS2Inference(_CompiledWeights):
         """One transition per agent: s_t (N, n), a_t (N,), s_next (N, n) -> s2 (N, d) (updated in place by the
         next call: copy it to keep it)."""
         c = self.cfg
-        if self._layout() and self.gemm:  # each layer's W^T (in, out), W (out, in) for the gradient, bias
+        if self._layout() and self.gemm:  # each layer's W^T (in, out) and W (out, in), one for the forward product
+            # and the other for the gradient's (which is which: the kernel's), and its bias
             w_in_t, b_in, w_hid_t, b_hid, w_out_t, b_out, _ = self._weights
             pairs = [(w_in_t, b_in), *zip(w_hid_t, b_hid, strict=True), (w_out_t, b_out)]
             self._layers = [(torch.from_numpy(w), torch.from_numpy(w.T.copy()), b) for w, b in pairs]
+            self._biases = [torch.from_numpy(b) for _, b in pairs]
         s, a, target = self._checked(s_t, a_t, s_next, len(self.s2))
         if not self.gemm:
             self._kernels.agents_inference_steps(
@@ -346,11 +360,15 @@ class AgentsS2Inference(_CompiledWeights):
         one_hot = kern.one_hot_rows(s, a, self.model.n_actions, self._rows[:, 0])
         if not one_hot:
             kern.agents_lower_inputs(s, self._weights[-1], a, self._u)
+        onednn = self.onednn and len(self.s2) >= ONEDNN_AGENTS * torch.get_num_threads()
         for _ in range(c.steps_per_transition):
             x = self._ts2
-            for i, (w_t, _, b) in enumerate(self._layers):  # forward: z_i = ReLU(z_{i-1} W_i^T + b_i), w the last
-                torch.mm(x, w_t, out=self._tz[i])
-                kern.add_bias(self._z[i], b, i < last)
+            for i, (w_t, w, b) in enumerate(self._layers):  # forward: z_i = ReLU(z_{i-1} W_i^T + b_i), w the last
+                if onednn:
+                    self._tz[i].copy_(linear(x, w, self._biases[i], i < last))
+                else:
+                    torch.mm(x, w_t, out=self._tz[i])
+                    kern.add_bias(self._z[i], b, i < last)
                 x = self._tz[i]
             if one_hot:
                 kern.gathered_error_grads(self._z[last], self._rows, cells, target[:, None], 1.0, self._g_w)
@@ -358,7 +376,10 @@ class AgentsS2Inference(_CompiledWeights):
                 kern.agents_error_grads(self._z[last], self._u, target, self._g_w)
             g = self._tg_w
             for i in range(last, -1, -1):  # back to s2, through each layer's inputs' ReLU
-                torch.mm(g, self._layers[i][1], out=self._tg[i])
+                if onednn:  # g W_i = g (W_i^T)^T, oneDNN's product of g and V = W_i^T
+                    self._tg[i].copy_(linear(g, self._layers[i][0]))
+                else:
+                    torch.mm(g, self._layers[i][1], out=self._tg[i])
                 if i:
                     kern.through_relu(self._g[i], self._z[i - 1])
                 g = self._tg[i]

@@ -14,6 +14,8 @@ oneDNN has no bf16 products, and they go to torch.matmul (`HAVE_ONEDNN_BF16`), m
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 MATMULS = ("auto", "torch")
@@ -23,6 +25,33 @@ HAVE_ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
 # oneDNN's bfloat16 products need AVX512-BF16, AMX or (emulated) AVX-512; on an AVX2 CPU it cannot build them,
 # and bf16 products go to torch.matmul's own (fp32 sums as well)
 HAVE_ONEDNN_BF16 = HAVE_ONEDNN and bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+
+
+def cpu_vendor_and_flags(cpuinfo: str | None = None) -> tuple[str, frozenset[str]]:
+    """The first CPU's `vendor_id` and `flags` in /proc/cpuinfo (or in the text given); ("", {}) where there is
+    none (not Linux)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return "", frozenset()
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    return fields.get("vendor_id", ""), frozenset(fields.get("flags", "").split())
+
+
+def onednn_over_mkl(vendor: str, flags: frozenset[str]) -> bool:
+    """Whether oneDNN's fp32 products beat MKL's on this CPU for torch.mm's own shapes: off Intel CPUs MKL runs
+    its AVX2 code, so on an AVX-512 CPU of another vendor oneDNN's AVX-512 kernels are faster (about 1.4x for
+    (64, 256) x (256, 256) on an AMD EPYC Zen 5, 2x at 256 rows); on Intel CPUs MKL is (a Xeon: 95 against
+    204 us at 64 rows), and on AVX2 CPUs the two are even (docs/performance.md). A rule on the CPU, not a
+    timing, so that the choice, and with it the rounding, is the same at every run on a machine."""
+    return vendor not in ("", "GenuineIntel") and "avx512f" in flags
+
+
+ONEDNN_OVER_MKL = HAVE_ONEDNN and onednn_over_mkl(*cpu_vendor_and_flags())
 
 
 def onednn(x: torch.Tensor, matmul: str, min_rows: int = MIN_ROWS) -> bool:
