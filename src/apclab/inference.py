@@ -176,7 +176,9 @@ ONEDNN_AGENTS = 48
 """From this many agents per torch thread on, where oneDNN's products beat MKL's (`kernels.ONEDNN_OVER_MKL`) and
 the model's `matmul` is "auto", those products are oneDNN's, with the bias and ReLU in the same call (below it
 oneDNN's fixed cost of about 25 us a call, and on two threads its split of few rows, lose to MKL,
-docs/performance.md)."""
+docs/performance.md). The first and last layers' narrow products alone would be faster on MKL at 64 rows (16
+against 32 us), but MKL's rows are not batch-invariant: all the products are oneDNN's, so that an agent's s2
+does not depend on the others."""
 
 
 class _CompiledWeights:
