@@ -244,6 +244,13 @@ def main() -> None:
     hcfg = replace(bcfg, model=replace(bcfg.model, precision="bf16"))
     bmodel, bopt = build(bcfg, ds.obs_dim, 4)
     hmodel, hopt = build(hcfg, ds.obs_dim, 4)
+    # one warm-up update each, as the naive side had its episode above: a process's first update pays once for
+    # what every later one reuses (numba's kernels loaded, oneDNN's primitives made: about 0.4 s here), which
+    # would otherwise fall into the first round
+    warm = np.arange(args.batch) % ds.n_episodes
+    train_step(bmodel, bopt, bcfg, obs[warm], act[warm])
+    if have_bf16:
+        train_step(hmodel, hopt, hcfg, obs[warm], act[warm])
     for r in range(args.rounds):
         t0 = time.perf_counter()
         for i in range(args.naive_episodes):
