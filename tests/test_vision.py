@@ -14,7 +14,7 @@ import torch
 from apclab.checkpoint import latest_checkpoint
 from apclab.config import parse_set, preset
 from apclab.vision.batchnorm import BatchNorm2d, channels_last
-from apclab.vision.evaluation import _Windowed, dims_for, infer_s2_by_errors, ssim
+from apclab.vision.evaluation import _Windowed, dims_for, infer_s2_by_errors, raw_baselines, raw_features, ssim
 from apclab.vision.frames import FramesWriter, base_meta, open_frames, write_chunk
 from apclab.vision.model import VisionAPC, frames_to_input, grain, low_res
 from apclab.vision.training import frame_sse, load_batch, losses, train_vision
@@ -22,11 +22,12 @@ from apclab.vision.training import frame_sse, load_batch, losses, train_vision
 DEBUG = preset("debug")
 
 
-def synthetic(path, episodes: int = 64, tau: int = 4, size: int = 16, seed: int = 0):
+def synthetic(path, episodes: int = 64, tau: int = 4, size: int = 16, seed: int = 0,
+              hues=((1.0, 0.2, 0.2), (0.2, 0.3, 1.0))):
     """A world with a known optimum: each frame is one colour; the room sets the hue, action 0 darkens by 60,
     1 brightens by 60, 2 changes nothing; depth is 1 m. Copying the last frame is wrong on 2 of 3 steps."""
     rng = np.random.default_rng(seed)
-    hues = np.array([[1.0, 0.2, 0.2], [0.2, 0.3, 1.0]])
+    hues = np.array(hues)
     labels = np.arange(episodes) % 2
     actions = rng.integers(0, 3, size=(episodes, tau))
     level = np.empty((episodes, tau + 1))
@@ -669,3 +670,41 @@ def test_frame_sse_is_autograds_square_bit_for_bit():
         assert torch.equal(ours, autograds)
     assert torch.autograd.gradcheck(frame_sse, (torch.rand(2, 4, 3, 3, dtype=torch.float64, requires_grad=True),
                                                 torch.rand(2, 4, 3, 3, dtype=torch.float64, requires_grad=True)))
+
+
+def test_raw_features_are_the_first_frame_at_low_res_and_a_histogram_of_every_frames_colours(tmp_path):
+    ds = synthetic(tmp_path / "f.frames", episodes=6, tau=3, size=16)
+    cfg = replace(DEBUG, vision=replace(DEBUG.vision, low_res=4))
+    idx = np.array([0, 3, 5])
+    got = raw_features(ds, idx, cfg)
+    x, _, _ = load_batch(ds, idx, cfg, torch.device("cpu"))
+    assert got["first_frame"].shape == (3, 3 * 4 * 4) and got["colours"].shape == (3, 512)
+    np.testing.assert_allclose(got["first_frame"], low_res(x[:, 0, :3], 4).flatten(1).numpy(), rtol=0, atol=0)
+    np.testing.assert_allclose(got["colours"].sum(1), 1.0, rtol=1e-6)
+    # every frame is one colour: a frame's 256 pixels put 1/4 of the episode's mass (4 frames) in its one bin
+    for row, frames in zip(got["colours"], x[:, :, :3, 0, 0].numpy(), strict=True):
+        want = np.zeros(512)
+        for r, g, b in np.minimum((frames * 8).astype(int), 7):
+            want[(r * 8 + g) * 8 + b] += 0.25
+        np.testing.assert_allclose(row, want, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("alike", [False, True])
+def test_raw_baselines_tell_rooms_of_two_hues_apart_and_not_rooms_of_one(tmp_path, alike):
+    """The trivial baselines beside s2's room scores: rooms of two hues are told apart from raw frames alone
+    (kNN 1 on both, KMeans on the first frames ARI 1); two rooms of one hue, whose frames differ only by a
+    brightness that does not depend on the room, are not (ARI near 0, kNN near chance). (These frames are one
+    colour each, so two histograms of one hue at other brightnesses share no bin: KMeans cannot group them,
+    and the colours' ARI is not asserted for two hues.)"""
+    hues = ((1.0, 0.2, 0.2), (1.0, 0.2, 0.2)) if alike else ((1.0, 0.2, 0.2), (0.2, 0.3, 1.0))
+    train = synthetic(tmp_path / "train.frames", episodes=40, hues=hues)
+    held = synthetic(tmp_path / "held.frames", episodes=40, seed=1, hues=hues)
+    got = raw_baselines(train, held, np.arange(40), np.arange(40), DEBUG)
+    assert set(got) == {"room_accuracy_raw_first_frame", "ari_raw_first_frame", "room_accuracy_raw_colours",
+                        "ari_raw_colours"}
+    if alike:
+        assert got["ari_raw_colours"] < 0.2 and got["ari_raw_first_frame"] < 0.2
+        assert got["room_accuracy_raw_colours"] < 0.75 and got["room_accuracy_raw_first_frame"] < 0.75
+    else:
+        assert got["room_accuracy_raw_first_frame"] == got["room_accuracy_raw_colours"] == 1.0
+        assert got["ari_raw_first_frame"] == 1.0

@@ -290,7 +290,8 @@ class AgentsS2Inference(_CompiledWeights):
     inputs built): the same s2 to rounding. From `ONEDNN_AGENTS` agents a thread on, on CPUs where oneDNN's
     products are the faster, the products are oneDNN's, biases and ReLUs inside them; oneDNN rounds a row the
     same whatever rows share its product, so an agent's s2 is then bitwise the same whatever the number of
-    agents or threads (MKL's differs in the last bit). Against `S2Inference` all agree to rounding (tests/test_inference.py)."""
+    agents or threads (MKL's differs in the last bit). Against `S2Inference` all agree to rounding
+    (tests/test_inference.py)."""
 
     def __init__(self, model: APC, cfg: InferenceConfig, agents: int):
         super().__init__(model, cfg, "AgentsS2Inference")

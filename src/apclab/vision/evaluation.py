@@ -6,6 +6,11 @@ frame enters what predicts it. `psnr_in_sample`: one s2 from all T+1 frames of t
 the targets among them: what s2 can encode of frames it has seen, not a forecast. The rollouts (`rollout_psnr`,
 keyed by k) imagine x_{t+k} from frame t, s2_t and the k actions taken, on the model's own predictions.
 
+Beside s2's room scores, two trivial baselines that no model is in (`*_raw_first_frame`, `*_raw_colours`): the
+same kNN and KMeans on the episode's first frame as the amortized encoder sees it (RGB at `vision.low_res`), and
+on the histogram of the colours of all its frames (`raw_features`). A reader sees how much of a room score the
+frames' colours alone give.
+
 PSNR is `10 log10(1 / MSE)` with the MSE pooled over every predicted frame and pixel of the episodes (frames in
 [0, 1]); pooling keeps it finite when a frame does not change (the agent walking into a wall). SSIM is the mean
 over frames of the usual 11x11 Gaussian-window SSIM (sigma 1.5) of the RGB channels.
@@ -22,7 +27,7 @@ from apclab.analysis import cluster_scores, knn_accuracy
 from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.vision.frames import FramesDataset
-from apclab.vision.model import VisionAPC
+from apclab.vision.model import VisionAPC, low_res
 from apclab.vision.training import frame_sse, grain_error, load_batch
 
 CHUNK = 32  # episodes evaluated at once: bounds memory
@@ -196,6 +201,40 @@ def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, dev
     return torch.cat(out).numpy()
 
 
+COLOUR_LEVELS = 8  # levels a channel in `raw_features`' colour histogram: 8^3 = 512 bins
+
+
+def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, np.ndarray]:
+    """Two descriptions of episodes idx with no model in them, for the trivial baselines beside s2's scores:
+    `first_frame`, frame 0's RGB area-averaged to `vision.low_res` (what the amortized encoder sees of it),
+    (len(idx), 3 L L); `colours`, the histogram of the RGB colours of every pixel of every frame of the episode
+    (`COLOUR_LEVELS` levels a channel), each episode's summing to 1: what colours the walk saw, and how much of
+    the view each filled, whatever the order and place, (len(idx), 512)."""
+    first, colours, q = [], [], COLOUR_LEVELS
+    for i in range(0, len(idx), CHUNK):
+        x, _, _ = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))
+        rgb = x[:, :, :3]  # (B, T+1, 3, S, S) in [0, 1]
+        first.append(low_res(rgb[:, 0], cfg.vision.low_res).flatten(1))
+        level = (rgb * q).long().clamp_(0, q - 1)
+        bins = ((level[:, :, 0] * q + level[:, :, 1]) * q + level[:, :, 2]).flatten(1)  # (B, pixels)
+        counts = torch.zeros(len(bins), q**3).scatter_add_(1, bins, torch.ones_like(bins, dtype=torch.float32))
+        colours.append(counts / bins.shape[1])
+    return {"first_frame": torch.cat(first).numpy(), "colours": torch.cat(colours).numpy()}
+
+
+def raw_baselines(train_ds: FramesDataset, ds: FramesDataset, idx: np.ndarray, ref: np.ndarray, cfg: Config
+                  ) -> dict[str, float]:
+    """`room_accuracy_raw_*` (the same kNN as s2's, fit on the reference episodes ref of train_ds) and
+    `ari_raw_*` (the same KMeans) of `raw_features` on episodes idx of ds."""
+    got, fit = raw_features(ds, idx, cfg), raw_features(train_ds, ref, cfg)
+    labels, ref_labels = ds.labels[idx], train_ds.labels[ref]
+    out = {}
+    for name, z in got.items():
+        out[f"room_accuracy_raw_{name}"] = knn_accuracy(fit[name], ref_labels, z, labels, cfg.eval.knn_k)
+        out[f"ari_raw_{name}"] = cluster_scores(z, labels)["ari"]
+    return out
+
+
 @torch.no_grad()
 def predict_frames(model: VisionAPC, s2: torch.Tensor, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
     """x_hat_{t+1} for every transition, teacher-forced, under s2 (B, d) or s2_t (B, T, d): (B, T, 4, S, S)."""
@@ -228,7 +267,7 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
     room classifier fit on the first `reference` episodes of `train_ds`. `s2_out`, if given, receives the
     held-out episodes' s2 (`amortized`; with `prediction_errors`, `pe` from 0 and `pe_refined` from the
     amortized guess). Without `forecasts`, only the scores of s2 and `psnr_in_sample` (and the `*_pe*` ones):
-    none of the causal predictions, copying, another room's s2 or rollouts."""
+    none of the causal predictions, copying, another room's s2, rollouts or the raw-frame baselines."""
     if ds.size != model.size or ds.n_actions != model.n_actions:
         raise ApclabError(f"{ds.path}: frames of {ds.size}x{ds.size} and {ds.n_actions} actions; the model was "
                           f"trained on {model.size}x{model.size} and {model.n_actions}")
@@ -280,6 +319,7 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
                   "rollout_ssim_copy": {str(k): copied[k].mean_ssim() for k in ks},
                   "rollout_psnr_depth": {str(k): rolled[k].psnr("depth") for k in ks},
                   "rollout_starts": {str(k): n * (ds.tau - k + 1) for k in ks}})
+        m.update(raw_baselines(train_ds, ds, idx, ref, cfg))
     else:
         m["psnr_in_sample"] = pools["in_sample"].psnr("rgb")
     m["share_episodes_leaving_start_room"] = left / n
