@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apclab.analysis import cluster_scores, knn_accuracy
-from apclab.vision.evaluation import CHUNK, raw_features
+from apclab.vision.evaluation import CHUNK, raw_features, room_scores
 from apclab.vision.frames import open_frames
 from apclab.vision.model import VisionAPC, low_res
 from apclab.vision.training import load_batch, load_vision_run
@@ -48,8 +47,9 @@ def stages(model: VisionAPC, ds, idx: np.ndarray, cfg) -> dict[str, np.ndarray]:
 
 
 def scores(fit: dict, got: dict, ref_labels, labels, k: int) -> dict[str, dict[str, float]]:
-    return {name: {"room_accuracy": knn_accuracy(fit[name], ref_labels, z, labels, k),
-                   "ari": cluster_scores(z, labels)["ari"], "dims": int(z.shape[1])} for name, z in got.items()}
+    """`room_scores` of each stage, and how many numbers it has."""
+    return {name: {**row, "dims": int(got[name].shape[1])}
+            for name, row in room_scores(fit, got, ref_labels, labels, k).items()}
 
 
 def main() -> None:

@@ -4,12 +4,13 @@ within its bounds), its three figures and summary.md; a second run reuses the da
 import json
 import math
 
+import numpy as np
 import pytest
 
 from apclab.config import preset
 from apclab.envs.egocentric import render_available
 from apclab.experiments import EXPERIMENTS, run_experiment
-from apclab.vision.evaluation import evaluate_vision
+from apclab.vision.evaluation import evaluate_vision, raw_baselines
 from apclab.vision.frames import open_frames
 from apclab.vision.training import load_vision_run
 
@@ -58,6 +59,9 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     few = evaluate_vision(model, cfg, train, held, episodes=6, reference=6, prediction_errors=False,
                           forecasts=False)
     assert few == {k: full[k] for k in few} and "psnr_in_sample" in few
+    # the raw baselines from the frames the evaluation read are those of the episodes read again
+    again_raw = raw_baselines(train, held, np.arange(6), np.arange(6), cfg)
+    assert again_raw == {k: full[k] for k in again_raw}
     assert not {"psnr_causal", "psnr_copy_last_frame", "rollout_psnr", "psnr_causal_other_room_s2"} & set(few)
 
 

@@ -204,35 +204,44 @@ def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, dev
 COLOUR_LEVELS = 8  # levels a channel in `raw_features`' colour histogram: 8^3 = 512 bins
 
 
+def _raw_of(x: torch.Tensor, size: int) -> dict[str, torch.Tensor]:
+    """`raw_features` of a batch of episodes x (B, T+1, 4, S, S) in [0, 1]."""
+    q, rgb = COLOUR_LEVELS, x[:, :, :3]
+    level = (rgb * q).long().clamp_(0, q - 1)
+    bins = ((level[:, :, 0] * q + level[:, :, 1]) * q + level[:, :, 2]).flatten(1)  # (B, pixels)
+    offsets = torch.arange(len(bins), device=bins.device)[:, None] * q**3  # each episode's own 512 bins
+    counts = torch.bincount((bins + offsets).flatten(), minlength=len(bins) * q**3).view(len(bins), q**3)
+    return {"first_frame": low_res(rgb[:, 0], size).flatten(1).cpu(), "colours": (counts / bins.shape[1]).cpu()}
+
+
 def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, np.ndarray]:
     """Two descriptions of episodes idx with no model in them, for the trivial baselines beside s2's scores:
     `first_frame`, frame 0's RGB area-averaged to `vision.low_res` (what the amortized encoder sees of it),
     (len(idx), 3 L L); `colours`, the histogram of the RGB colours of every pixel of every frame of the episode
     (`COLOUR_LEVELS` levels a channel), each episode's summing to 1: what colours the walk saw, and how much of
     the view each filled, whatever the order and place, (len(idx), 512)."""
-    first, colours, q = [], [], COLOUR_LEVELS
-    for i in range(0, len(idx), CHUNK):
-        x, _, _ = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))
-        rgb = x[:, :, :3]  # (B, T+1, 3, S, S) in [0, 1]
-        first.append(low_res(rgb[:, 0], cfg.vision.low_res).flatten(1))
-        level = (rgb * q).long().clamp_(0, q - 1)
-        bins = ((level[:, :, 0] * q + level[:, :, 1]) * q + level[:, :, 2]).flatten(1)  # (B, pixels)
-        counts = torch.zeros(len(bins), q**3).scatter_add_(1, bins, torch.ones_like(bins, dtype=torch.float32))
-        colours.append(counts / bins.shape[1])
-    return {"first_frame": torch.cat(first).numpy(), "colours": torch.cat(colours).numpy()}
+    parts = [_raw_of(load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0], cfg.vision.low_res)
+             for i in range(0, len(idx), CHUNK)]
+    return {name: torch.cat([p[name] for p in parts]).numpy() for name in ("first_frame", "colours")}
 
 
-def raw_baselines(train_ds: FramesDataset, ds: FramesDataset, idx: np.ndarray, ref: np.ndarray, cfg: Config
-                  ) -> dict[str, float]:
+def room_scores(fit: dict[str, np.ndarray], got: dict[str, np.ndarray], ref_labels: np.ndarray, labels: np.ndarray,
+                k: int) -> dict[str, dict[str, float]]:
+    """s2's two room scores for each description `name` of the episodes: `room_accuracy` (the k-NN fit on
+    fit[name], the reference episodes', scored on got[name]) and `ari` (KMeans on got[name])."""
+    return {name: {"room_accuracy": knn_accuracy(fit[name], ref_labels, z, labels, k),
+                   "ari": cluster_scores(z, labels)["ari"]} for name, z in got.items()}
+
+
+def raw_baselines(train_ds: FramesDataset, ds: FramesDataset, idx: np.ndarray, ref: np.ndarray, cfg: Config,
+                  got: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """`room_accuracy_raw_*` (the same kNN as s2's, fit on the reference episodes ref of train_ds) and
-    `ari_raw_*` (the same KMeans) of `raw_features` on episodes idx of ds."""
-    got, fit = raw_features(ds, idx, cfg), raw_features(train_ds, ref, cfg)
-    labels, ref_labels = ds.labels[idx], train_ds.labels[ref]
-    out = {}
-    for name, z in got.items():
-        out[f"room_accuracy_raw_{name}"] = knn_accuracy(fit[name], ref_labels, z, labels, cfg.eval.knn_k)
-        out[f"ari_raw_{name}"] = cluster_scores(z, labels)["ari"]
-    return out
+    `ari_raw_*` (the same KMeans) of `raw_features` on episodes idx of ds (`got`: those features, if already
+    made)."""
+    got = raw_features(ds, idx, cfg) if got is None else got
+    scores = room_scores(raw_features(train_ds, ref, cfg), got, train_ds.labels[ref], ds.labels[idx],
+                         cfg.eval.knn_k)
+    return {f"{score}_raw_{name}": v for name, row in scores.items() for score, v in row.items()}
 
 
 @torch.no_grad()
@@ -285,10 +294,12 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
                                   "pe_refined")}
     rolled = {k: _Pool() for k in ks}
     copied = {k: _Pool() for k in ks}
-    s2_pe, s2_refined, left = [], [], 0
+    s2_pe, s2_refined, raw, left = [], [], [], 0
     for i in range(0, n, CHUNK):
         x, a, rooms = load_batch(ds, idx[i : i + CHUNK], cfg, dev)
         left += int((rooms != rooms[:, :1]).any(1).sum())
+        if forecasts:  # the raw-frame baselines' features, from the frames read here
+            raw.append(_raw_of(x, cfg.vision.low_res))
         z = torch.as_tensor(s2[i : i + CHUNK], device=dev)
         pools["in_sample"].add(predict_frames(model, z, x, a), x[:, 1:])
         if forecasts:
@@ -319,7 +330,8 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
                   "rollout_ssim_copy": {str(k): copied[k].mean_ssim() for k in ks},
                   "rollout_psnr_depth": {str(k): rolled[k].psnr("depth") for k in ks},
                   "rollout_starts": {str(k): n * (ds.tau - k + 1) for k in ks}})
-        m.update(raw_baselines(train_ds, ds, idx, ref, cfg))
+        m.update(raw_baselines(train_ds, ds, idx, ref, cfg,
+                               got={name: torch.cat([r[name] for r in raw]).numpy() for name in raw[0]}))
     else:
         m["psnr_in_sample"] = pools["in_sample"].psnr("rgb")
     m["share_episodes_leaving_start_room"] = left / n
