@@ -708,3 +708,53 @@ def test_raw_baselines_tell_rooms_of_two_hues_apart_and_not_rooms_of_one(tmp_pat
     else:
         assert got["room_accuracy_raw_first_frame"] == got["room_accuracy_raw_colours"] == 1.0
         assert got["ari_raw_first_frame"] == 1.0
+
+
+def test_vicreg_by_hand_and_against_its_reference_form():
+    """`vicreg` is 0 on two equal views whose dimensions spread (std >= 1) and are uncorrelated (a 2x2
+    Hadamard pattern); 25 x (1 - sqrt(eps)) on views collapsed to a point; and on random views the reference
+    implementation's three terms written with torch.cov and mse_loss."""
+    from apclab.vision.training import vicreg
+
+    z = 2.0 * torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+    assert float(vicreg(z, z)) == 0.0
+    zeros = torch.zeros(8, 3)
+    assert float(vicreg(zeros, zeros)) == pytest.approx(25 * (1 - 1e-2), rel=1e-6)
+    torch.manual_seed(0)
+    a, b = 0.3 * torch.randn(16, 5), 0.3 * torch.randn(16, 5) + 0.1
+
+    def ref_terms(z):
+        c = torch.cov(z.T)
+        return torch.relu(1 - torch.sqrt(z.var(0) + 1e-4)).mean(), (c - torch.diag(c.diagonal())).pow(2).sum() / 5
+
+    (va, ca), (vb, cb) = ref_terms(a), ref_terms(b)
+    want = 25 * torch.nn.functional.mse_loss(a, b) + 25 * (va + vb) / 2 + ca + cb
+    torch.testing.assert_close(vicreg(a, b), want, rtol=1e-5, atol=1e-6)
+
+
+def test_the_vicreg_term_reads_the_two_halves_and_training_on_it_spreads_s2():
+    """With vision.vicreg_weight v the loss holds v x VICReg on the s2 of frames 0..T/2-1 and of the rest (none
+    without it, and the other terms are the same numbers); descending it spreads s2 over the batch (the
+    variance hinge falls); a negative weight is refused by name."""
+    from apclab.vision.training import vicreg
+
+    torch.manual_seed(0)
+    x, a = torch.rand(8, 6, 4, 16, 16), torch.randint(0, 3, (8, 5))
+    torch.manual_seed(0)
+    plain = losses(VisionAPC(DEBUG, 16, 3), DEBUG, x, a)
+    assert "vicreg" not in plain
+    cfg = parse_set(["vision.vicreg_weight=0.5"], DEBUG)
+    torch.manual_seed(0)
+    m = VisionAPC(cfg, 16, 3)
+    terms = losses(m, cfg, x, a)
+    torch.testing.assert_close(terms["pred"], plain["pred"], rtol=1e-6, atol=1e-4)
+    with torch.no_grad():
+        want = 0.5 * vicreg(m.infer_s2(x[:, :3]), m.infer_s2(x[:, 3:]))
+    torch.testing.assert_close(terms["vicreg"], want, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(terms["loss"], terms["pred"] + terms["prior"] + terms["vicreg"])
+    before, spread_before = float(terms["vicreg"]), float(m.infer_s2(x).std(0).mean())
+    descended = _descended(cfg, x, a, steps=80)
+    after, spread_after = float(losses(descended, cfg, x, a)["vicreg"]), float(descended.infer_s2(x).std(0).mean())
+    assert after < 0.5 * before and spread_after > 2 * spread_before, (before, after, spread_before, spread_after)
+    with pytest.raises(Exception, match=r"vision.vicreg_weight: must be >= 0, got -1"):
+        parse_set(["vision.vicreg_weight=-1"], DEBUG)

@@ -178,6 +178,8 @@ class VisionConfig:
     """weight of the error of the next frame's texture grain (its RGB gradients' RMS per cell) in the loss; 0: none"""
     grain_cell: int = 8
     """side in pixels of the cells over which `grain_weight`'s texture grain is pooled (a divisor of the frame)"""
+    vicreg_weight: float = 0.0
+    """weight of VICReg's loss (Bardes et al. 2022) on the s2 of the episode's two halves of frames; 0: none"""
     rollout_weight: float = 0.0
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
@@ -202,6 +204,7 @@ class VisionConfig:
         _nonnegative("vision.latent_weight", self.latent_weight)
         _nonnegative("vision.rollout_weight", self.rollout_weight)
         _nonnegative("vision.grain_weight", self.grain_weight)
+        _nonnegative("vision.vicreg_weight", self.vicreg_weight)
         _nonnegative("vision.bn_batches", self.bn_batches)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max", "both"))

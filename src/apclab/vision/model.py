@@ -169,7 +169,10 @@ class ContextEncoder(nn.Module):
         return pooled.reshape(b, t, -1)
 
     def forward(self, low: torch.Tensor) -> torch.Tensor:
-        f = self.features(low)
+        return self.pooled(self.features(low))
+
+    def pooled(self, f: torch.Tensor) -> torch.Tensor:
+        """s2 from the frames' pooled features (`features`): (B, T, F) -> (B, d)."""
         if self.pool == "both":  # the max half over frames by max, the mean half by mean
             half = f.shape[-1] // 2
             return self.mix(torch.cat([f[..., :half].amax(1), f[..., half:].mean(1)], dim=-1))
@@ -178,7 +181,10 @@ class ContextEncoder(nn.Module):
     def prefixes(self, low: torch.Tensor) -> torch.Tensor:
         """s2 of every prefix of the sequence, online: (B, T, C, L, L) -> (B, T, d), row t from frames 0..t
         (a running max or mean over the frames' features; the last row is `forward`'s)."""
-        f = self.features(low)
+        return self.pooled_prefixes(self.features(low))
+
+    def pooled_prefixes(self, f: torch.Tensor) -> torch.Tensor:
+        """`prefixes` from the frames' pooled features: (B, T, F) -> (B, T, d)."""
         if self.pool == "max":
             return self.mix(f.cummax(1).values)
         mean = f.cumsum(1) / torch.arange(1, f.shape[1] + 1, dtype=f.dtype, device=f.device)[:, None]
@@ -286,11 +292,15 @@ class VisionAPC(nn.Module):
         """Amortized inference: the episode's frames (B, T+1, 4, S, S) -> s2 (B, d), from their 24x24 RGB
         versions (the paper's "resized images"), or RGB-D with `vision.context_input` "rgbd" (depth tells
         rooms of one look apart by their size and shape)."""
-        return self.context(low_res(x[:, :, self.context_channels], self.low_res_size))
+        return self.context(self.context_input(x))
 
     def infer_s2_causal(self, x: torch.Tensor) -> torch.Tensor:
         """Amortized inference online: frames (B, T, 4, S, S) -> s2 (B, T, d), s2_t from frames 0..t only."""
-        return self.context.prefixes(low_res(x[:, :, self.context_channels], self.low_res_size))
+        return self.context.prefixes(self.context_input(x))
+
+    def context_input(self, x: torch.Tensor) -> torch.Tensor:
+        """x^(2): what the amortized encoder reads of frames (B, T, 4, S, S) -> (B, T, C, L, L)."""
+        return low_res(x[:, :, self.context_channels], self.low_res_size)
 
     def top_down(self, s2: torch.Tensor) -> torch.Tensor:
         """Eq. 5: e_T = H(s2), (..., d) -> (..., E)."""

@@ -9,6 +9,8 @@ x_{t+1}), and descends
         [+ g c^2 mean_t ||grain_hat_{t+1} - grain(x_{t+1})||^2  with vision.grain_weight g > 0: the next frame's
            texture grain (`model.grain`, per cell of c x c pixels, c = vision.grain_cell) from [s_hat_{t+1}, e],
            c^2 so that each cell's error counts as the pixels it covers]
+        [+ v VICReg(s2(x_0..x_{T/2-1}), s2(x_{T/2}..x_T))  with vision.vicreg_weight v > 0: the s2 of the
+           episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`)]
         [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
            open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
@@ -62,7 +64,11 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     the forward pass ran under bf16 autocast."""
     w = cfg.vision.latent_weight
     s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
-    s2 = model.infer_s2_causal(x[:, :-1]) if cfg.vision.causal_s2 else model.infer_s2(x)  # (B, T, d) or (B, d)
+    if cfg.vision.vicreg_weight:  # every frame's context features once: the halves' s2 and the online s2
+        f = model.context.features(model.context_input(x))
+        s2 = model.context.pooled_prefixes(f[:, :-1]) if cfg.vision.causal_s2 else model.context.pooled(f)
+    else:
+        s2 = model.infer_s2_causal(x[:, :-1]) if cfg.vision.causal_s2 else model.infer_s2(x)  # (B, T, d) or (B, d)
     e = model.top_down(s2)
     hs = model.hidden(e, model.lower_inputs(s[:, : a.shape[1]], a))
     s_hat = torch.relu(model.W4(hs))
@@ -72,6 +78,11 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     if cfg.vision.grain_weight:
         out["grain"] = grain_error(model, cfg, s_hat, e, x[:, 1:]).mean()
         out["loss"] = out["loss"] + out["grain"]
+    if cfg.vision.vicreg_weight:  # the s2 of frames 0..T/2-1 and of the rest: the room is what they share
+        half = f.shape[1] // 2
+        first, second = model.context.pooled(f[:, :half]).float(), model.context.pooled(f[:, half:]).float()
+        out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
+        out["loss"] = out["loss"] + out["vicreg"]
     if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
         k = cfg.vision.rollout_steps
         e_t = e if e.dim() == 3 else e[:, None].expand(-1, a.shape[1], -1)
@@ -92,6 +103,24 @@ def grain_error(model: VisionAPC, cfg: Config, s_hat: torch.Tensor, e: torch.Ten
     c = cfg.vision.grain_cell
     d = model.predict_grain(s_hat, e).float() - grain(x_next, c)
     return cfg.vision.grain_weight * c * c * (d * d).sum((-3, -2, -1))
+
+
+def vicreg(a: torch.Tensor, b: torch.Tensor, gamma: float = 1.0, eps: float = 1e-4) -> torch.Tensor:
+    """VICReg's loss (Bardes, Ponce, LeCun 2022, as its reference implementation computes it, coefficients
+    25, 25, 1) on two views (B, d) of the same episodes: 25 x the mean squared difference (invariance),
+    + 25 x the mean over views and dimensions of max(0, gamma - std over the batch) (each dimension spreads),
+    + the squared off-diagonal covariances / d, summed over the views (dimensions uncorrelated). The last two
+    keep s2 from using one or two of its dimensions."""
+    d = a.shape[1]
+
+    def spread(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z = z - z.mean(0)
+        c = (z.T @ z) / (z.shape[0] - 1)
+        off_diagonal = c.square().sum() - c.diagonal().square().sum()
+        return torch.relu(gamma - torch.sqrt(z.var(0) + eps)).mean(), off_diagonal / d
+
+    (va, ca), (vb, cb) = spread(a), spread(b)
+    return 25.0 * (a - b).square().mean() + 25.0 * (va + vb) / 2 + (ca + cb)
 
 
 class _FrameSSE(torch.autograd.Function):
