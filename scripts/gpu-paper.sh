@@ -6,8 +6,9 @@
 #
 # EPOCHS (default 20; the paper trains 500, far past a 10-minute budget) and WORKERS (collection processes,
 # default 8) may be set in the environment. Training runs under bf16 autocast with 4 DataLoader workers
-# reading the next minibatches. The lower level reads depth and s2 pools by max, as in the `small` preset
-# (docs/experiments/home-clusters.md says why). Needs a CUDA build of torch and headless OpenGL (EGL).
+# reading the next minibatches. The lower level reads depth, s2 pools by max and the VICReg term is on (weight
+# 16), as in the `small` preset (docs/experiments/home-clusters.md says why). Needs a CUDA build of torch
+# and headless OpenGL (EGL).
 set -euo pipefail
 DIR=${1:-runs/gpu-paper}
 HOME_FILE=${2:-builtin}
@@ -16,4 +17,4 @@ BIN=${BIN:-.venv/bin}
 exec "$BIN/apclab" experiment home-clusters --preset paper --out "$DIR" \
   --set exp.home="$HOME_FILE" --set exp.device=cuda --set exp.workers="${WORKERS:-8}" \
   --set vision.epochs="${EPOCHS:-20}" --set vision.bf16=true --set vision.loader_workers=4 \
-  --set vision.lower_input=depth --set vision.context_pool=max
+  --set vision.lower_input=depth --set vision.context_pool=max --set vision.vicreg_weight=16

@@ -740,8 +740,9 @@ def test_the_vicreg_term_reads_the_two_halves_and_training_on_it_spreads_s2():
 
     torch.manual_seed(0)
     x, a = torch.rand(8, 6, 4, 16, 16), torch.randint(0, 3, (8, 5))
+    off = parse_set(["vision.vicreg_weight=0"], DEBUG)
     torch.manual_seed(0)
-    plain = losses(VisionAPC(DEBUG, 16, 3), DEBUG, x, a)
+    plain = losses(VisionAPC(off, 16, 3), off, x, a)
     assert "vicreg" not in plain
     cfg = parse_set(["vision.vicreg_weight=0.5"], DEBUG)
     torch.manual_seed(0)
@@ -752,9 +753,13 @@ def test_the_vicreg_term_reads_the_two_halves_and_training_on_it_spreads_s2():
         want = 0.5 * vicreg(m.infer_s2(x[:, :3]), m.infer_s2(x[:, 3:]))
     torch.testing.assert_close(terms["vicreg"], want, rtol=1e-5, atol=1e-6)
     assert torch.allclose(terms["loss"], terms["pred"] + terms["prior"] + terms["vicreg"])
-    before, spread_before = float(terms["vicreg"]), float(m.infer_s2(x).std(0).mean())
+    before, spread_before = float(terms["vicreg"].detach()), float(m.infer_s2(x).detach().std(0).mean())
     descended = _descended(cfg, x, a, steps=80)
-    after, spread_after = float(losses(descended, cfg, x, a)["vicreg"]), float(descended.infer_s2(x).std(0).mean())
+    with torch.no_grad():
+        after, spread_after = float(losses(descended, cfg, x, a)["vicreg"]), float(descended.infer_s2(x).std(0).mean())
     assert after < 0.5 * before and spread_after > 2 * spread_before, (before, after, spread_before, spread_after)
     with pytest.raises(Exception, match=r"vision.vicreg_weight: must be >= 0, got -1"):
         parse_set(["vision.vicreg_weight=-1"], DEBUG)
+    with pytest.raises(Exception, match=r"vision.vicreg_weight: .* vision.batch_size must be >= 2, got 1"):
+        parse_set(["vision.batch_size=1"], DEBUG)
+    assert parse_set(["vision.batch_size=1", "vision.vicreg_weight=0"], DEBUG).vision.batch_size == 1

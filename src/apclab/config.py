@@ -205,6 +205,9 @@ class VisionConfig:
         _nonnegative("vision.rollout_weight", self.rollout_weight)
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.vicreg_weight", self.vicreg_weight)
+        if self.vicreg_weight and self.batch_size < 2:
+            raise ConfigError(f"vision.vicreg_weight: its spread is over the batch, so vision.batch_size must be "
+                              f">= 2, got {self.batch_size}")
         _nonnegative("vision.bn_batches", self.bn_batches)
         _choice("vision.lower_input", self.lower_input, ("rgbd", "depth"))
         _choice("vision.context_pool", self.context_pool, ("mean", "max", "both"))
@@ -264,9 +267,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "inference": {"eta": 0.2, "steps_per_transition": 4, "window": "seen"},
         "train": {"batch_size": 128, "episodes": 192_000, "log_every": 50, "checkpoint_every": 250},
         # the image model (egocentric home): narrow residual nets that train on 2 CPU cores in minutes
-        # lower level on depth and s2 pooled by max: what makes s2 cluster by room (docs/experiments/home-clusters.md)
+        # lower level on depth, s2 pooled by max and VICReg on the two halves' s2: what makes s2 cluster by room
+        # (docs/experiments/home-clusters.md; the VICReg weight chosen on the validation homes)
         "vision": {"width": 8, "blocks": 1, "state_dim": 32, "context_width": 8, "context_hidden": 64,
-                   "lower_input": "depth", "context_pool": "max", "batch_size": 16, "epochs": 6.0},
+                   "lower_input": "depth", "context_pool": "max", "vicreg_weight": 16.0, "batch_size": 16,
+                   "epochs": 6.0},
     },
     # Runs the whole pipeline in seconds: for tests.
     "debug": {
@@ -274,8 +279,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"batch_size": 32, "episodes": 3200, "lr": 0.003, "log_every": 10, "checkpoint_every": 25},
         "eval": {"reference_episodes": 500},
         "vision": {"width": 4, "blocks": 1, "state_dim": 32, "rnn_hidden": 32, "context_width": 4,
-                   "context_hidden": 32, "lower_input": "depth", "context_pool": "max", "batch_size": 8, "epochs": 2.0,
-                   "pe_steps": 5, "bn_batches": 2},
+                   "context_hidden": 32, "lower_input": "depth", "context_pool": "max", "vicreg_weight": 16.0,
+                   "batch_size": 8, "epochs": 2.0, "pe_steps": 5, "bn_batches": 2},
     },
 }
 
