@@ -9,8 +9,8 @@ x_{t+1}), and descends
         [+ g c^2 mean_t ||grain_hat_{t+1} - grain(x_{t+1})||^2  with vision.grain_weight g > 0: the next frame's
            texture grain (`model.grain`, per cell of c x c pixels, c = vision.grain_cell) from [s_hat_{t+1}, e],
            c^2 so that each cell's error counts as the pixels it covers]
-        [+ v VICReg(s2(x_0..x_{T/2-1}), s2(x_{T/2}..x_T))  with vision.vicreg_weight v > 0: the s2 of the
-           episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`)]
+        [+ v VICReg(s2(x_0..x_{h-1}), s2(x_h..x_T)), h = (T+1) // 2,  with vision.vicreg_weight v > 0: the s2
+           of the episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`)]
         [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
            open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
