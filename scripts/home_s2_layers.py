@@ -22,7 +22,7 @@ import torch
 
 from apclab.vision.evaluation import CHUNK, raw_features, room_scores
 from apclab.vision.frames import open_frames
-from apclab.vision.model import VisionAPC, low_res
+from apclab.vision.model import VisionAPC
 from apclab.vision.training import load_batch, load_vision_run
 
 
@@ -35,7 +35,7 @@ def stages(model: VisionAPC, ds, idx: np.ndarray, cfg) -> dict[str, np.ndarray]:
     out: dict[str, list] = {}
     for i in range(0, len(idx), CHUNK):
         x, _, _ = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))
-        h = enc.features(low_res(x[:, :, model.context_channels], model.low_res_size)).amax(1)
+        h = enc.features(model.context_input(x)).amax(1)
         out.setdefault("pooled features", []).append(h)
         layers = list(enc.mix)
         for j, layer in enumerate(layers):

@@ -64,11 +64,10 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     the forward pass ran under bf16 autocast."""
     w = cfg.vision.latent_weight
     s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
-    if cfg.vision.vicreg_weight:  # every frame's context features once: the halves' s2 and the online s2
-        f = model.context.features(model.context_input(x))
-        s2 = model.context.pooled_prefixes(f[:, :-1]) if cfg.vision.causal_s2 else model.context.pooled(f)
-    else:
-        s2 = model.infer_s2_causal(x[:, :-1]) if cfg.vision.causal_s2 else model.infer_s2(x)  # (B, T, d) or (B, d)
+    causal, t = cfg.vision.causal_s2, a.shape[1]
+    # each frame's context features once; frame T's only where they are read (by s2 of all frames, or the halves)
+    f = model.context.features(model.context_input(x if cfg.vision.vicreg_weight or not causal else x[:, :t]))
+    s2 = model.context.pooled_prefixes(f[:, :t]) if causal else model.context.pooled(f)  # (B, T, d) or (B, d)
     e = model.top_down(s2)
     hs = model.hidden(e, model.lower_inputs(s[:, : a.shape[1]], a))
     s_hat = torch.relu(model.W4(hs))
@@ -78,7 +77,7 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     if cfg.vision.grain_weight:
         out["grain"] = grain_error(model, cfg, s_hat, e, x[:, 1:]).mean()
         out["loss"] = out["loss"] + out["grain"]
-    if cfg.vision.vicreg_weight:  # the s2 of frames 0..T/2-1 and of the rest: the room is what they share
+    if cfg.vision.vicreg_weight:  # the s2 of frames 0..h-1 and of the rest: the room is what they share
         half = f.shape[1] // 2
         first, second = model.context.pooled(f[:, :half]).float(), model.context.pooled(f[:, half:]).float()
         out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
@@ -115,9 +114,9 @@ def vicreg(a: torch.Tensor, b: torch.Tensor, gamma: float = 1.0, eps: float = 1e
 
     def spread(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         z = z - z.mean(0)
-        c = (z.T @ z) / (z.shape[0] - 1)
-        off_diagonal = c.square().sum() - c.diagonal().square().sum()
-        return torch.relu(gamma - torch.sqrt(z.var(0) + eps)).mean(), off_diagonal / d
+        c = (z.T @ z) / (z.shape[0] - 1)  # its diagonal: each dimension's variance
+        variance = c.diagonal()
+        return torch.relu(gamma - torch.sqrt(variance + eps)).mean(), (c.square().sum() - variance.square().sum()) / d
 
     (va, ca), (vb, cb) = spread(a), spread(b)
     return 25.0 * (a - b).square().mean() + 25.0 * (va + vb) / 2 + (ca + cb)
