@@ -763,3 +763,27 @@ def test_the_vicreg_term_reads_the_two_halves_and_training_on_it_spreads_s2():
     with pytest.raises(Exception, match=r"vision.vicreg_weight: .* vision.batch_size must be >= 2, got 1"):
         parse_set(["vision.batch_size=1"], DEBUG)
     assert parse_set(["vision.batch_size=1", "vision.vicreg_weight=0"], DEBUG).vision.batch_size == 1
+
+
+def test_the_vicreg_expander_is_what_the_term_reads():
+    """With vision.vicreg_expander w the term is VICReg on the expander's (B, w) outputs of the two halves' s2
+    (its parameters trained with the rest, s2 itself unchanged); a negative width is refused by name."""
+    from apclab.vision.training import vicreg
+
+    torch.manual_seed(0)
+    x, a = torch.rand(8, 6, 4, 16, 16), torch.randint(0, 3, (8, 5))
+    cfg = parse_set(["vision.vicreg_weight=0.5", "vision.vicreg_expander=24"], DEBUG)
+    torch.manual_seed(0)
+    m = VisionAPC(cfg, 16, 3)
+    assert m.expander[-1].out_features == 24 and not hasattr(VisionAPC(DEBUG, 16, 3), "expander")
+    terms = losses(m, cfg, x, a)
+    with torch.no_grad():
+        first, second = m.expander(m.infer_s2(x[:, :3])), m.expander(m.infer_s2(x[:, 3:]))
+        on_s2 = vicreg(m.infer_s2(x[:, :3]), m.infer_s2(x[:, 3:]))
+    assert first.shape == (8, 24)
+    torch.testing.assert_close(terms["vicreg"], 0.5 * vicreg(first, second), rtol=1e-5, atol=1e-6)
+    assert not torch.isclose(terms["vicreg"], 0.5 * on_s2)
+    terms["loss"].backward()
+    assert m.expander[0].weight.grad.abs().sum() > 0
+    with pytest.raises(Exception, match=r"vision.vicreg_expander: must be >= 0, got -1"):
+        parse_set(["vision.vicreg_expander=-1"], DEBUG)

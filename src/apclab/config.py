@@ -180,6 +180,8 @@ class VisionConfig:
     """side in pixels of the cells over which `grain_weight`'s texture grain is pooled (a divisor of the frame)"""
     vicreg_weight: float = 0.0
     """weight of VICReg's loss (Bardes et al. 2022) on the s2 of the episode's two halves of frames; 0: none"""
+    vicreg_expander: int = 0
+    """width of VICReg's expander (its three-layer MLP, which the loss reads in place of s2); 0: the loss on s2"""
     rollout_weight: float = 0.0
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
@@ -205,6 +207,7 @@ class VisionConfig:
         _nonnegative("vision.rollout_weight", self.rollout_weight)
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.vicreg_weight", self.vicreg_weight)
+        _nonnegative("vision.vicreg_expander", self.vicreg_expander)
         if self.vicreg_weight and self.batch_size < 2:
             raise ConfigError(f"vision.vicreg_weight: its spread is over the batch, so vision.batch_size must be "
                               f">= 2, got {self.batch_size}")

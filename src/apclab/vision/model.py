@@ -250,6 +250,10 @@ class VisionAPC(nn.Module):
         self.W4 = nn.Linear(v.rnn_hidden, v.state_dim)  # h_t W4 + b4
         self.rnn_hidden = v.rnn_hidden
         self.grain_cell = v.grain_cell
+        if v.vicreg_expander:  # VICReg's expander: the loss's constraints on its output, not on s2 itself
+            w = v.vicreg_expander
+            self.expander = nn.Sequential(nn.Linear(m.d, w), nn.BatchNorm1d(w), nn.ReLU(), nn.Linear(w, w),
+                                          nn.BatchNorm1d(w), nn.ReLU(), nn.Linear(w, w))
         if v.grain_weight:  # a head that predicts the next frame's grain from what the decoder reads
             if size % v.grain_cell:
                 raise ConfigError(f"vision.grain_cell: {v.grain_cell} does not divide the frame size {size}")

@@ -10,7 +10,8 @@ x_{t+1}), and descends
            texture grain (`model.grain`, per cell of c x c pixels, c = vision.grain_cell) from [s_hat_{t+1}, e],
            c^2 so that each cell's error counts as the pixels it covers]
         [+ v VICReg(s2(x_0..x_{h-1}), s2(x_h..x_T)), h = (T+1) // 2,  with vision.vicreg_weight v > 0: the s2
-           of the episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`)]
+           of the episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`); with
+           vision.vicreg_expander w > 0, on the two s2 through VICReg's expander (an MLP to w numbers) instead]
         [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
            open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
@@ -79,7 +80,10 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
         out["loss"] = out["loss"] + out["grain"]
     if cfg.vision.vicreg_weight:  # the s2 of frames 0..h-1 and of the rest: the room is what they share
         half = f.shape[1] // 2
-        first, second = model.context.pooled(f[:, :half]).float(), model.context.pooled(f[:, half:]).float()
+        first, second = model.context.pooled(f[:, :half]), model.context.pooled(f[:, half:])
+        if cfg.vision.vicreg_expander:  # each half through the expander, as VICReg's projector
+            first, second = model.expander(first), model.expander(second)
+        first, second = first.float(), second.float()
         out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
         out["loss"] = out["loss"] + out["vicreg"]
     if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
