@@ -43,6 +43,7 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     assert m["train_updates"] == 10  # 2 epochs x 40 episodes / batch 8
     assert isinstance(m["meets_bars"], bool)
     assert 0.0 <= m["share_episodes_leaving_start_room"] <= 1.0
+    assert 0.0 <= m["heading_span_deg_median"] <= m["heading_span_deg_p90"] <= 15.0 * 4  # 4 turns of 15 at most
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["ari"] == m["ari"] and saved["preset"] == "debug" and saved["params"]["tau"] == 4
     for f in ("home_predictions.png", "home_rollouts.png", "home_s2_pca.png", "summary.md"):

@@ -23,7 +23,7 @@ DEBUG = preset("debug")
 
 
 def synthetic(path, episodes: int = 64, tau: int = 4, size: int = 16, seed: int = 0,
-              hues=((1.0, 0.2, 0.2), (0.2, 0.3, 1.0))):
+              hues=((1.0, 0.2, 0.2), (0.2, 0.3, 1.0)), pose: np.ndarray | None = None):
     """A world with a known optimum: each frame is one colour; the room sets the hue, action 0 darkens by 60,
     1 brightens by 60, 2 changes nothing; depth is 1 m. Copying the last frame is wrong on 2 of 3 steps."""
     rng = np.random.default_rng(seed)
@@ -39,7 +39,8 @@ def synthetic(path, episodes: int = 64, tau: int = 4, size: int = 16, seed: int 
     rgb = np.broadcast_to(rgb[:, :, None, None, :], (episodes, tau + 1, size, size, 3))
     w = FramesWriter(path)
     arrays = {"rgb": rgb, "depth": np.full((episodes, tau + 1, size, size), 1000, np.uint16), "actions": actions,
-              "rooms": np.repeat(labels[:, None], tau + 1, 1), "pose": np.zeros((episodes, tau + 1, 3))}
+              "rooms": np.repeat(labels[:, None], tau + 1, 1),
+              "pose": np.zeros((episodes, tau + 1, 3)) if pose is None else pose}
     hashes = write_chunk(w.tmp, 0, arrays)
     w.commit(base_meta(episodes, tau, size, episodes, ["red", "blue"], n_actions=3, generator="synthetic",
                        seed=seed, chunks=[{"index": 0, "episodes": episodes, "sha256": hashes}]))
@@ -787,3 +788,17 @@ def test_the_vicreg_expander_is_what_the_term_reads():
     assert m.expander[0].weight.grad.abs().sum() > 0
     with pytest.raises(Exception, match=r"vision.vicreg_expander: must be >= 0, got -1"):
         parse_set(["vision.vicreg_expander=-1"], DEBUG)
+
+
+def test_heading_spans_unwrap_the_turns(tmp_path):
+    """`heading_spans`: the degrees between an episode's extreme headings, a turn through 0 (and through 2 pi)
+    counted as the small turn it is."""
+    from apclab.vision.evaluation import heading_spans
+
+    pose = np.zeros((3, 5, 3))
+    pose[0, :, 2] = np.radians([0, 15, 30, 15, 0])  # looked 30 degrees across
+    pose[1, :, 2] = np.radians([350, 5, 20, 5, 350]) % (2 * np.pi)  # across 0: 30, not 340
+    pose[2, :, 2] = np.radians([90, 90, 90, 90, 90])  # never turned
+    ds = synthetic(tmp_path / "f", episodes=3, tau=4, pose=pose)
+    np.testing.assert_allclose(heading_spans(ds, np.arange(3)), [30.0, 30.0, 0.0], atol=1e-4)
+    np.testing.assert_allclose(heading_spans(ds, np.array([2, 0])), [0.0, 30.0], atol=1e-4)

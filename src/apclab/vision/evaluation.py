@@ -225,6 +225,14 @@ def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, n
     return {name: torch.cat([p[name] for p in parts]).numpy() for name in ("first_frame", "colours")}
 
 
+def heading_spans(ds: FramesDataset, idx: np.ndarray) -> np.ndarray:
+    """Degrees between the two extreme headings of each episode idx of ds (unwrapped along the episode, so that a
+    turn through 0 counts as the turn it is), (len(idx),): how far round the room its frames looked, to be read
+    beside the camera's field of view (MiniWorld's 60 degrees, vertical, on square frames)."""
+    h = np.unwrap(ds.read(idx, ("pose",))["pose"][..., 2].astype(np.float64), axis=1)
+    return np.degrees(h.max(1) - h.min(1))
+
+
 def room_scores(fit: dict[str, np.ndarray], got: dict[str, np.ndarray], ref_labels: np.ndarray, labels: np.ndarray,
                 k: int) -> dict[str, dict[str, float]]:
     """s2's two room scores for each description `name` of the episodes: `room_accuracy` (the k-NN fit on
@@ -335,6 +343,8 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
     else:
         m["psnr_in_sample"] = pools["in_sample"].psnr("rgb")
     m["share_episodes_leaving_start_room"] = left / n
+    spans = heading_spans(ds, idx)
+    m["heading_span_deg_median"], m["heading_span_deg_p90"] = float(np.median(spans)), float(np.percentile(spans, 90))
     if s2_out is not None:
         s2_out["amortized"] = s2
     if prediction_errors:
