@@ -8,7 +8,11 @@ total variance of `s2` (sum over dimensions) that lies between the means of: the
 by the quadrant of the episode's mean heading; by the 1.5 m cell of its mean position; by both. Beside each
 split, its control: the same groups' sizes with the room's episodes dealt among them at random (more groups
 take more variance by chance alone). A split above its control is variance that where the walk looked (or
-stood) explains within a room: what makes one room several clusters for KMeans. Prints one JSON object a run.
+stood) explains within a room: what makes one room several clusters for KMeans. Then `ari_pooled`: the same
+KMeans as `ari` on the `s2` of m held-out episodes of one room pooled together (the encoder's max over their
+frames' features, as over one longer walk's), m = 1, 2, 4, 8, the room's episodes dealt at random into groups of
+m: what `s2` would cluster like if a walk saw m times as much of its room (a diagnostic that uses the labels to
+group; no score of the experiment does). Prints one JSON object a run.
 """
 
 from __future__ import annotations
@@ -18,10 +22,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from apclab.vision.evaluation import amortized_s2, heading_spans
+from apclab.analysis import cluster_scores
+from apclab.vision.evaluation import CHUNK, amortized_s2, heading_spans
 from apclab.vision.frames import open_frames
-from apclab.vision.training import load_vision_run
+from apclab.vision.training import load_batch, load_vision_run
 
 CELL = 1.5  # metres: the side of the position cells
 
@@ -45,6 +51,25 @@ def dealt_within(groups: np.ndarray, rooms: np.ndarray, rng: np.random.Generator
     return out
 
 
+@torch.no_grad()
+def pooled_aris(model, cfg, ds, idx: np.ndarray, rooms: np.ndarray, rng: np.random.Generator,
+                sizes: tuple[int, ...] = (1, 2, 4, 8)) -> dict[str, float]:
+    """KMeans ARI of the s2 of groups of m same-room episodes, their frames' features pooled as one walk's."""
+    f = torch.cat([model.context.features(model.context_input(load_batch(ds, idx[i : i + CHUNK], cfg,
+                                                                         torch.device("cpu"))[0]))
+                   for i in range(0, len(idx), CHUNK)])  # (N, T+1, F)
+    out = {}
+    for m in sizes:
+        groups, labels = [], []
+        for r in np.unique(rooms):
+            here = rng.permutation(np.nonzero(rooms == r)[0])
+            groups += [here[j : j + m] for j in range(0, len(here) - m + 1, m)]
+            labels += [r] * (len(here) // m)
+        z = model.context.pooled(torch.stack([f[g].flatten(0, 1) for g in groups])).numpy()
+        out[str(m)] = cluster_scores(z, np.array(labels))["ari"]
+    return out
+
+
 def views(run: Path, episodes: int) -> dict:
     model, cfg, _ = load_vision_run(run / "runs" / "model")
     model.eval()
@@ -64,7 +89,8 @@ def views(run: Path, episodes: int) -> dict:
             "rooms": between_share(z, rooms),
             "splits": {name: {"groups": int(len(np.unique(g))), "share": between_share(z, g),
                               "control": between_share(z, dealt_within(g, rooms, rng))}
-                       for name, g in splits.items()}}
+                       for name, g in splits.items()},
+            "ari_pooled": pooled_aris(model, cfg, ds, idx, rooms, rng)}
 
 
 def main() -> None:
@@ -75,13 +101,14 @@ def main() -> None:
     rows = [views(run, args.episodes) for run in args.runs]
     for r in rows:
         print(json.dumps(r))
-    print("\n| run | rooms | rooms x heading quadrant (control) | x position cell (control) | x both (control) |")
-    print("|---|---|---|---|---|")
+    print("\n| run | rooms | rooms x heading quadrant (control) | x position cell (control) | x both (control) "
+          "| ari_pooled m = 1 / 2 / 4 / 8 |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         s = r["splits"]
         print(f"| {r['run']} | {r['rooms']:.2f} | " + " | ".join(
             f"{s[k]['share']:.2f} ({s[k]['control']:.2f})" for k in ("heading quadrant", "position cell", "both"))
-            + " |")
+            + " | " + " / ".join(f"{v:.3f}" for v in r["ari_pooled"].values()) + " |")
 
 
 if __name__ == "__main__":
