@@ -788,6 +788,8 @@ def test_the_vicreg_expander_is_what_the_term_reads():
     assert m.expander[0].weight.grad.abs().sum() > 0
     with pytest.raises(Exception, match=r"vision.vicreg_expander: must be >= 0, got -1"):
         parse_set(["vision.vicreg_expander=-1"], DEBUG)
+    with pytest.raises(Exception, match=r"vision.vicreg_expander: .* vision.vicreg_weight must be > 0, got 0"):
+        parse_set(["vision.vicreg_expander=8", "vision.vicreg_weight=0"], DEBUG)
 
 
 def test_heading_spans_unwrap_the_turns(tmp_path):

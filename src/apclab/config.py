@@ -208,6 +208,9 @@ class VisionConfig:
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.vicreg_weight", self.vicreg_weight)
         _nonnegative("vision.vicreg_expander", self.vicreg_expander)
+        if self.vicreg_expander and not self.vicreg_weight:
+            raise ConfigError("vision.vicreg_expander: only the VICReg term reads it, so vision.vicreg_weight must "
+                              "be > 0, got 0")
         if self.vicreg_weight and self.batch_size < 2:
             raise ConfigError(f"vision.vicreg_weight: its spread is over the batch, so vision.batch_size must be "
                               f">= 2, got {self.batch_size}")
