@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from apclab.analysis import cluster_scores
-from apclab.vision.evaluation import CHUNK, amortized_s2, heading_spans
+from apclab.vision.evaluation import CHUNK, heading_spans
 from apclab.vision.frames import open_frames
 from apclab.vision.training import load_batch, load_vision_run
 
@@ -52,12 +52,17 @@ def dealt_within(groups: np.ndarray, rooms: np.ndarray, rng: np.random.Generator
 
 
 @torch.no_grad()
-def pooled_aris(model, cfg, ds, idx: np.ndarray, rooms: np.ndarray, rng: np.random.Generator,
+def context_features(model, cfg, ds, idx: np.ndarray) -> torch.Tensor:
+    """The amortized encoder's per-frame features of episodes idx, (N, T+1, F): `pooled` of a row is its s2."""
+    return torch.cat([model.context.features(model.context_input(load_batch(ds, idx[i : i + CHUNK], cfg,
+                                                                            torch.device("cpu"))[0]))
+                      for i in range(0, len(idx), CHUNK)])
+
+
+@torch.no_grad()
+def pooled_aris(model, f: torch.Tensor, rooms: np.ndarray, rng: np.random.Generator,
                 sizes: tuple[int, ...] = (1, 2, 4, 8)) -> dict[str, float]:
-    """KMeans ARI of the s2 of groups of m same-room episodes, their frames' features pooled as one walk's."""
-    f = torch.cat([model.context.features(model.context_input(load_batch(ds, idx[i : i + CHUNK], cfg,
-                                                                         torch.device("cpu"))[0]))
-                   for i in range(0, len(idx), CHUNK)])  # (N, T+1, F)
+    """KMeans ARI of the s2 of groups of m same-room episodes, their frames' features f pooled as one walk's."""
     out = {}
     for m in sizes:
         groups, labels = [], []
@@ -75,7 +80,10 @@ def views(run: Path, episodes: int) -> dict:
     model.eval()
     ds = open_frames(run / "data" / "heldout.frames")
     idx = np.arange(min(episodes, ds.n_episodes))
-    z, rooms = amortized_s2(model, cfg, ds, idx, "cpu"), ds.labels[idx].astype(np.int64)
+    f = context_features(model, cfg, ds, idx)  # read once: s2 and the pooled walks both come from it
+    with torch.no_grad():
+        z = model.context.pooled(f).numpy()  # amortized_s2: all the episode's frames
+    rooms = ds.labels[idx].astype(np.int64)
     pose = ds.read(idx, ("pose",))["pose"].astype(np.float64)
     heading = np.angle(np.exp(1j * pose[..., 2]).mean(1))  # the episode's mean heading, in (-pi, pi]
     quadrant = np.floor((heading + np.pi) / (np.pi / 2)).astype(np.int64) % 4
@@ -90,7 +98,7 @@ def views(run: Path, episodes: int) -> dict:
             "splits": {name: {"groups": int(len(np.unique(g))), "share": between_share(z, g),
                               "control": between_share(z, dealt_within(g, rooms, rng))}
                        for name, g in splits.items()},
-            "ari_pooled": pooled_aris(model, cfg, ds, idx, rooms, rng)}
+            "ari_pooled": pooled_aris(model, f, rooms, rng)}
 
 
 def main() -> None:
