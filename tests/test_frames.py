@@ -58,6 +58,31 @@ def test_same_seed_same_dataset_for_any_number_of_workers(small, tmp_path):
     assert frames_hash(tmp_path / "s4.frames") != frames_hash(small)
 
 
+def test_one_process_collects_each_home_and_turn_it_is_asked_for(small, tmp_path):
+    """The env a process keeps between collections is made again for another home or turn step: the cottage
+    collected here after the built-in home (`small`, in this process) is the one fresh worker processes collect,
+    and a turn step of 45 degrees turns the agent by 45 degrees, written in the dataset's meta."""
+    cottage = "examples/cottage.home.toml"
+    collect.home(cottage, 6, 3, tmp_path / "workers.frames", seed=3, chunk_size=3, workers=2)
+    collect.home(cottage, 6, 3, tmp_path / "here.frames", seed=3, chunk_size=3)
+    assert frames_hash(tmp_path / "here.frames") == frames_hash(tmp_path / "workers.frames")
+    assert open_frames(tmp_path / "here.frames").label_names == ["hall", "den", "pool", "greenhouse"]
+    collect.home(None, 12, 3, tmp_path / "turn45.frames", seed=3, chunk_size=5, turn_degrees=45)
+    wide, default = open_frames(tmp_path / "turn45.frames"), open_frames(small)
+    assert wide.meta["turn_degrees"] == 45.0 and "turn_degrees" not in default.meta
+    for ds, degrees in ((wide, 45.0), (default, 15.0)):
+        got = ds.read(np.arange(12), ("actions", "pose"))
+        turned = np.degrees(np.diff(got["pose"][..., 2], axis=1)) % 360  # heading change of each step
+        turns = got["actions"] < 2  # 0 left, 1 right
+        assert turns.any() and not turns.all()
+        want = np.where(got["actions"] == 0, degrees, 360 - degrees)
+        assert np.allclose(turned[turns], want[turns], atol=1e-3)
+        assert np.allclose(np.minimum(turned[~turns], 360 - turned[~turns]), 0, atol=1e-3)  # forward: no turn
+    with pytest.raises(ApclabError, match=r"turn_degrees: must be a number of degrees in \(0, 180\], got 0"):
+        collect.home(None, 2, 2, tmp_path / "bad.frames", turn_degrees=0)
+    assert not (tmp_path / "bad.frames").exists()
+
+
 def test_reading_a_batch_holds_only_the_batch(small):
     ds = open_frames(small)
     per_episode = sum(np.dtype(d).itemsize * int(np.prod(s(ds.tau, ds.size))) for d, s in ARRAYS.values())

@@ -376,7 +376,8 @@ def _pose(env) -> tuple[float, float, float]:
 
 # --- the egocentric home ----------------------------------------------------------------------------------------
 
-_ENV = None  # one home env (one headless OpenGL context) per worker process, made once
+_ENV: tuple | None = None  # (what it was made for, the env): one home env (one headless OpenGL context) a process,
+# made again only for another home, frame size, episode length or turn step
 
 
 @dataclass(frozen=True)
@@ -392,6 +393,7 @@ class HomeJob:
     size: int
     chunk_size: int
     folder: str
+    turn_degrees: float = 15.0
 
 
 def home_episode(env: Env, i: int, n_rooms: int, tau: int, seed: int) -> dict[str, np.ndarray]:
@@ -420,10 +422,14 @@ def home_chunk(job: HomeJob, c: int) -> tuple[int, dict[str, str]]:
     from apclab.vision.frames import write_chunk
 
     home = parse_home(job.home_text, job.home_source, job.home_fmt)
-    if _ENV is None:
-        _ENV = make_home_env(home, size=job.size, low_res=None, max_episode_steps=job.tau + 1)  # frames only
+    made_for = (job.home_text, job.home_source, job.size, job.tau, job.turn_degrees)
+    if _ENV is None or _ENV[0] != made_for:
+        if _ENV is not None:
+            _ENV[1].close()
+        _ENV = (made_for, make_home_env(home, size=job.size, low_res=None, max_episode_steps=job.tau + 1,
+                                        turn_degrees=job.turn_degrees))  # frames only
     lo, hi = c * job.chunk_size, min((c + 1) * job.chunk_size, job.episodes)
-    eps = [home_episode(_ENV, i, len(home.rooms), job.tau, job.seed) for i in range(lo, hi)]
+    eps = [home_episode(_ENV[1], i, len(home.rooms), job.tau, job.seed) for i in range(lo, hi)]
     arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
     return hi - lo, write_chunk(Path(job.folder), c, arrays)
 
@@ -443,21 +449,24 @@ class HomeResult:
 
 
 def home(home: Home | str | Path | None, episodes: int, tau: int, out: str | Path, seed: int = 0, workers: int = 1,
-         chunk_size: int = 64, size: int = 64, progress: Progress | None = None) -> HomeResult:
+         chunk_size: int = 64, size: int = 64, progress: Progress | None = None,
+         turn_degrees: float = 15.0) -> HomeResult:
     """Collect `episodes` random walks of `tau` steps in `home` (a `Home`, a home file, or None for the built-in
-    one) into the frames dataset `out`, with `workers` processes; `out` appears whole or not at all."""
-    from apclab.envs.egocentric import ACTION_NAMES
+    one) into the frames dataset `out`, with `workers` processes; `out` appears whole or not at all.
+    `turn_degrees`: how far a turn action turns (MiniWorld's 15 by default; in the dataset's meta when not 15)."""
+    from apclab.envs.egocentric import ACTION_NAMES, TURN_DEGREES, check_turn
     from apclab.envs.homes import Home, load_home
     from apclab.vision.frames import FramesWriter, base_meta
 
     check_counts(episodes, tau, workers)
     if chunk_size < 1:
         raise ApclabError(f"chunk_size: must be >= 1, got {chunk_size}")
+    turn_degrees = check_turn(turn_degrees)
     if not isinstance(home, Home):
         home = load_home(home)
     fmt = "json" if home.source.lower().endswith(".json") else "toml"
     writer = FramesWriter(out)
-    job = HomeJob(home.text, home.source, fmt, episodes, tau, seed, size, chunk_size, str(writer.tmp))
+    job = HomeJob(home.text, home.source, fmt, episodes, tau, seed, size, chunk_size, str(writer.tmp), turn_degrees)
     n_chunks = -(-episodes // chunk_size)
     hashes: dict[int, dict[str, str]] = {}
     counts: dict[int, int] = {}
@@ -478,6 +487,8 @@ def home(home: Home | str | Path | None, episodes: int, tau: int, out: str | Pat
         meta = base_meta(episodes, tau, size, chunk_size, home.room_names, n_actions=len(ACTION_NAMES),
                          action_names=list(ACTION_NAMES), generator="home", home=home.text, home_file=home.source,
                          seed=seed, chunks=chunks)
+        if turn_degrees != TURN_DEGREES:  # datasets of the default turn keep the meta they always had
+            meta["turn_degrees"] = turn_degrees
         writer.commit(meta)
     except BaseException:
         writer.abort()

@@ -17,7 +17,8 @@ agent stands in), `low_res` ((L, L, 3) uint8: the area-averaged frame that feeds
 Fig. 3; absent when the env is made with `low_res=None`), `pos` (x, z) and `dir` (radians).
 
 ## Action
-Discrete(3): 0 turn left, 1 turn right (15 degrees), 2 move forward (0.15 m; blocked by walls).
+Discrete(3): 0 turn left, 1 turn right (`turn_degrees`, default MiniWorld's 15 degrees), 2 move forward (0.15 m;
+blocked by walls).
 
 ## Reward
 Always 0: the environment exists to generate dynamics, not tasks.
@@ -41,6 +42,7 @@ from apclab.errors import ApclabError
 
 APT_PACKAGES = ("libegl1", "libegl-mesa0", "libgl1", "libgl1-mesa-dri", "libglu1-mesa")
 ACTION_NAMES = ("turn_left", "turn_right", "move_forward")
+TURN_DEGREES = 15.0  # MiniWorld's turn step
 DOOR_HEIGHT = 2.2
 Z_NEAR, Z_FAR = 0.04, 100.0
 
@@ -136,15 +138,19 @@ def make_env_class():
     class EgoHome(mw.MiniWorldEnv):
         __doc__ = __doc__
 
-        def __init__(self, home: Home, size: int = 64, low_res: int | None = 24, max_episode_steps: int = 1000):
+        def __init__(self, home: Home, size: int = 64, low_res: int | None = 24, max_episode_steps: int = 1000,
+                     turn_degrees: float = TURN_DEGREES):
             self.home, self.size, self.low_res = home, size, low_res
+            self.turn_degrees = check_turn(turn_degrees)
+            params = mw.DEFAULT_PARAMS.copy()  # MiniWorld's, the turn step ours (its range unread: no randomization)
+            params.set("turn_step", self.turn_degrees)
             self._start_room: int | None = None
             self._static: tuple | None = None  # (rooms, wall segments, room probabilities), made once
             self._static_list: int | None = None  # a display list of the env's own holding the static scene
             try:
                 with contextlib.redirect_stdout(io.StringIO()):  # MiniWorld prints its MSAA fallback
                     super().__init__(max_episode_steps=max_episode_steps, obs_width=size, obs_height=size,
-                                     window_width=size, window_height=size)
+                                     window_width=size, window_height=size, params=params)
             except RenderError:
                 raise
             except Exception as e:  # pyglet's errors when EGL has no device or a GL library is missing
@@ -239,17 +245,25 @@ def make_env_class():
 _CLASS = None
 
 
+def check_turn(turn_degrees: float) -> float:
+    """The turn step in degrees, checked: a number in (0, 180]."""
+    if isinstance(turn_degrees, bool) or not isinstance(turn_degrees, int | float) or \
+            not 0 < turn_degrees <= 180:
+        raise ApclabError(f"turn_degrees: must be a number of degrees in (0, 180], got {turn_degrees!r}")
+    return float(turn_degrees)
+
+
 def make_home_env(home: Home | str | None = None, size: int = 64, low_res: int | None = 24,
-                  max_episode_steps: int = 1000):
+                  max_episode_steps: int = 1000, turn_degrees: float = TURN_DEGREES):
     """The egocentric home env for a Home, a home file path, or None (the built-in home). `low_res`: the side of
     `info["low_res"]`, or None for no such frame (the collection, which stores the full frames only, saves its
-    pooling: 0.23 ms a frame)."""
+    pooling: 0.23 ms a frame). `turn_degrees`: how far a turn action turns (MiniWorld's 15 by default)."""
     global _CLASS
     if not isinstance(home, Home):
         home = load_home(home)
     if _CLASS is None:
         _CLASS = make_env_class()
-    return _CLASS(home, size, low_res, max_episode_steps)
+    return _CLASS(home, size, low_res, max_episode_steps, turn_degrees)
 
 
 def render_available() -> tuple[bool, str]:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from apclab import collect
+from apclab.errors import ConfigError
 from apclab.experiments.common import Context, digest, shared, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
@@ -42,6 +43,11 @@ class Params:
     workers: int = 2
     seed: int = 0
     device: str = "cpu"  # where the image model trains and is evaluated: cpu or cuda
+    turn_degrees: float = 15.0  # how far a turn action turns (MiniWorld's step), in every episode collected
+
+    def __post_init__(self):  # checked when `--set exp.turn_degrees=...` is applied, before anything is written
+        if not 0 < self.turn_degrees <= 180:
+            raise ConfigError(f"--set exp.turn_degrees: must be in (0, 180] degrees, got {self.turn_degrees}")
 
 
 def params_for(preset: str) -> Params:
@@ -60,26 +66,30 @@ def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> Fr
     text = load_home(home).text
 
     def made(d: Path) -> bool:
-        return _is_current(d, episodes, p.tau, seed, text)
+        return _is_current(d, episodes, p.tau, seed, text, p.turn_degrees)
 
-    key = digest({"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed})
+    what = {"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed}
+    if p.turn_degrees != 15.0:  # the default turn keeps the key the collections always had
+        what["turn_degrees"] = p.turn_degrees
+    key = digest(what)
     with shared(ctx.models, key, path, made):
         if not made(path):
             _collect(ctx, name, p, home, episodes, seed, path)
     return open_frames(path)
 
 
-def _is_current(path: Path, episodes: int, tau: int, seed: int, home_text: str) -> bool:
+def _is_current(path: Path, episodes: int, tau: int, seed: int, home_text: str, turn_degrees: float) -> bool:
     if not is_frames_dataset(path):
         return False
     ds = open_frames(path)
-    return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home")) == (episodes, tau, seed, home_text)
+    return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home"), ds.meta.get("turn_degrees", 15.0)) \
+        == (episodes, tau, seed, home_text, turn_degrees)
 
 
 def _collect(ctx: Context, name: str, p: Params, home: str | None, episodes: int, seed: int, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx.log(f"[{NAME}] collecting {episodes} episodes of tau = {p.tau} in {p.home} ({p.workers} workers)")
-    r = collect.home(home, episodes, p.tau, path, seed=seed, workers=p.workers)
+    r = collect.home(home, episodes, p.tau, path, seed=seed, workers=p.workers, turn_degrees=p.turn_degrees)
     ctx.timings[f"collect_{name}_seconds"] = r.seconds
     ctx.timings[f"collect_{name}_frames_per_s"] = r.frames_per_s
 
