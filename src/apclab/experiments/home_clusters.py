@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from apclab import collect
-from apclab.errors import ConfigError
+from apclab.config import ConfigError
 from apclab.experiments.common import Context, digest, shared, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
