@@ -361,6 +361,10 @@ ROWS: list[Row] = [
         "--room-seed: must be in [0, 2^63 - 1], got -1"),
     Row("collect", "--wall-share out of [0, 1)", f"collect --random-rooms 5 --wall-share 1.5 {C}",
         "--wall-share: must be in [0, 1), got 1.5"),
+    Row("collect", "--turn-degrees without --home", "collect --episodes 2 --length 2 --turn-degrees 30 --out d.npz",
+        "--turn-degrees: the turn step of the egocentric home; give it with --home"),
+    Row("collect", "--turn-degrees beyond a half turn", "collect --home builtin --episodes 2 --length 2 "
+        "--turn-degrees 270 --out d.frames", "--turn-degrees: must be a number of degrees in (0, 180], got 270.0"),
     Row("rooms", "--random: more distinct rooms than the side has", "rooms --random 17 --side 3 --out r.rooms",
         "--random 17: found only 16 distinct random rooms of side 3 at wall share 0.2 (20000 draws without a new "
         "one), fewer than the 17 asked for"),
@@ -689,6 +693,8 @@ ROWS: list[Row] = [
         "transition from s2 alone; the rnn variant's state h would need threading through the walk), got 'rnn'"),
     Row("experiment", "--set: an infinite float", "experiment zero-shot-transfer --out x --set exp.high=inf",
         "--set exp.high: must be finite, got inf"),
+    Row("experiment", "--set: a turn step of no degrees", "experiment home-clusters --out x --set "
+        "exp.turn_degrees=0", "--set exp.turn_degrees: must be a number of degrees in (0, 180], got 0.0"),
     # reproduce
     Row("reproduce", "--out missing", "reproduce",
         "the following arguments are required: --out (see apclab reproduce --help)"),

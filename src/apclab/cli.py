@@ -129,6 +129,12 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     _check_counts(args)
     _refuse_to_replace(Path(args.out), args.force)
+    if args.turn_degrees is not None:
+        from apclab.envs.egocentric import check_turn
+
+        if not args.home:
+            raise ApclabError("--turn-degrees: the turn step of the egocentric home; give it with --home")
+        check_turn(args.turn_degrees, "--turn-degrees")
     if args.home:  # the egocentric 3D home: a chunked frames dataset (vision/cli.py)
         from apclab.vision.cli import collect_home_cmd
 
@@ -495,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "category) or raw (the 147 integer codes, scored by rounding); other envs: their flat Box")
     c.add_argument("--home", help="home file (.toml/.json) of the egocentric 3D home, or `builtin`: RGB-D "
                    "episodes into a chunked frames dataset (a directory; docs/formats.md)")
+    c.add_argument("--turn-degrees", type=float, metavar="DEG", help="with --home: how far a turn action turns "
+                   "(default MiniWorld's 15)")
     c.add_argument("--random-rooms", type=int, metavar="N", help="N distinct random rooms (walls at random, free "
                    "cells connected; --room-side, --room-seed, --wall-share name the set) in place of a rooms file")
     c.add_argument("--room-side", type=int, default=5, help="side of the random rooms (odd, >= 3; default 5)")

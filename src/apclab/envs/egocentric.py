@@ -245,11 +245,11 @@ def make_env_class():
 _CLASS = None
 
 
-def check_turn(turn_degrees: float) -> float:
-    """The turn step in degrees, checked: a number in (0, 180]."""
+def check_turn(turn_degrees: float, name: str = "turn_degrees") -> float:
+    """The turn step in degrees, checked: a number in (0, 180] (refused by `name`)."""
     if isinstance(turn_degrees, bool) or not isinstance(turn_degrees, int | float) or \
             not 0 < turn_degrees <= 180:
-        raise ApclabError(f"turn_degrees: must be a number of degrees in (0, 180], got {turn_degrees!r}")
+        raise ApclabError(f"{name}: must be a number of degrees in (0, 180], got {turn_degrees!r}")
     return float(turn_degrees)
 
 

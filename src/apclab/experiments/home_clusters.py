@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from apclab import collect
-from apclab.config import ConfigError
 from apclab.experiments.common import Context, digest, shared, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
@@ -46,8 +45,9 @@ class Params:
     turn_degrees: float = 15.0  # how far a turn action turns (MiniWorld's step), in every episode collected
 
     def __post_init__(self):  # checked when `--set exp.turn_degrees=...` is applied, before anything is written
-        if not 0 < self.turn_degrees <= 180:
-            raise ConfigError(f"--set exp.turn_degrees: must be in (0, 180] degrees, got {self.turn_degrees}")
+        from apclab.envs.egocentric import check_turn
+
+        check_turn(self.turn_degrees, "--set exp.turn_degrees")
 
 
 def params_for(preset: str) -> Params:

@@ -22,8 +22,9 @@ def collect_home_cmd(args: argparse.Namespace, bar: Callable[[str], Callable]) -
     progress = bar("episodes")
     try:
         home = None if args.home == "builtin" else args.home
+        turn = {} if args.turn_degrees is None else {"turn_degrees": args.turn_degrees}
         r = collect.home(home, args.episodes, args.length, out, seed=args.seed, workers=args.workers,
-                         progress=progress)
+                         progress=progress, **turn)
     finally:
         if hasattr(progress, "close"):
             progress.close()
