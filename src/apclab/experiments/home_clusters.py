@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from apclab import collect
+from apclab.envs.egocentric import TURN_DEGREES, check_turn
 from apclab.experiments.common import Context, digest, shared, write_results
 from apclab.vision.evaluation import evaluate_vision
 from apclab.vision.frames import FramesDataset, is_frames_dataset, open_frames
@@ -42,11 +43,9 @@ class Params:
     workers: int = 2
     seed: int = 0
     device: str = "cpu"  # where the image model trains and is evaluated: cpu or cuda
-    turn_degrees: float = 15.0  # how far a turn action turns (MiniWorld's step), in every episode collected
+    turn_degrees: float = TURN_DEGREES  # how far a turn action turns (MiniWorld's step), in every episode collected
 
     def __post_init__(self):  # checked when `--set exp.turn_degrees=...` is applied, before anything is written
-        from apclab.envs.egocentric import check_turn
-
         check_turn(self.turn_degrees, "--set exp.turn_degrees")
 
 
@@ -69,7 +68,7 @@ def _dataset(ctx: Context, name: str, p: Params, episodes: int, seed: int) -> Fr
         return _is_current(d, episodes, p.tau, seed, text, p.turn_degrees)
 
     what = {"frames": name, "home": text, "episodes": episodes, "tau": p.tau, "seed": seed}
-    if p.turn_degrees != 15.0:  # the default turn keeps the key the collections always had
+    if p.turn_degrees != TURN_DEGREES:  # the default turn keeps the key the collections always had
         what["turn_degrees"] = p.turn_degrees
     key = digest(what)
     with shared(ctx.models, key, path, made):
@@ -82,8 +81,9 @@ def _is_current(path: Path, episodes: int, tau: int, seed: int, home_text: str, 
     if not is_frames_dataset(path):
         return False
     ds = open_frames(path)
-    return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home"), ds.meta.get("turn_degrees", 15.0)) \
-        == (episodes, tau, seed, home_text, turn_degrees)
+    turned = ds.meta.get("turn_degrees", TURN_DEGREES)  # absent: the default turn
+    return (ds.n_episodes, ds.tau, ds.meta.get("seed"), ds.meta.get("home"), turned) == \
+        (episodes, tau, seed, home_text, turn_degrees)
 
 
 def _collect(ctx: Context, name: str, p: Params, home: str | None, episodes: int, seed: int, path: Path) -> None:
