@@ -1,8 +1,10 @@
 """Experiment `home-clusters` on the debug preset: it collects, trains, evaluates and writes its metrics (each
 within its bounds), its three figures and summary.md; a second run reuses the datasets and the trained run."""
 
+import importlib.util
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,11 @@ from apclab.experiments import EXPERIMENTS, run_experiment
 from apclab.vision.evaluation import evaluate_vision, raw_baselines
 from apclab.vision.frames import open_frames
 from apclab.vision.training import load_vision_run
+
+SCRIPT = Path(__file__).parents[1] / "scripts" / "home_supervised.py"
+_spec = importlib.util.spec_from_file_location("home_supervised", SCRIPT)
+supervised = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(supervised)
 
 OK, WHY = render_available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"no headless OpenGL (EGL/Mesa): {WHY}")
@@ -64,6 +71,15 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     again_raw = raw_baselines(train, held, np.arange(6), np.arange(6), cfg)
     assert again_raw == {k: full[k] for k in again_raw}
     assert not {"psnr_causal", "psnr_copy_last_frame", "rollout_psnr", "psnr_causal_other_room_s2"} & set(few)
+    # scripts/home_supervised.py on the run: the labels' reference, the same numbers for the same seed
+    first, second = (supervised.supervised(out, epochs=2, val_share=0.1, seed=0) for _ in range(2))
+    assert first == {**second, "seconds": first["seconds"]}
+    assert (first["fit_episodes"], first["val_episodes"], first["test_episodes"]) == (36, 4, 20)
+    assert len(first["val_accuracy_by_epoch"]) == 2 and first["best_epoch"] in (1, 2)
+    for key in ("supervised_accuracy", "supervised_s2_room_accuracy", "raw_colours_logistic_accuracy",
+                "fit_accuracy_at_best_epoch"):
+        assert 0.0 <= first[key] <= 1.0, key
+    assert (first["unsupervised_s2_ari"], first["unsupervised_s2_room_accuracy"]) == (m["ari"], m["room_accuracy"])
 
 
 def test_seeds_in_a_reproduce_share_one_collection_linked_into_each(tmp_path):
