@@ -34,6 +34,7 @@ import numpy as np
 
 import apclab
 from apclab.data import Dataset
+from apclab.envs.egocentric import TURN_DEGREES
 from apclab.envs.gridworld import N_ACTIONS, Layout, obs_spec, observe, random_walks
 from apclab.envs.layouts import Room, World, rooms_to_text
 from apclab.errors import ApclabError
@@ -393,7 +394,7 @@ class HomeJob:
     size: int
     chunk_size: int
     folder: str
-    turn_degrees: float = 15.0
+    turn_degrees: float = TURN_DEGREES
 
 
 def home_episode(env: Env, i: int, n_rooms: int, tau: int, seed: int) -> dict[str, np.ndarray]:
@@ -450,11 +451,11 @@ class HomeResult:
 
 def home(home: Home | str | Path | None, episodes: int, tau: int, out: str | Path, seed: int = 0, workers: int = 1,
          chunk_size: int = 64, size: int = 64, progress: Progress | None = None,
-         turn_degrees: float = 15.0) -> HomeResult:
+         turn_degrees: float = TURN_DEGREES) -> HomeResult:
     """Collect `episodes` random walks of `tau` steps in `home` (a `Home`, a home file, or None for the built-in
     one) into the frames dataset `out`, with `workers` processes; `out` appears whole or not at all.
     `turn_degrees`: how far a turn action turns (MiniWorld's 15 by default; in the dataset's meta when not 15)."""
-    from apclab.envs.egocentric import ACTION_NAMES, TURN_DEGREES, check_turn
+    from apclab.envs.egocentric import ACTION_NAMES, check_turn
     from apclab.envs.homes import Home, load_home
     from apclab.vision.frames import FramesWriter, base_meta
 
