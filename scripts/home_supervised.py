@@ -32,7 +32,6 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import adjusted_rand_score
 
 from apclab.analysis import cluster_scores, knn_accuracy
-from apclab.experiments.home_clusters import params_for
 from apclab.vision.evaluation import CHUNK, raw_features
 from apclab.vision.frames import FramesDataset, open_frames
 from apclab.vision.model import VisionAPC
@@ -58,14 +57,15 @@ def s2_of(encoder: torch.nn.Module, low: torch.Tensor) -> torch.Tensor:
 
 
 def supervised(run: Path, epochs: int, val_share: float, seed: int) -> dict:
-    p = params_for("small")
+    own = json.loads((run / "metrics.json").read_text())
+    p = own["params"]  # the run's own: how many reference and held-out episodes it scored
     trained, cfg, _ = load_vision_run(run / "runs" / "model")
     train, held = open_frames(run / "data" / "train.frames"), open_frames(run / "data" / "heldout.frames")
     names = train.label_names
     n_val = max(1, int(round(val_share * train.n_episodes)))
     fit_idx, val_idx = np.arange(train.n_episodes - n_val), np.arange(train.n_episodes - n_val, train.n_episodes)
-    ref_idx = np.arange(min(p.reference, len(fit_idx)))  # the experiment's kNN reference: the first episodes
-    test_idx = np.arange(min(p.eval_episodes, held.n_episodes))
+    ref_idx = np.arange(min(p["reference"], len(fit_idx)))  # the experiment's kNN reference: the first episodes
+    test_idx = np.arange(min(p["eval_episodes"], held.n_episodes))
     t0 = time.perf_counter()
     low = {k: context_inputs(trained, ds, i, cfg) for k, ds, i in
            (("fit", train, fit_idx), ("val", train, val_idx), ("test", held, test_idx))}
@@ -101,7 +101,6 @@ def supervised(run: Path, epochs: int, val_share: float, seed: int) -> dict:
     raw_fit, raw_test = raw_features(train, fit_idx, cfg)["colours"], raw_features(held, test_idx, cfg)["colours"]
     logreg = LogisticRegression(max_iter=2000).fit(raw_fit, y["fit"].numpy())
     raw_guess = logreg.predict(raw_test)
-    own = json.loads((run / "metrics.json").read_text())
     return {"run": str(run), "home": json.loads((run / "home.json").read_text())["home"], "rooms": names,
             "fit_episodes": len(fit_idx), "val_episodes": len(val_idx), "test_episodes": len(test_idx),
             "epochs": epochs, "best_epoch": int(np.argmax(curve)) + 1, "val_accuracy_by_epoch": curve,
