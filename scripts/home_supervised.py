@@ -9,7 +9,7 @@ experiment's model never sees. The last `--val-share` of the training episodes a
 epoch (best validation accuracy); the held-out episodes the experiment scores are touched once, at the end.
 On them, the experiment's own two scores of this supervised `s2` (the 5-NN room accuracy fit on the first
 `reference` training episodes, KMeans' ARI), beside the run's unsupervised `s2` (its metrics.json) and, with no
-network, a multinomial logistic regression on the walk's raw colour histogram (`vision.evaluation.raw_features`)
+network, a multinomial logistic regression on the walk's raw colour histogram (`vision.evaluation.raw_features_of`)
 fit on the same training episodes.
 
 This is a reference, not a ceiling: a classifier given the labels bounds from below what the walks carry about
@@ -32,28 +32,32 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import adjusted_rand_score
 
 from apclab.analysis import cluster_scores, knn_accuracy
-from apclab.vision.evaluation import CHUNK, raw_features
+from apclab.vision.evaluation import CHUNK, raw_features_of
 from apclab.vision.frames import FramesDataset, open_frames
 from apclab.vision.model import VisionAPC
 from apclab.vision.training import load_batch, load_vision_run
 
 
 @torch.no_grad()
-def context_inputs(model: VisionAPC, ds: FramesDataset, idx: np.ndarray, cfg) -> torch.Tensor:
-    """x^(2) of episodes idx, (len(idx), T+1, C, L, L): what the amortized encoder reads, read from disk once."""
-    return torch.cat([model.context_input(load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0])
-                      for i in range(0, len(idx), CHUNK)])
+def read(model: VisionAPC, ds: FramesDataset, idx: np.ndarray, cfg) -> tuple[torch.Tensor, np.ndarray]:
+    """Episodes idx read from disk once: x^(2), what the amortized encoder reads, (len(idx), T+1, C, L, L), and
+    the walk's colour histogram (`vision.evaluation.raw_features_of`), (len(idx), 512)."""
+    low, colours = [], []
+    for i in range(0, len(idx), CHUNK):
+        x = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0]
+        low.append(model.context_input(x))
+        colours.append(raw_features_of(x, cfg.vision.low_res)["colours"])
+    return torch.cat(low), torch.cat(colours).numpy()
 
 
 @torch.no_grad()
+def outputs(net: torch.nn.Module, low: torch.Tensor) -> torch.Tensor:
+    """net on x^(2) of many episodes, 256 at a time."""
+    return torch.cat([net(low[i : i + 256]) for i in range(0, len(low), 256)])
+
+
 def accuracy(net: torch.nn.Module, low: torch.Tensor, y: torch.Tensor) -> float:
-    return float((torch.cat([net(low[i : i + 256]) for i in range(0, len(low), 256)]).argmax(1) == y)
-                 .float().mean())
-
-
-@torch.no_grad()
-def s2_of(encoder: torch.nn.Module, low: torch.Tensor) -> torch.Tensor:
-    return torch.cat([encoder(low[i : i + 256]) for i in range(0, len(low), 256)])
+    return float((outputs(net, low).argmax(1) == y).float().mean())
 
 
 def supervised(run: Path, epochs: int, val_share: float, seed: int) -> dict:
@@ -67,8 +71,9 @@ def supervised(run: Path, epochs: int, val_share: float, seed: int) -> dict:
     ref_idx = np.arange(min(p["reference"], len(fit_idx)))  # the experiment's kNN reference: the first episodes
     test_idx = np.arange(min(p["eval_episodes"], held.n_episodes))
     t0 = time.perf_counter()
-    low = {k: context_inputs(trained, ds, i, cfg) for k, ds, i in
-           (("fit", train, fit_idx), ("val", train, val_idx), ("test", held, test_idx))}
+    low, colours = {}, {}
+    for k, ds, i in (("fit", train, fit_idx), ("val", train, val_idx), ("test", held, test_idx)):
+        low[k], colours[k] = read(trained, ds, i, cfg)
     y = {"fit": torch.as_tensor(train.labels[fit_idx]), "val": torch.as_tensor(train.labels[val_idx]),
          "test": torch.as_tensor(held.labels[test_idx])}
     torch.manual_seed(seed)
@@ -92,15 +97,12 @@ def supervised(run: Path, epochs: int, val_share: float, seed: int) -> dict:
             best, best_state, fit_acc = acc, {k: v.clone() for k, v in net.state_dict().items()}, \
                 accuracy(net, low["fit"], y["fit"])
     net.load_state_dict(best_state)
-    net.eval()
-    z = s2_of(encoder, low["test"]).numpy()
-    z_ref = s2_of(encoder, low["fit"][ref_idx]).numpy()  # the reference episodes are the first training ones
+    z = outputs(encoder, low["test"]).numpy()
+    z_ref = outputs(encoder, low["fit"][ref_idx]).numpy()  # the reference episodes are the first training ones
     guess = head(torch.as_tensor(z)).argmax(1).numpy()
     labels = y["test"].numpy()
     seconds = time.perf_counter() - t0
-    raw_fit, raw_test = raw_features(train, fit_idx, cfg)["colours"], raw_features(held, test_idx, cfg)["colours"]
-    logreg = LogisticRegression(max_iter=2000).fit(raw_fit, y["fit"].numpy())
-    raw_guess = logreg.predict(raw_test)
+    raw_guess = LogisticRegression(max_iter=2000).fit(colours["fit"], y["fit"].numpy()).predict(colours["test"])
     return {"run": str(run), "home": json.loads((run / "home.json").read_text())["home"], "rooms": names,
             "fit_episodes": len(fit_idx), "val_episodes": len(val_idx), "test_episodes": len(test_idx),
             "epochs": epochs, "best_epoch": int(np.argmax(curve)) + 1, "val_accuracy_by_epoch": curve,

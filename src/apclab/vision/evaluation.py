@@ -204,7 +204,7 @@ def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, dev
 COLOUR_LEVELS = 8  # levels a channel in `raw_features`' colour histogram: 8^3 = 512 bins
 
 
-def _raw_of(x: torch.Tensor, size: int) -> dict[str, torch.Tensor]:
+def raw_features_of(x: torch.Tensor, size: int) -> dict[str, torch.Tensor]:
     """`raw_features` of a batch of episodes x (B, T+1, 4, S, S) in [0, 1]."""
     q, rgb = COLOUR_LEVELS, x[:, :, :3]
     level = (rgb * q).long().clamp_(0, q - 1)
@@ -220,7 +220,7 @@ def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, n
     (len(idx), 3 L L); `colours`, the histogram of the RGB colours of every pixel of every frame of the episode
     (`COLOUR_LEVELS` levels a channel), each episode's summing to 1: what colours the walk saw, and how much of
     the view each filled, whatever the order and place, (len(idx), 512)."""
-    parts = [_raw_of(load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0], cfg.vision.low_res)
+    parts = [raw_features_of(load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0], cfg.vision.low_res)
              for i in range(0, len(idx), CHUNK)]
     return {name: torch.cat([p[name] for p in parts]).numpy() for name in ("first_frame", "colours")}
 
@@ -307,7 +307,7 @@ def evaluate_vision(model: VisionAPC, cfg: Config, train_ds: FramesDataset, ds: 
         x, a, rooms = load_batch(ds, idx[i : i + CHUNK], cfg, dev)
         left += int((rooms != rooms[:, :1]).any(1).sum())
         if forecasts:  # the raw-frame baselines' features, from the frames read here
-            raw.append(_raw_of(x, cfg.vision.low_res))
+            raw.append(raw_features_of(x, cfg.vision.low_res))
         z = torch.as_tensor(s2[i : i + CHUNK], device=dev)
         pools["in_sample"].add(predict_frames(model, z, x, a), x[:, 1:])
         if forecasts:
