@@ -3,6 +3,7 @@ autoencoder, a frame's code independent of its batch, prediction-error inference
 training lowers the loss and learns a tiny world to a threshold, resume == uninterrupted, the CLI end to end."""
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -764,6 +765,68 @@ def test_the_vicreg_term_reads_the_two_halves_and_training_on_it_spreads_s2():
     with pytest.raises(Exception, match=r"vision.vicreg_weight: .* vision.batch_size must be >= 2, got 1"):
         parse_set(["vision.batch_size=1"], DEBUG)
     assert parse_set(["vision.batch_size=1", "vision.vicreg_weight=0"], DEBUG).vision.batch_size == 1
+
+
+def test_soft_kmeans_by_hand():
+    """`soft_kmeans` lies between k-means' distortion and that + T log K, tends to it as T -> 0, is T log K for
+    a point on one of K centres far apart, and its gradient draws a point towards its nearest centre."""
+    from apclab.vision.training import soft_kmeans
+
+    centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    on = soft_kmeans(centres.clone(), centres, 1.0)
+    torch.testing.assert_close(on, torch.full((3,), math.log(3)), rtol=1e-6, atol=1e-6)
+    torch.manual_seed(0)
+    z = 6 * torch.rand(32, 2)
+    hard = (z[:, None] - centres[None]).square().sum(-1).min(1).values
+    for t in (4.0, 1.0, 0.01):
+        got = soft_kmeans(z, centres, t)
+        assert bool((got >= hard - 1e-5).all() and (got <= hard + t * math.log(3) + 1e-5).all()), t
+    torch.testing.assert_close(soft_kmeans(z, centres, 1e-3), hard, rtol=0, atol=1e-2)
+    point = torch.tensor([[2.0, 1.0]], requires_grad=True)
+    soft_kmeans(point, centres, 1.0).sum().backward()
+    assert point.grad[0, 0] > 0 and point.grad[0, 1] > 0  # descending it moves the point towards (0, 0)
+
+
+def test_the_cluster_term_draws_walks_to_one_centre_per_room(tmp_path):
+    """With vision.cluster_weight c the loss holds c x `soft_kmeans` of the whole walk's s2 to the model's
+    centres (none without it; the other terms the same numbers); the trainer gives one centre per room of the
+    dataset unless vision.clusters says otherwise, and the run's config records it; descending the term on a
+    batch lowers it; bad values are refused by name."""
+    from apclab.vision.training import VisionTrainer, soft_kmeans
+
+    torch.manual_seed(0)
+    x, a = torch.rand(8, 6, 4, 16, 16), torch.randint(0, 3, (8, 5))
+    cfg = parse_set(["vision.cluster_weight=0.5", "vision.clusters=3"], DEBUG)
+    torch.manual_seed(0)
+    plain = losses(VisionAPC(DEBUG, 16, 3), DEBUG, x, a)
+    torch.manual_seed(0)
+    m = VisionAPC(cfg, 16, 3)
+    assert m.centres.shape == (3, DEBUG.model.d) and not hasattr(VisionAPC(DEBUG, 16, 3), "centres")
+    terms = losses(m, cfg, x, a)
+    assert "cluster" not in plain
+    for k in ("pred", "prior", "vicreg"):
+        torch.testing.assert_close(terms[k], plain[k], rtol=1e-6, atol=1e-4)
+    with torch.no_grad():
+        want = 0.5 * soft_kmeans(m.infer_s2(x), m.centres, 1.0).mean()
+    torch.testing.assert_close(terms["cluster"], want, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(terms["loss"], terms["pred"] + terms["prior"] + terms["vicreg"] + terms["cluster"])
+    alone = parse_set(["vision.vicreg_weight=0"], cfg)  # VICReg's spread would push s2 away from every centre
+    descended = _descended(alone, x, a, steps=60)
+    with torch.no_grad():
+        before, after = (float(losses(n, alone, x, a)["cluster"]) for n in (m, descended))
+    assert after < 0.5 * before, (before, after)
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)  # two rooms
+    by_rooms = VisionTrainer(ds, parse_set(["vision.cluster_weight=1"], DEBUG))
+    assert by_rooms.cfg.vision.clusters == 2 and by_rooms.model.centres.shape[0] == 2
+    assert by_rooms.run_state["config"]["vision"]["clusters"] == 2
+    with pytest.raises(ValueError, match="vision.clusters must be resolved"):
+        VisionAPC(parse_set(["vision.cluster_weight=1"], DEBUG), 16, 3)
+    for bad, msg in (("vision.cluster_weight=-1", r"vision.cluster_weight: must be >= 0, got -1"),
+                     ("vision.clusters=-2", r"vision.clusters: must be >= 0, got -2"),
+                     ("vision.clusters=1", r"vision.clusters: one centre draws every s2 to one point"),
+                     ("vision.cluster_temperature=0", r"vision.cluster_temperature: must be > 0, got 0")):
+        with pytest.raises(Exception, match=msg):
+            parse_set([bad], DEBUG)
 
 
 def test_the_vicreg_expander_is_what_the_term_reads():

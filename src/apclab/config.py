@@ -182,6 +182,12 @@ class VisionConfig:
     """weight of VICReg's loss (Bardes et al. 2022) on the s2 of the episode's two halves of frames; 0: none"""
     vicreg_expander: int = 0
     """width of VICReg's expander (its three-layer MLP, which the loss reads in place of s2); 0: the loss on s2"""
+    cluster_weight: float = 0.0
+    """weight of the soft k-means distortion of the whole walk's s2 to `vision.clusters` learned centres; 0: none"""
+    clusters: int = 0
+    """centres of the cluster term (`cluster_weight`); 0: one per room of the dataset's `label_names`"""
+    cluster_temperature: float = 1.0
+    """temperature of the cluster term's soft minimum over the centres, in units of squared distance in s2"""
     rollout_weight: float = 0.0
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
@@ -208,6 +214,12 @@ class VisionConfig:
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.vicreg_weight", self.vicreg_weight)
         _nonnegative("vision.vicreg_expander", self.vicreg_expander)
+        _nonnegative("vision.cluster_weight", self.cluster_weight)
+        _nonnegative("vision.clusters", self.clusters)
+        _positive("vision.cluster_temperature", self.cluster_temperature)
+        if self.clusters == 1:
+            raise ConfigError("vision.clusters: one centre draws every s2 to one point; use >= 2, or 0 for one per "
+                              "room")
         if self.vicreg_expander and not self.vicreg_weight:
             raise ConfigError("vision.vicreg_expander: only the VICReg term reads it, so vision.vicreg_weight must "
                               "be > 0, got 0")

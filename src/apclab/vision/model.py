@@ -261,6 +261,11 @@ class VisionAPC(nn.Module):
             self.grain_head = nn.Sequential(
                 nn.Linear(v.state_dim + (m.embed_dim if v.decoder_top_down else 0), v.context_hidden),
                 nn.ReLU(), nn.Linear(v.context_hidden, cells))
+        if v.cluster_weight:  # the cluster term's centres in s2, learned with the rest (vision/training.py)
+            if v.clusters < 2:
+                raise ValueError("vision.clusters must be resolved to the number of centres (>= 2) before the "
+                                 "model is built (VisionTrainer does it from the dataset's rooms)")
+            self.centres = nn.Parameter(torch.randn(v.clusters, m.d))
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """s_t: frames (..., 4, S, S) -> (..., n); from the depth channel alone with `vision.lower_input`

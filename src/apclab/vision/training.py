@@ -12,6 +12,9 @@ x_{t+1}), and descends
         [+ v VICReg(s2(x_0..x_{h-1}), s2(x_h..x_T)), h = (T+1) // 2,  with vision.vicreg_weight v > 0: the s2
            of the episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`); with
            vision.vicreg_expander w > 0, on the two s2 through VICReg's expander (an MLP to w numbers) instead]
+        [+ c mean softmin_k ||s2(x_0..x_T) - mu_k||^2  with vision.cluster_weight c > 0: the whole walk's s2
+           drawn to the nearest of K learned centres mu_k (`soft_kmeans`, K = vision.clusters, by default one per
+           room), so that the walks of one room, not only the two halves of one walk, gather round one point]
         [+ r mean_t ||x_hat_{t+k} - x_{t+k}||^2  with vision.rollout_weight r > 0: x_hat_{t+k} imagined
            open-loop from frames 0..t under the taken actions, k = vision.rollout_steps, as `imagine` does]
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +71,8 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
     s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
     causal, t = cfg.vision.causal_s2, a.shape[1]
     # each frame's context features once; frame T's only where they are read (by s2 of all frames, or the halves)
-    f = model.context.features(model.context_input(x if cfg.vision.vicreg_weight or not causal else x[:, :t]))
+    whole = cfg.vision.vicreg_weight or cfg.vision.cluster_weight or not causal
+    f = model.context.features(model.context_input(x if whole else x[:, :t]))
     s2 = model.context.pooled_prefixes(f[:, :t]) if causal else model.context.pooled(f)  # (B, T, d) or (B, d)
     e = model.top_down(s2)
     hs = model.hidden(e, model.lower_inputs(s[:, : a.shape[1]], a))
@@ -86,6 +91,11 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
         first, second = first.float(), second.float()
         out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
         out["loss"] = out["loss"] + out["vicreg"]
+    if cfg.vision.cluster_weight:  # the whole walk's s2 to its nearest centre: the rooms as round clusters
+        walk = model.context.pooled(f).float()
+        out["cluster"] = cfg.vision.cluster_weight * soft_kmeans(walk, model.centres.float(),
+                                                                 cfg.vision.cluster_temperature).mean()
+        out["loss"] = out["loss"] + out["cluster"]
     if cfg.vision.rollout_weight:  # x_{t+k} imagined open-loop from frames 0..t, as `imagine` does
         k = cfg.vision.rollout_steps
         e_t = e if e.dim() == 3 else e[:, None].expand(-1, a.shape[1], -1)
@@ -124,6 +134,15 @@ def vicreg(a: torch.Tensor, b: torch.Tensor, gamma: float = 1.0, eps: float = 1e
 
     (va, ca), (vb, cb) = spread(a), spread(b)
     return 25.0 * (a - b).square().mean() + 25.0 * (va + vb) / 2 + (ca + cb)
+
+
+def soft_kmeans(z: torch.Tensor, centres: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Each point's soft minimum over the centres of its squared distance to them, (B, d), (K, d) -> (B,):
+    -T log sum_k exp(-||z - mu_k||^2 / T) + T log K, which lies in [min_k ||z - mu_k||^2, that + T log K] and
+    tends to k-means' distortion (what the evaluation's KMeans minimizes) as T -> 0. Its gradient draws each
+    point to the centres in proportion to softmax_k(-||z - mu_k||^2 / T), and the centres to their points."""
+    d2 = (z[:, None, :] - centres[None]).square().sum(-1)
+    return temperature * (math.log(centres.shape[0]) - torch.logsumexp(-d2 / temperature, dim=1))
 
 
 class _FrameSSE(torch.autograd.Function):
@@ -189,6 +208,8 @@ class VisionTrainer(Trainer):
         if cfg.vision.rollout_weight and cfg.vision.rollout_steps > ds.tau:
             raise ConfigError(f"vision.rollout_steps: {cfg.vision.rollout_steps} is longer than the dataset's "
                               f"episodes ({ds.tau} transitions)")
+        if cfg.vision.cluster_weight and not cfg.vision.clusters:  # one centre per room, as run.json records
+            cfg = replace(cfg, vision=replace(cfg.vision, clusters=max(2, len(ds.label_names))))
         self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
         self.device = device or torch.device("cpu")
         self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
