@@ -829,6 +829,65 @@ def test_the_cluster_term_draws_walks_to_one_centre_per_room(tmp_path):
             parse_set([bad], DEBUG)
 
 
+def test_colour_neighbours_are_other_walks_that_saw_the_same_colours(tmp_path):
+    """`colour_neighbours`: each walk's k nearest others by colour histogram, nearest first, never itself; in a
+    world whose two rooms differ in hue the nearest is of the walk's own room; k must leave a walk someone to
+    pick."""
+    from apclab.vision.training import colour_neighbours
+
+    ds = synthetic(tmp_path / "tiny.frames", episodes=24)
+    nb = colour_neighbours(ds, DEBUG, 3)
+    assert nb.shape == (24, 3) and nb.dtype == np.int64
+    assert not (nb == np.arange(24)[:, None]).any()
+    assert (ds.labels[nb[:, 0]] == ds.labels).all()  # (further ones may share only the frames gone dark)
+    h = raw_features(ds, np.arange(24), DEBUG)["colours"]
+    dist = np.linalg.norm(h[:, None] - h[None], axis=-1)
+    assert (np.diff(np.take_along_axis(dist, nb, 1), axis=1) >= 0).all()  # nearest first
+    assert np.allclose(np.take_along_axis(dist, nb[:, :1], 1)[:, 0], np.sort(dist + np.diag([np.inf] * 24), 1)[:, 0])
+    with pytest.raises(Exception, match=r"vision.neighbours: 24 of a walk's 23 others in .*tiny.frames; use 1 to 23"):
+        colour_neighbours(ds, DEBUG, 24)
+    with pytest.raises(Exception, match=r"vision.neighbours: must be > 0, got 0"):
+        parse_set(["vision.neighbours=0"], DEBUG)
+    with pytest.raises(Exception, match=r"vision.neighbour_weight: must be >= 0, got -1"):
+        parse_set(["vision.neighbour_weight=-1"], DEBUG)
+
+
+def test_the_neighbour_term_is_vicreg_between_a_walk_and_its_colour_neighbour(tmp_path):
+    """With vision.neighbour_weight n the loss holds n x VICReg between each walk's s2 and its neighbour's (none
+    without a neighbour batch; the other terms the same numbers); minibatch k's neighbours are drawn from the
+    table by (seed, k), so DataLoader workers and a resume give the uninterrupted run's weights bit for bit."""
+    from apclab.vision.training import Minibatches, colour_neighbours, vicreg
+
+    torch.manual_seed(0)
+    x, a, near = torch.rand(8, 6, 4, 16, 16), torch.randint(0, 3, (8, 5)), torch.rand(8, 6, 4, 16, 16)
+    cfg = parse_set(["vision.neighbour_weight=0.5"], DEBUG)
+    torch.manual_seed(0)
+    m = VisionAPC(cfg, 16, 3)
+    plain, terms = losses(m, cfg, x, a), losses(m, cfg, x, a, near)
+    assert "neighbour" not in plain
+    for k in ("pred", "prior", "vicreg"):
+        torch.testing.assert_close(terms[k], plain[k], rtol=1e-6, atol=1e-4)
+    with torch.no_grad():
+        want = 0.5 * vicreg(m.infer_s2(x), m.infer_s2(near))
+    torch.testing.assert_close(terms["neighbour"], want, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(terms["loss"], plain["loss"] + terms["neighbour"])
+    ds = synthetic(tmp_path / "tiny.frames", episodes=16)
+    run = parse_set(["vision.epochs=3", "train.checkpoint_every=2", "vision.neighbour_weight=1",
+                     "vision.neighbours=2"], DEBUG)  # 6 updates
+    table = colour_neighbours(ds, run, 2)
+    batches = Minibatches(ds, run, 8, table)
+    xs, _, nears = batches[3]
+    again = Minibatches(ds, run, 8, table)[3]
+    assert torch.equal(nears, again[2]) and nears.shape == xs.shape
+    full = train_vision(ds, run, tmp_path / "full")
+    assert "train/neighbour" in (tmp_path / "full" / "metrics.jsonl").read_text()
+    ahead = parse_set(["vision.loader_workers=2"], run)
+    train_vision(ds, ahead, tmp_path / "cut", stop_after=3)
+    resumed = train_vision(ds, ahead, tmp_path / "cut", resume=True)
+    for (k, p), q in zip(full.model.state_dict().items(), resumed.model.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k
+
+
 def test_the_vicreg_expander_is_what_the_term_reads():
     """With vision.vicreg_expander w the term is VICReg on the expander's (B, w) outputs of the two halves' s2
     (its parameters trained with the rest, s2 itself unchanged); a negative width is refused by name."""

@@ -188,6 +188,10 @@ class VisionConfig:
     """centres of the cluster term (`cluster_weight`); 0: one per room of the dataset's `label_names`"""
     cluster_temperature: float = 1.0
     """temperature of the cluster term's soft minimum over the centres, in units of squared distance in s2"""
+    neighbour_weight: float = 0.0
+    """weight of VICReg's loss between each walk's s2 and a walk's whose colour histogram is among its nearest; 0: none"""
+    neighbours: int = 5
+    """how many nearest training walks by colour histogram (no model, no labels) `neighbour_weight` draws from"""
     rollout_weight: float = 0.0
     """weight of the error of x_{t+k} imagined open-loop from frames 0..t (k: rollout_steps) in the loss; 0: none"""
     rollout_steps: int = 5
@@ -214,6 +218,11 @@ class VisionConfig:
         _nonnegative("vision.grain_weight", self.grain_weight)
         _nonnegative("vision.vicreg_weight", self.vicreg_weight)
         _nonnegative("vision.vicreg_expander", self.vicreg_expander)
+        _nonnegative("vision.neighbour_weight", self.neighbour_weight)
+        _positive("vision.neighbours", self.neighbours)
+        if self.neighbour_weight and self.batch_size < 2:
+            raise ConfigError(f"vision.neighbour_weight: its spread is over the batch, so vision.batch_size must be "
+                              f">= 2, got {self.batch_size}")
         _nonnegative("vision.cluster_weight", self.cluster_weight)
         _nonnegative("vision.clusters", self.clusters)
         _positive("vision.cluster_temperature", self.cluster_temperature)

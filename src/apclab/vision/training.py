@@ -12,6 +12,9 @@ x_{t+1}), and descends
         [+ v VICReg(s2(x_0..x_{h-1}), s2(x_h..x_T)), h = (T+1) // 2,  with vision.vicreg_weight v > 0: the s2
            of the episode's two halves agree, and each dimension of it spreads over the batch (`vicreg`); with
            vision.vicreg_expander w > 0, on the two s2 through VICReg's expander (an MLP to w numbers) instead]
+        [+ n VICReg(s2(x_0..x_T), s2(x'_0..x'_T))  with vision.neighbour_weight n > 0: x' a walk drawn from the
+           vision.neighbours training walks whose colour histograms lie nearest x's (`colour_neighbours`: no model,
+           no labels), so that walks that saw the same colours, not only the halves of one walk, share their s2]
         [+ c mean softmin_k ||s2(x_0..x_T) - mu_k||^2  with vision.cluster_weight c > 0: the whole walk's s2
            drawn to the nearest of K learned centres mu_k (`soft_kmeans`, K = vision.clusters, by default one per
            room), so that the walks of one room, not only the two halves of one walk, gather round one point]
@@ -64,14 +67,16 @@ def load_batch(ds: FramesDataset, idx: np.ndarray, cfg: Config, device: torch.de
     return x.to(device), torch.from_numpy(b["actions"]).to(device), b["rooms"]
 
 
-def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T); in float32 when
-    the forward pass ran under bf16 autocast."""
+def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor, near: torch.Tensor | None = None
+           ) -> dict[str, torch.Tensor]:
+    """The terms of the learning loss for a batch of episodes x (B, T+1, 4, S, S), a (B, T), and with
+    `vision.neighbour_weight` a neighbour of each by colour, near (B, T+1, 4, S, S); in float32 when the
+    forward pass ran under bf16 autocast."""
     w = cfg.vision.latent_weight
     s = model.encode(x if w else x[:, :-1])  # frame T's code only for the latent term's target
     causal, t = cfg.vision.causal_s2, a.shape[1]
     # each frame's context features once; frame T's only where they are read (by s2 of all frames, or the halves)
-    whole = cfg.vision.vicreg_weight or cfg.vision.cluster_weight or not causal
+    whole = cfg.vision.vicreg_weight or cfg.vision.cluster_weight or cfg.vision.neighbour_weight or not causal
     f = model.context.features(model.context_input(x if whole else x[:, :t]))
     s2 = model.context.pooled_prefixes(f[:, :t]) if causal else model.context.pooled(f)  # (B, T, d) or (B, d)
     e = model.top_down(s2)
@@ -91,6 +96,11 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor) -> d
         first, second = first.float(), second.float()
         out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
         out["loss"] = out["loss"] + out["vicreg"]
+    if cfg.vision.neighbour_weight and near is not None:  # a walk that saw the same colours: likely the same room
+        walk = model.context.pooled(f).float()
+        other = model.context.pooled(model.context.features(model.context_input(near))).float()
+        out["neighbour"] = cfg.vision.neighbour_weight * vicreg(walk, other)
+        out["loss"] = out["loss"] + out["neighbour"]
     if cfg.vision.cluster_weight:  # the whole walk's s2 to its nearest centre: the rooms as round clusters
         walk = model.context.pooled(f).float()
         out["cluster"] = cfg.vision.cluster_weight * soft_kmeans(walk, model.centres.float(),
@@ -180,19 +190,40 @@ def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple
     return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr, fused=device.type in ("cpu", "cuda"))
 
 
-class Minibatches(torch.utils.data.Dataset):
-    """Minibatch k of a run as item k (x, a on the CPU), for a DataLoader whose workers read ahead."""
+def colour_neighbours(ds: FramesDataset, cfg: Config, k: int) -> np.ndarray:
+    """For each episode of ds, the k others whose colour histograms (`raw_features`' `colours`: every pixel of
+    every frame; no model, no labels) lie nearest by Euclidean distance, nearest first, ties by index: (N, k)."""
+    from apclab.vision.evaluation import raw_features  # evaluation imports this module
 
-    def __init__(self, ds: FramesDataset, cfg: Config, batch_size: int):
-        self.ds, self.cfg, self.batch_size = ds, cfg, batch_size
+    n = ds.n_episodes
+    if not 0 < k < n:
+        raise ConfigError(f"vision.neighbours: {k} of a walk's {n - 1} others in {ds.path}; use 1 to {n - 1}")
+    h = torch.from_numpy(raw_features(ds, np.arange(n), cfg)["colours"]).double()
+    out = np.empty((n, k), np.int64)
+    for i in range(0, n, 512):
+        d = torch.cdist(h[i : i + 512], h)
+        d[torch.arange(len(d)), torch.arange(i, i + len(d))] = math.inf  # not itself
+        out[i : i + 512] = torch.sort(d, dim=1, stable=True).indices[:, :k].numpy()
+    return out
+
+
+class Minibatches(torch.utils.data.Dataset):
+    """Minibatch k of a run as item k (x, a on the CPU; with a `colour_neighbours` table, also one neighbour of
+    each episode, drawn by `default_rng([seed, k, 1])`), for a DataLoader whose workers read ahead."""
+
+    def __init__(self, ds: FramesDataset, cfg: Config, batch_size: int, neighbours: np.ndarray | None = None):
+        self.ds, self.cfg, self.batch_size, self.neighbours = ds, cfg, batch_size, neighbours
 
     def __len__(self) -> int:
         return updates_for(self.cfg, self.ds.n_episodes)
 
-    def __getitem__(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def __getitem__(self, k: int) -> tuple[torch.Tensor, ...]:
         idx = batch_indices(self.cfg.train.seed, k, self.ds.n_episodes, self.batch_size)
         x, a, _ = load_batch(self.ds, idx, self.cfg, torch.device("cpu"))
-        return x, a
+        if self.neighbours is None:
+            return x, a
+        pick = np.random.default_rng([self.cfg.train.seed, k, 1]).integers(self.neighbours.shape[1], size=len(idx))
+        return x, a, load_batch(self.ds, self.neighbours[idx, pick], self.cfg, torch.device("cpu"))[0]
 
 
 class VisionTrainer(Trainer):
@@ -213,6 +244,7 @@ class VisionTrainer(Trainer):
         self.ds, self.cfg, self.data_hash = ds, cfg, data_hash
         self.device = device or torch.device("cpu")
         self.model, self.opt = build(cfg, ds.size, ds.n_actions, self.device)
+        self.neighbours = colour_neighbours(ds, cfg, cfg.vision.neighbours) if cfg.vision.neighbour_weight else None
         self.updates, self.batch_size = updates_for(cfg, ds.n_episodes), cfg.vision.batch_size
         self.run_state = {"config": to_dict(cfg), "dataset_hash": data_hash, "dataset_path": data_path,
                           "size": ds.size, "n_actions": ds.n_actions, "tau": ds.tau, "label_names": ds.label_names}
@@ -225,24 +257,24 @@ class VisionTrainer(Trainer):
         self.model.eval()
         self._batches = None  # the DataLoader's workers stop
 
-    def _batch(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _batch(self, step: int) -> tuple[torch.Tensor, ...]:
         workers = self.cfg.vision.loader_workers
-        minibatches = Minibatches(self.ds, self.cfg, self.batch_size)
+        minibatches = Minibatches(self.ds, self.cfg, self.batch_size, self.neighbours)
         if not workers:
-            x, a = minibatches[step]
+            batch = minibatches[step]
         else:
             if self._batches is None or self._next != step:  # first update of this call: workers from here on
                 self._batches = iter(torch.utils.data.DataLoader(
                     minibatches, batch_size=None, num_workers=workers, sampler=range(step, self.updates),
                     pin_memory=self.device.type == "cuda"))
-            x, a = next(self._batches)
+            batch = next(self._batches)
             self._next = step + 1
-        return x.to(self.device, non_blocking=True), a.to(self.device, non_blocking=True)
+        return tuple(t.to(self.device, non_blocking=True) for t in batch)
 
     def step(self, step: int) -> StepResult:
-        x, a = self._batch(step)
+        batch = self._batch(step)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.vision.bf16):
-            terms = losses(self.model, self.cfg, x, a)
+            terms = losses(self.model, self.cfg, *batch)
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         self.opt.step()
@@ -268,7 +300,7 @@ class VisionTrainer(Trainer):
             with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16,
                                                  enabled=self.cfg.vision.bf16):
                 for j in range(self.cfg.vision.bn_batches):
-                    x, a = minibatches[self.updates + j]
+                    x, a = minibatches[self.updates + j]  # no neighbours: they feed no BatchNorm
                     losses(self.model, self.cfg, x.to(self.device), a.to(self.device))
         finally:
             for m, momentum in zip(norms, momenta, strict=True):
