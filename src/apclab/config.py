@@ -189,7 +189,7 @@ class VisionConfig:
     cluster_temperature: float = 1.0
     """temperature of the cluster term's soft minimum over the centres, in units of squared distance in s2"""
     neighbour_weight: float = 0.0
-    """weight of VICReg's loss between each walk's s2 and a walk's whose colour histogram is among its nearest; 0: none"""
+    """weight of VICReg's loss between a walk's s2 and a walk's among its nearest by colour histogram; 0: none"""
     neighbours: int = 5
     """how many nearest training walks by colour histogram (no model, no labels) `neighbour_weight` draws from"""
     rollout_weight: float = 0.0
