@@ -96,13 +96,13 @@ def losses(model: VisionAPC, cfg: Config, x: torch.Tensor, a: torch.Tensor, near
         first, second = first.float(), second.float()
         out["vicreg"] = cfg.vision.vicreg_weight * vicreg(first, second)
         out["loss"] = out["loss"] + out["vicreg"]
+    # the whole walk's s2, for the two terms that read it
+    walk = model.context.pooled(f).float() if cfg.vision.neighbour_weight or cfg.vision.cluster_weight else None
     if cfg.vision.neighbour_weight and near is not None:  # a walk that saw the same colours: likely the same room
-        walk = model.context.pooled(f).float()
         other = model.context.pooled(model.context.features(model.context_input(near))).float()
         out["neighbour"] = cfg.vision.neighbour_weight * vicreg(walk, other)
         out["loss"] = out["loss"] + out["neighbour"]
     if cfg.vision.cluster_weight:  # the whole walk's s2 to its nearest centre: the rooms as round clusters
-        walk = model.context.pooled(f).float()
         out["cluster"] = cfg.vision.cluster_weight * soft_kmeans(walk, model.centres.float(),
                                                                  cfg.vision.cluster_temperature).mean()
         out["loss"] = out["loss"] + out["cluster"]
