@@ -60,7 +60,8 @@ def main() -> None:
         for home in homes:
             rows.append(baselines(home, out, args.workers))
             print(json.dumps(rows[-1]), flush=True)
-    keys = ["room_accuracy_raw_first_frame", "room_accuracy_raw_colours", "ari_raw_first_frame", "ari_raw_colours"]
+    keys = ["room_accuracy_raw_first_frame", "room_accuracy_raw_colours", "ari_raw_first_frame", "ari_raw_colours",
+            "ari_raw_colours_spectral"]
     print("\n| home | rooms | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 2), file=sys.stdout)
     for r in rows:
         print(f"| {r['home']} | {len(r['rooms'])} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + " |")

@@ -34,7 +34,7 @@ def test_home_clusters_debug_writes_metrics_figures_and_summary(tmp_path):
     for key in ("ari_pe", "room_accuracy_pe", "ari_pe_refined", "room_accuracy_pe_refined",
                 "ari_amortized_same_episodes", "room_accuracy_amortized_same_episodes",
                 "room_accuracy_raw_first_frame", "ari_raw_first_frame", "room_accuracy_raw_colours",
-                "ari_raw_colours"):
+                "ari_raw_colours", "ari_raw_colours_spectral"):
         assert -1.0 <= m[key] <= 1.0, key
     for key in ("psnr_causal", "psnr_in_sample", "psnr_copy_last_frame", "psnr_in_sample_pe",
                 "psnr_in_sample_pe_refined", "psnr_causal_depth", "psnr_copy_last_frame_depth",

@@ -691,6 +691,20 @@ def test_raw_features_are_the_first_frame_at_low_res_and_a_histogram_of_every_fr
         np.testing.assert_allclose(row, want, rtol=1e-6, atol=0)
 
 
+def test_spectral_ari_follows_chains_where_kmeans_cuts_across():
+    """Two concentric rings: KMeans splits them down the middle (ARI near 0), spectral clustering of the 10-NN
+    graph recovers them exactly; and it is NaN where there is nothing to cluster, as `cluster_scores` is."""
+    from apclab.analysis import cluster_scores, spectral_ari
+
+    rng = np.random.default_rng(0)
+    angle, ring = rng.uniform(0, 2 * np.pi, 300), np.arange(300) % 2
+    radius = np.where(ring == 0, 1.0, 3.0) + rng.normal(0, 0.05, 300)
+    x = np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1)
+    assert cluster_scores(x, ring)["ari"] < 0.1
+    assert spectral_ari(x, ring) == 1.0
+    assert math.isnan(spectral_ari(x[:5], np.zeros(5)))
+
+
 @pytest.mark.parametrize("alike", [False, True])
 def test_raw_baselines_tell_rooms_of_two_hues_apart_and_not_rooms_of_one(tmp_path, alike):
     """The trivial baselines beside s2's room scores: rooms of two hues are told apart from raw frames alone
@@ -703,9 +717,11 @@ def test_raw_baselines_tell_rooms_of_two_hues_apart_and_not_rooms_of_one(tmp_pat
     held = synthetic(tmp_path / "held.frames", episodes=40, seed=1, hues=hues)
     got = raw_baselines(train, held, np.arange(40), np.arange(40), DEBUG)
     assert set(got) == {"room_accuracy_raw_first_frame", "ari_raw_first_frame", "room_accuracy_raw_colours",
-                        "ari_raw_colours"}
+                        "ari_raw_colours", "ari_raw_colours_spectral"}
+    assert -1.0 <= got["ari_raw_colours_spectral"] <= 1.0
     if alike:
         assert got["ari_raw_colours"] < 0.2 and got["ari_raw_first_frame"] < 0.2
+        assert got["ari_raw_colours_spectral"] < 0.2
         assert got["room_accuracy_raw_colours"] < 0.75 and got["room_accuracy_raw_first_frame"] < 0.75
     else:
         assert got["room_accuracy_raw_first_frame"] == got["room_accuracy_raw_colours"] == 1.0

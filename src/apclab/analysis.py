@@ -81,6 +81,25 @@ def cluster_scores(s2: np.ndarray, labels: np.ndarray, seed: int = 0) -> dict[st
     return {"ari": float(adjusted_rand_score(labels, pred)), "silhouette": float(silhouette_score(s2, labels))}
 
 
+def spectral_ari(x: np.ndarray, labels: np.ndarray, neighbours: int = 10, seed: int = 0) -> float:
+    """ARI of spectral clustering (one cluster per label) on the symmetrized `neighbours`-NN graph of x, the
+    labels assigned by KMeans in the embedding (scikit-learn's `SpectralClustering`): a clusterer that follows
+    chains of near neighbours, where KMeans asks for round clusters. 10 neighbours, scikit-learn's default, is
+    also the best of 5 / 10 / 20 on the image model's validation homes (docs/experiments/home-clusters.md)."""
+    import warnings
+
+    from sklearn.cluster import SpectralClustering
+
+    k = len(np.unique(labels))
+    if k < 2 or len(x) <= k:
+        return float("nan")
+    with warnings.catch_warnings():  # "Graph is not fully connected": the embedding is still computed
+        warnings.simplefilter("ignore", UserWarning)
+        pred = SpectralClustering(k, affinity="nearest_neighbors", n_neighbors=min(neighbours, len(x) - 1),
+                                  assign_labels="kmeans", random_state=seed).fit_predict(x)
+    return float(adjusted_rand_score(labels, pred))
+
+
 def pca_2d(s2: np.ndarray, fit_on: np.ndarray | None = None, n: int = 2) -> tuple[np.ndarray, PCA]:
     pca = PCA(n_components=n, random_state=0).fit(s2 if fit_on is None else fit_on)
     return pca.transform(s2), pca

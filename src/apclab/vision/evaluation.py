@@ -23,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-from apclab.analysis import cluster_scores, knn_accuracy
+from apclab.analysis import cluster_scores, knn_accuracy, spectral_ari
 from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.vision.frames import FramesDataset
@@ -245,11 +245,15 @@ def raw_baselines(train_ds: FramesDataset, ds: FramesDataset, idx: np.ndarray, r
                   got: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """`room_accuracy_raw_*` (the same kNN as s2's, fit on the reference episodes ref of train_ds) and
     `ari_raw_*` (the same KMeans) of `raw_features` on episodes idx of ds (`got`: those features, if already
-    made)."""
+    made); and `ari_raw_colours_spectral`, spectral clustering of the colour histograms' 10-NN graph
+    (`analysis.spectral_ari`), the strongest of these references where a room's walks form a chain of look-alike
+    views rather than one round cluster."""
     got = raw_features(ds, idx, cfg) if got is None else got
     scores = room_scores(raw_features(train_ds, ref, cfg), got, train_ds.labels[ref], ds.labels[idx],
                          cfg.eval.knn_k)
-    return {f"{score}_raw_{name}": v for name, row in scores.items() for score, v in row.items()}
+    out = {f"{score}_raw_{name}": v for name, row in scores.items() for score, v in row.items()}
+    out["ari_raw_colours_spectral"] = spectral_ari(got["colours"], ds.labels[idx])
+    return out
 
 
 @torch.no_grad()
