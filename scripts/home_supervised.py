@@ -9,7 +9,7 @@ experiment's model never sees. The last `--val-share` of the training episodes a
 epoch (best validation accuracy); the held-out episodes the experiment scores are touched once, at the end.
 On them, the experiment's own two scores of this supervised `s2` (the 5-NN room accuracy fit on the first
 `reference` training episodes, KMeans' ARI), beside the run's unsupervised `s2` (its metrics.json) and, with no
-network, a multinomial logistic regression on the walk's raw colour histogram (`vision.evaluation.raw_features_of`)
+network, a multinomial logistic regression on the walk's raw colour histogram (`vision.model.raw_features_of`)
 fit on the same training episodes.
 
 This is a reference, not a ceiling: a classifier given the labels bounds from below what the walks carry about
@@ -32,16 +32,16 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import adjusted_rand_score
 
 from apclab.analysis import cluster_scores, knn_accuracy
-from apclab.vision.evaluation import CHUNK, raw_features_of
+from apclab.vision.evaluation import CHUNK
 from apclab.vision.frames import FramesDataset, open_frames
-from apclab.vision.model import VisionAPC
+from apclab.vision.model import VisionAPC, raw_features_of
 from apclab.vision.training import load_batch, load_vision_run
 
 
 @torch.no_grad()
 def read(model: VisionAPC, ds: FramesDataset, idx: np.ndarray, cfg) -> tuple[torch.Tensor, np.ndarray]:
     """Episodes idx read from disk once: x^(2), what the amortized encoder reads, (len(idx), T+1, C, L, L), and
-    the walk's colour histogram (`vision.evaluation.raw_features_of`), (len(idx), 512)."""
+    the walk's colour histogram (`vision.model.raw_features_of`), (len(idx), 512)."""
     low, colours = [], []
     for i in range(0, len(idx), CHUNK):
         x = load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0]

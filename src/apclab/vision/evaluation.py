@@ -27,7 +27,7 @@ from apclab.analysis import cluster_scores, knn_accuracy, spectral_ari
 from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.vision.frames import FramesDataset
-from apclab.vision.model import VisionAPC, low_res
+from apclab.vision.model import VisionAPC, raw_features_of
 from apclab.vision.training import frame_sse, grain_error, load_batch
 
 CHUNK = 32  # episodes evaluated at once: bounds memory
@@ -199,19 +199,6 @@ def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, dev
         init = model.infer_s2(x).detach() if refine else None
         out.append(infer_s2_by_errors(model, cfg, x, a, init=init).cpu())
     return torch.cat(out).numpy()
-
-
-COLOUR_LEVELS = 8  # levels a channel in `raw_features`' colour histogram: 8^3 = 512 bins
-
-
-def raw_features_of(x: torch.Tensor, size: int) -> dict[str, torch.Tensor]:
-    """`raw_features` of a batch of episodes x (B, T+1, 4, S, S) in [0, 1]."""
-    q, rgb = COLOUR_LEVELS, x[:, :, :3]
-    level = (rgb * q).long().clamp_(0, q - 1)
-    bins = ((level[:, :, 0] * q + level[:, :, 1]) * q + level[:, :, 2]).flatten(1)  # (B, pixels)
-    offsets = torch.arange(len(bins), device=bins.device)[:, None] * q**3  # each episode's own 512 bins
-    counts = torch.bincount((bins + offsets).flatten(), minlength=len(bins) * q**3).view(len(bins), q**3)
-    return {"first_frame": low_res(rgb[:, 0], size).flatten(1).cpu(), "colours": (counts / bins.shape[1]).cpu()}
 
 
 def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, np.ndarray]:

@@ -201,6 +201,22 @@ def low_res(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.adaptive_avg_pool2d(x.flatten(0, len(lead) - 1) if lead else x, size).view(*lead, x.shape[-3], size, size)
 
 
+COLOUR_LEVELS = 8  # levels a channel in `raw_features_of`' colour histogram: 8^3 = 512 bins
+
+
+def raw_features_of(x: torch.Tensor, size: int) -> dict[str, torch.Tensor]:
+    """Two descriptions of a batch of episodes x (B, T+1, 4, S, S) in [0, 1] with no model in them (the trivial
+    baselines beside s2's scores, `vision.evaluation.raw_features`, and the colour neighbours of
+    `vision.training.colour_neighbours`): `first_frame`, frame 0's RGB area-averaged to size x size, and
+    `colours`, the histogram of the RGB colours of every pixel of every frame (`COLOUR_LEVELS` a channel)."""
+    q, rgb = COLOUR_LEVELS, x[:, :, :3]
+    level = (rgb * q).long().clamp_(0, q - 1)
+    bins = ((level[:, :, 0] * q + level[:, :, 1]) * q + level[:, :, 2]).flatten(1)  # (B, pixels)
+    offsets = torch.arange(len(bins), device=bins.device)[:, None] * q**3  # each episode's own 512 bins
+    counts = torch.bincount((bins + offsets).flatten(), minlength=len(bins) * q**3).view(len(bins), q**3)
+    return {"first_frame": low_res(rgb[:, 0], size).flatten(1).cpu(), "colours": (counts / bins.shape[1]).cpu()}
+
+
 def grain(x: torch.Tensor, cell: int) -> torch.Tensor:
     """A frame's texture grain: the root mean square of its RGB gradients (the differences between neighbouring
     pixels, across and down) over each cell of cell x cell pixels, (..., 4, S, S) -> (..., 3, S/cell, S/cell).

@@ -45,7 +45,7 @@ from apclab.config import Config, ConfigError, to_dict
 from apclab.errors import ApclabError
 from apclab.runloop import RunResult, StepResult, Trainer, batch_indices, load_model, run, run_kind
 from apclab.vision.frames import FramesDataset
-from apclab.vision.model import VisionAPC, frames_to_input, grain
+from apclab.vision.model import VisionAPC, frames_to_input, grain, raw_features_of
 
 KIND = "frames"  # run.json's dataset kind: `apclab evaluate` dispatches on it
 
@@ -191,14 +191,13 @@ def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple
 
 
 def colour_neighbours(ds: FramesDataset, cfg: Config, k: int) -> np.ndarray:
-    """For each episode of ds, the k others whose colour histograms (`raw_features`' `colours`: every pixel of
-    every frame; no model, no labels) lie nearest by Euclidean distance, nearest first, ties by index: (N, k)."""
-    from apclab.vision.evaluation import raw_features  # evaluation imports this module
-
+    """For each episode of ds, the k others whose colour histograms (`raw_features_of`' `colours`: every pixel
+    of every frame; no model, no labels) lie nearest by Euclidean distance, nearest first, ties by index: (N, k)."""
     n = ds.n_episodes
     if not 0 < k < n:
         raise ConfigError(f"vision.neighbours: {k} of a walk's {n - 1} others in {ds.path}; use 1 to {n - 1}")
-    h = torch.from_numpy(raw_features(ds, np.arange(n), cfg)["colours"]).double()
+    h = torch.cat([raw_features_of(load_batch(ds, np.arange(i, min(i + 32, n)), cfg, torch.device("cpu"))[0],
+                                   cfg.vision.low_res)["colours"] for i in range(0, n, 32)]).double()
     out = np.empty((n, k), np.int64)
     for i in range(0, n, 512):
         d = torch.cdist(h[i : i + 512], h)
