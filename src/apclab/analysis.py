@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
-from sklearn.cluster import KMeans
+from sklearn.cluster import KMeans, SpectralClustering
 from sklearn.decomposition import PCA
 from sklearn.metrics import adjusted_rand_score, silhouette_score
 from sklearn.neighbors import KNeighborsClassifier
@@ -86,10 +88,6 @@ def spectral_ari(x: np.ndarray, labels: np.ndarray, neighbours: int = 10, seed: 
     labels assigned by KMeans in the embedding (scikit-learn's `SpectralClustering`): a clusterer that follows
     chains of near neighbours, where KMeans asks for round clusters. 10 neighbours, scikit-learn's default, is
     also the best of 5 / 10 / 20 on the image model's validation homes (docs/experiments/home-clusters.md)."""
-    import warnings
-
-    from sklearn.cluster import SpectralClustering
-
     k = len(np.unique(labels))
     if k < 2 or len(x) <= k:
         return float("nan")

@@ -28,7 +28,7 @@ from apclab.config import Config
 from apclab.errors import ApclabError
 from apclab.vision.frames import FramesDataset
 from apclab.vision.model import VisionAPC, raw_features_of
-from apclab.vision.training import frame_sse, grain_error, load_batch
+from apclab.vision.training import frame_sse, grain_error, load_batch, raw_features
 
 CHUNK = 32  # episodes evaluated at once: bounds memory
 
@@ -199,17 +199,6 @@ def pe_s2(model: VisionAPC, cfg: Config, ds: FramesDataset, idx: np.ndarray, dev
         init = model.infer_s2(x).detach() if refine else None
         out.append(infer_s2_by_errors(model, cfg, x, a, init=init).cpu())
     return torch.cat(out).numpy()
-
-
-def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config) -> dict[str, np.ndarray]:
-    """Two descriptions of episodes idx with no model in them, for the trivial baselines beside s2's scores:
-    `first_frame`, frame 0's RGB area-averaged to `vision.low_res` (what the amortized encoder sees of it),
-    (len(idx), 3 L L); `colours`, the histogram of the RGB colours of every pixel of every frame of the episode
-    (`COLOUR_LEVELS` levels a channel), each episode's summing to 1: what colours the walk saw, and how much of
-    the view each filled, whatever the order and place, (len(idx), 512)."""
-    parts = [raw_features_of(load_batch(ds, idx[i : i + CHUNK], cfg, torch.device("cpu"))[0], cfg.vision.low_res)
-             for i in range(0, len(idx), CHUNK)]
-    return {name: torch.cat([p[name] for p in parts]).numpy() for name in ("first_frame", "colours")}
 
 
 def heading_spans(ds: FramesDataset, idx: np.ndarray) -> np.ndarray:

@@ -190,14 +190,24 @@ def build(cfg: Config, size: int, n_actions: int, device: torch.device) -> tuple
     return model, torch.optim.Adam(model.parameters(), lr=cfg.train.lr, fused=device.type in ("cpu", "cuda"))
 
 
+def raw_features(ds: FramesDataset, idx: np.ndarray, cfg: Config, chunk: int = 32) -> dict[str, np.ndarray]:
+    """Two descriptions of episodes idx with no model in them, for the trivial baselines beside s2's scores:
+    `first_frame`, frame 0's RGB area-averaged to `vision.low_res` (what the amortized encoder sees of it),
+    (len(idx), 3 L L); `colours`, the histogram of the RGB colours of every pixel of every frame of the episode
+    (`COLOUR_LEVELS` of vision/model.py a channel), each episode's summing to 1: what colours the walk saw, and
+    how much of the view each filled, whatever the order and place, (len(idx), 512). `chunk` episodes a read."""
+    parts = [raw_features_of(load_batch(ds, idx[i : i + chunk], cfg, torch.device("cpu"))[0], cfg.vision.low_res)
+             for i in range(0, len(idx), chunk)]
+    return {name: torch.cat([p[name] for p in parts]).numpy() for name in ("first_frame", "colours")}
+
+
 def colour_neighbours(ds: FramesDataset, cfg: Config, k: int) -> np.ndarray:
-    """For each episode of ds, the k others whose colour histograms (`raw_features_of`' `colours`: every pixel
-    of every frame; no model, no labels) lie nearest by Euclidean distance, nearest first, ties by index: (N, k)."""
+    """For each episode of ds, the k others whose colour histograms (`raw_features`' `colours`: every pixel of
+    every frame; no model, no labels) lie nearest by Euclidean distance, nearest first, ties by index: (N, k)."""
     n = ds.n_episodes
     if not 0 < k < n:
         raise ConfigError(f"vision.neighbours: {k} of a walk's {n - 1} others in {ds.path}; use 1 to {n - 1}")
-    h = torch.cat([raw_features_of(load_batch(ds, np.arange(i, min(i + 32, n)), cfg, torch.device("cpu"))[0],
-                                   cfg.vision.low_res)["colours"] for i in range(0, n, 32)]).double()
+    h = torch.from_numpy(raw_features(ds, np.arange(n), cfg)["colours"]).double()
     out = np.empty((n, k), np.int64)
     for i in range(0, n, 512):
         d = torch.cdist(h[i : i + 512], h)
